@@ -1,0 +1,155 @@
+"""Prediction (spec §2, paper §3, eqs (22)-(45)).
+
+- :func:`predict_k_steps`: ``xhat(t+k|t)`` from ``xhat(t|t)`` and the buffer of the ``k`` past
+  augmented inputs ``Δu0(t-k) .. Δu0(t-1)`` (eqs (44),(45)); always along its own trajectory.
+- :func:`predict_horizon`: over ``t+k .. t+k+N`` the free response ``Dt`` and the block
+  lower-triangular ``Y_P`` (eqs (34)-(37)) with matrices evaluated on a scheduling trajectory:
+  either one frozen set of matrices or the trajectory driven by a guess ``ΔU0bar`` of the future
+  inputs (``previous`` / ``iterate`` modes). The prediction is affine in ``ΔU0`` for a fixed
+  scheduling trajectory, so ``Y_P`` is its Jacobian; it is built by the forward-sensitivity
+  recursion ``X(i+1) = A_i X(i) + B_i ⊗ e_i`` (the cheapest one for a block-triangular ``Y_P``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .model import AugMatrices, StateDependentModel, aug_offsets, augment
+
+
+class Signals(NamedTuple):
+    """Known signals over the preview window, row 0 being time ``t`` (each (L, dim))."""
+
+    r: Any  # (L, r)   reference
+    p: Any  # (L, n_p) scheduling variables
+    d: Any  # (L, r)   known output disturbance (controlled output)
+    dm: Any  # (L, rm) known disturbance on the measured output
+    d0: Any  # (L, n0) known input disturbance of the state equation
+
+
+class Sizes(NamedTuple):
+    """Static sizes of the augmented system."""
+
+    n0: int
+    nd: int
+    np: int
+    ni: int
+    m: int
+    r: int
+    re: int
+    rm: int
+
+    @property
+    def n(self) -> int:
+        return self.n0 + self.nd + self.np + self.ni
+
+
+def sizes_of(model: StateDependentModel, params, beta: int) -> Sizes:
+    """Sizes from the model and the shapes of the params' weighting/disturbance leaves."""
+    nd = params.dist.Ad.shape[0]
+    npp = params.Pc.Ap.shape[0]
+    re = params.Pc.Ep.shape[0]
+    return Sizes(model.n0, nd, npp, model.m if beta else 0, model.m, model.r, re, model.rm)
+
+
+def eval_aug(model: StateDependentModel, params, sz: Sizes, beta: int, x, du0, p_t) -> AugMatrices:
+    """Augmented matrices at augmented state ``x`` (n,) with delayed input ``Δu0(t-k)`` (m,).
+
+    The plant matrices are evaluated at ``(x0, u0(t-k), p, theta)`` with
+    ``u0(t-k) = beta * xi + Δu0(t-k)``.
+    """
+    x0 = x[: sz.n0]
+    u0 = x[sz.n - sz.ni:] + du0 if beta else du0
+    mats = model.matrices(x0, u0, p_t, params.theta)
+    return augment(mats, params.dist, params.Pc, beta, params.q_std)
+
+
+def step_aug(aug: AugMatrices, sz: Sizes, x, du0, sig_t):
+    """One step of the augmented model (12): returns ``x(t+1)`` and the offsets ``(dx, dp)``."""
+    r_t, d_t, d0_t = sig_t
+    dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
+    return aug.A @ x + aug.B @ du0 + dx, dx, dp
+
+
+def predict_k_steps(model, params, sz: Sizes, beta: int, x_tt, buf, sig: Signals, aug_t=None):
+    """``xhat(t+k|t)`` (n,) by iterating the model ``k`` steps with the known past inputs.
+
+    Args:
+      x_tt: (n,) ``xhat(t|t)``.
+      buf: (k, m) ``Δu0(t-k) .. Δu0(t-1)``.
+      sig: signals with at least ``k`` rows from time ``t``.
+      aug_t: optional matrices already evaluated at ``(xhat(t|t), Δu0(t-k), p(t))`` (shared with
+        the filter's time update).
+    """
+    k = buf.shape[0]
+    if k == 0:
+        return x_tt
+    x = x_tt
+    if aug_t is None:
+        aug_t = eval_aug(model, params, sz, beta, x, buf[0], sig.p[0])
+    x, _, _ = step_aug(aug_t, sz, x, buf[0], (sig.r[0], sig.d[0], sig.d0[0]))
+    if k == 1:
+        return x
+
+    def body(x, inp):
+        du0, p_t, r_t, d_t, d0_t = inp
+        aug = eval_aug(model, params, sz, beta, x, du0, p_t)
+        x, _, _ = step_aug(aug, sz, x, du0, (r_t, d_t, d0_t))
+        return x, None
+
+    x, _ = jax.lax.scan(body, x, (buf[1:], sig.p[1:k], sig.r[1:k], sig.d[1:k], sig.d0[1:k]))
+    return x
+
+
+class Prediction(NamedTuple):
+    """Horizon prediction ``E_P = Dt + Y_P ΔU0`` and ``Y = y_free + Gy ΔU0`` (rows t+k..t+k+N)."""
+
+    Dt: Any  # (N+1, re)            free weighted-error response
+    YP: Any  # ((N+1) re, (N+1) m)  block lower-triangular
+    y_free: Any  # (N+1, r)          free controlled-output response
+    Gy: Any  # ((N+1) r, (N+1) m)   output sensitivity
+    x_bar: Any  # (N+1, n)          scheduling trajectory x(t+k+i)
+
+
+def predict_horizon(model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: Signals,
+                    frozen_u0_du=None) -> Prediction:
+    """Free response and ``Y_P`` over the horizon ``t+k .. t+k+N``.
+
+    Args:
+      x_tk: (n,) ``xhat(t+k|t)``.
+      du0_bar: (N+1, m) scheduling guess of ``Δu0(t) .. Δu0(t+N)`` (drives the trajectory on which
+        the matrices are evaluated; ignored when frozen).
+      sig_h: signals with N+1 rows from time ``t+k``.
+      frozen_u0_du: if given, an (m,) ``Δu0`` value: every horizon matrix is evaluated once at
+        ``(x_tk, frozen_u0_du)`` (``frozen`` scheduling).
+    """
+    N1, m = du0_bar.shape
+    eye = jnp.eye(N1, dtype=x_tk.dtype)
+    frozen = None
+    if frozen_u0_du is not None:
+        frozen = eval_aug(model, params, sz, beta, x_tk, frozen_u0_du, sig_h.p[0])
+
+    def body(carry, inp):
+        xb, xf, X = carry
+        i_onehot, du0, p_t, r_t, d_t, d0_t = inp
+        aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
+        dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
+        ep_free = dp + aug.Cpa @ xf
+        y_free = d_t + aug.C @ xf
+        Bi = jnp.kron(i_onehot[None, :], aug.B)  # (n, N1 m): B_i in column block i
+        yp_row = aug.Cpa @ X + jnp.kron(i_onehot[None, :], aug.Epa)
+        gy_row = aug.C @ X + jnp.kron(i_onehot[None, :], aug.E)
+        xb_next = aug.A @ xb + aug.B @ du0 + dx
+        xf_next = aug.A @ xf + dx
+        X_next = aug.A @ X + Bi
+        return (xb_next, xf_next, X_next), (ep_free, yp_row, y_free, gy_row, xb)
+
+    X0 = jnp.zeros((sz.n, N1 * m), x_tk.dtype)
+    _, (Dt, YP, y_free, Gy, xbar) = jax.lax.scan(
+        body, (x_tk, x_tk, X0), (eye, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
+    )
+    return Prediction(Dt, YP.reshape(N1 * sz.re, N1 * m), y_free, Gy.reshape(N1 * sz.r, N1 * m),
+                      xbar)
