@@ -1,0 +1,256 @@
+"""Two-link planar robot arm (spec §11; paper §8, data from Slotine & Li).
+
+Dynamics in the horizontal plane (no gravity), ``q = [q1, q2]`` joint angles, ``tau`` joint torques,
+``w`` an additive torque disturbance::
+
+    H(q) q'' + C(q, q') q' = tau + w
+    H11 = a1 + 2 a3 cos q2 + 2 a4 sin q2,  H12 = H21 = a2 + a3 cos q2 + a4 sin q2,  H22 = a2
+    h   = a3 sin q2 - a4 cos q2
+    C   = [[-h q2' + d1, -h (q1' + q2')], [h q1', d2]]
+    a1 = I1 + m1 lc1^2 + Ie + me lce^2 + me l1^2,  a2 = Ie + me lce^2
+    a3 = me l1 lce cos(de),  a4 = me l1 lce sin(de)
+
+With ``d1 = d2 = 0`` this is the Christoffel-symbol ``C``: ``H' - 2 C`` is skew-symmetric, so with
+``tau = w = 0`` the kinetic energy ``q' H q' / 2`` is conserved.
+
+True plant: :func:`arm_plant` (state ``x = [q1, q2, q1', q2']``, integrated by RK4 with sub-steps).
+Controller model: :func:`arm_model`, the state-dependent form (96)
+``x' = [[0, I], [0, -H^-1 C]] x + [0; H^-1] tau`` frozen at ``x0`` and discretised at ``Ts``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from npgmv_jax.model import SDMatrices, StateDependentModel
+from npgmv_jax.simulate import ContinuousPlant
+
+DISCRETISATIONS = ("zoh", "euler", "rk4")
+
+
+class ArmParams(NamedTuple):
+    """Physical parameters of the arm (each a scalar array leaf; vmap over samples)."""
+
+    m1: Any  # () mass of link 1 [kg]
+    l1: Any  # () length of link 1 [m]
+    me: Any  # () mass of link 2 with end effector [kg]
+    de: Any  # () angle of the end-effector centre of mass [rad]
+    I1: Any  # () inertia of link 1 about its centre of mass [kg m^2]
+    lc1: Any  # () distance joint 1 -> centre of mass of link 1 [m]
+    Ie: Any  # () inertia of link 2 + end effector [kg m^2]
+    lce: Any  # () distance joint 2 -> centre of mass of link 2 [m]
+    d1: Any  # () viscous friction of joint 1 [N m s]
+    d2: Any  # () viscous friction of joint 2 [N m s]
+
+
+def arm_nominal(dtype=None) -> ArmParams:
+    """Nominal Slotine & Li data (spec §11): ``de = 30 deg`` in radians, ``d1 = d2 = 0``.
+
+    ``dtype=None`` gives JAX's default float (float64 when x64 is enabled).
+    """
+    vals = dict(
+        m1=1.0,
+        l1=1.0,
+        me=2.0,
+        de=float(np.deg2rad(30.0)),
+        I1=0.12,
+        lc1=0.5,
+        Ie=0.25,
+        lce=0.6,
+        d1=0.0,
+        d2=0.0,
+    )
+    return ArmParams(**{k: jnp.asarray(v, dtype=dtype) for k, v in vals.items()})
+
+
+def arm_coefficients(theta: ArmParams):
+    """Return the lumped inertia coefficients ``(a1, a2, a3, a4)`` (scalars)."""
+    a1 = (
+        theta.I1
+        + theta.m1 * theta.lc1**2
+        + theta.Ie
+        + theta.me * theta.lce**2
+        + theta.me * theta.l1**2
+    )
+    a2 = theta.Ie + theta.me * theta.lce**2
+    a3 = theta.me * theta.l1 * theta.lce * jnp.cos(theta.de)
+    a4 = theta.me * theta.l1 * theta.lce * jnp.sin(theta.de)
+    return a1, a2, a3, a4
+
+
+def arm_inertia(q: jax.Array, theta: ArmParams) -> jax.Array:
+    """Inertia matrix ``H(q)``.
+
+    Args:
+      q: (2,) joint angles.
+      theta: :class:`ArmParams`.
+
+    Returns:
+      (2, 2) symmetric positive definite ``H``.
+    """
+    a1, a2, a3, a4 = arm_coefficients(theta)
+    c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
+    h11 = a1 + 2.0 * a3 * c2 + 2.0 * a4 * s2
+    h12 = a2 + a3 * c2 + a4 * s2
+    h22 = a2 * jnp.ones_like(h12)
+    return jnp.stack([jnp.stack([h11, h12]), jnp.stack([h12, h22])])
+
+
+def arm_coriolis(q: jax.Array, qd: jax.Array, theta: ArmParams) -> jax.Array:
+    """Coriolis/centrifugal matrix ``C(q, q')`` with viscous friction ``d1, d2`` on its diagonal.
+
+    Args:
+      q: (2,) joint angles.
+      qd: (2,) joint velocities.
+      theta: :class:`ArmParams`.
+
+    Returns:
+      (2, 2) ``C`` such that the torque balance is ``H q'' + C q' = tau + w``.
+    """
+    _, _, a3, a4 = arm_coefficients(theta)
+    h = a3 * jnp.sin(q[1]) - a4 * jnp.cos(q[1])
+    c11 = -h * qd[1] + theta.d1
+    c12 = -h * (qd[0] + qd[1])
+    c21 = h * qd[0]
+    c22 = theta.d2 * jnp.ones_like(c21)
+    return jnp.stack([jnp.stack([c11, c12]), jnp.stack([c21, c22])])
+
+
+def _inv2(M: jax.Array) -> jax.Array:
+    """Inverse of a (2, 2) matrix (closed form: cheap under vmap, exact to rounding)."""
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    adj = jnp.stack([jnp.stack([M[1, 1], -M[0, 1]]), jnp.stack([-M[1, 0], M[0, 0]])])
+    return adj / det
+
+
+def arm_rhs(x: jax.Array, tau: jax.Array, w: jax.Array, theta: ArmParams) -> jax.Array:
+    """Arm ODE ``x' = [q'; H^-1 (tau + w - C q')]``.
+
+    Args:
+      x: (4,) state ``[q1, q2, q1', q2']``.
+      tau: (2,) joint torques.
+      w: (2,) additive torque disturbance.
+      theta: :class:`ArmParams`.
+
+    Returns:
+      (4,) ``xdot``.
+    """
+    q, qd = x[:2], x[2:]
+    Hinv = _inv2(arm_inertia(q, theta))
+    qdd = Hinv @ (tau + w - arm_coriolis(q, qd, theta) @ qd)
+    return jnp.concatenate([qd, qdd])
+
+
+def arm_output(x: jax.Array, theta: ArmParams) -> jax.Array:
+    """Controlled output ``y = q`` (2,) of the state ``x`` (4,)."""
+    del theta
+    return x[:2]
+
+
+def arm_kinetic_energy(x: jax.Array, theta: ArmParams) -> jax.Array:
+    """Kinetic energy ``q' H(q) q' / 2`` (scalar) of the state ``x`` (4,)."""
+    q, qd = x[:2], x[2:]
+    return 0.5 * qd @ arm_inertia(q, theta) @ qd
+
+
+def arm_plant() -> ContinuousPlant:
+    """The arm as a true plant: ``nx = 4``, ``m = 2`` (torques), ``ny = 2`` (y = q), ``nw = 2``."""
+    return ContinuousPlant(nx=4, m=2, ny=2, rhs=arm_rhs, output=arm_output, nw=2)
+
+
+def arm_sd_continuous(x0: jax.Array, theta: ArmParams) -> tuple[jax.Array, jax.Array]:
+    """Continuous state-dependent form (96) frozen at ``x0``.
+
+    Args:
+      x0: (4,) state ``[q; q']`` at which ``H`` and ``C`` are evaluated.
+      theta: :class:`ArmParams`.
+
+    Returns:
+      ``Ac`` (4, 4) ``[[0, I], [0, -H^-1 C]]`` and ``Bc`` (4, 2) ``[0; H^-1]``, with
+      ``Ac x0 + Bc tau == arm_rhs(x0, tau, 0, theta)``.
+    """
+    q, qd = x0[:2], x0[2:]
+    Hinv = _inv2(arm_inertia(q, theta))
+    C = arm_coriolis(q, qd, theta)
+    dtype = Hinv.dtype
+    Z, I2 = jnp.zeros((2, 2), dtype), jnp.eye(2, dtype=dtype)
+    Ac = jnp.block([[Z, I2], [Z, -Hinv @ C]])
+    Bc = jnp.concatenate([Z, Hinv], axis=0)
+    return Ac, Bc
+
+
+def discretise(Ac: jax.Array, Bc: jax.Array, Ts: float, method: str) -> tuple[jax.Array, jax.Array]:
+    """Discretise a frozen ``x' = Ac x + Bc u`` with ``u`` held over ``Ts``.
+
+    Args:
+      Ac: (n, n); Bc: (n, m); Ts: sample time (static float or scalar array).
+      method: ``"zoh"`` exact ZOH via ``expm([[Ac, Bc], [0, 0]] Ts)``; ``"euler"``
+        ``(I + Ts Ac, Ts Bc)``; ``"rk4"`` one classical RK4 step of the frozen system (the degree-4
+        Taylor truncation of the ZOH pair).
+
+    Returns:
+      ``A0`` (n, n), ``B0`` (n, m).
+    """
+    n, m = Bc.shape
+    eye = jnp.eye(n, dtype=Ac.dtype)
+    if method == "euler":
+        return eye + Ts * Ac, Ts * Bc
+    if method == "zoh":
+        M = jnp.zeros((n + m, n + m), Ac.dtype).at[:n, :n].set(Ac).at[:n, n:].set(Bc)
+        E = jax.scipy.linalg.expm(M * Ts)
+        return E[:n, :n], E[:n, n:]
+    if method == "rk4":
+        F = Ts * Ac
+        F2 = F @ F
+        F3 = F2 @ F
+        A0 = eye + F + F2 / 2.0 + F3 / 6.0 + F3 @ F / 24.0
+        B0 = Ts * (eye + F / 2.0 + F2 / 6.0 + F3 / 24.0) @ Bc
+        return A0, B0
+    raise ValueError(f"discretisation: expected one of {DISCRETISATIONS}, got {method!r}")
+
+
+def arm_model(Ts: float, discretisation: str = "zoh") -> StateDependentModel:
+    """The controller's state-dependent arm model, form (96) discretised at ``Ts``.
+
+    ``matrices(x0 (4,), u0_delayed (2,), p (0,), theta: ArmParams)`` returns ``SDMatrices`` with
+    ``A0, B0`` the discretisation (``"zoh"`` | ``"euler"`` | ``"rk4"``, see :func:`discretise`) of
+    ``Ac(x0), Bc(x0)``; ``C0 = C0m = [I 0]`` (y = ym = q), ``E0 = E0m = 0`` and ``D0 = B0`` (the
+    torque disturbance enters like the torque). ``u0_delayed`` and ``p`` are unused.
+
+    Sizes: ``n0 = 4, m = 2, r = 2, rm = 2, nw0 = 2, n_p = 0``.
+    """
+    if (
+        isinstance(Ts, bool)
+        or not isinstance(Ts, (int, float, np.floating, np.integer))
+        or not Ts > 0
+    ):
+        raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
+    if discretisation not in DISCRETISATIONS:
+        raise ValueError(
+            f"discretisation: expected one of {DISCRETISATIONS}, got {discretisation!r}"
+        )
+    Ts = float(Ts)
+
+    def matrices(x0, u0_delayed, p, theta):
+        del u0_delayed, p
+        Ac, Bc = arm_sd_continuous(x0, theta)
+        A0, B0 = discretise(Ac, Bc, Ts, discretisation)
+        dtype = A0.dtype
+        C0 = jnp.concatenate([jnp.eye(2, dtype=dtype), jnp.zeros((2, 2), dtype)], axis=1)
+        E0 = jnp.zeros((2, 2), dtype)
+        return SDMatrices(A0=A0, B0=B0, C0=C0, E0=E0, C0m=C0, E0m=E0, D0=B0)
+
+    return StateDependentModel(
+        n0=4,
+        m=2,
+        r=2,
+        rm=2,
+        nw0=2,
+        matrices=matrices,
+        n_p=0,
+        name=f"two-link arm ({discretisation}, Ts={Ts:g})",
+    )
