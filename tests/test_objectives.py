@@ -157,10 +157,10 @@ def test_rollout_metrics_vs_numpy():
     met = jax.jit(rollout_metrics)(y, ref, u)
     np.testing.assert_allclose(met.rms_error, np.sqrt(np.mean((ref - y) ** 2, 0)), **TOL)
     np.testing.assert_allclose(met.u_std, u.std(0), **TOL)
-    np.testing.assert_allclose(met.max_du, np.abs(np.diff(u, axis=0)).max(0), **TOL)
+    np.testing.assert_allclose(met.max_rate, np.abs(np.diff(u, axis=0)).max(0), **TOL)
     met_p = jax.jit(rollout_metrics)(y, ref, u, u_prev=u_prev)
     du = np.diff(np.vstack([u_prev, u]), axis=0)
-    np.testing.assert_allclose(met_p.max_du, np.abs(du).max(0), **TOL)
+    np.testing.assert_allclose(met_p.max_rate, np.abs(du).max(0), **TOL)
     # leading batch axes = vmap
     yb, rb, ub = (np.stack([a, 2 * a]) for a in (y, ref, u))
     mb = jax.jit(rollout_metrics)(yb, rb, ub)
@@ -169,8 +169,8 @@ def test_rollout_metrics_vs_numpy():
         np.testing.assert_allclose(a, b, **TOL)
     # weighted cost
     w_e, w_s, w_d = np.array([1.0, 2.0]), 0.5, np.array([0.1, 0.2, 0.3])
-    cost = metrics_cost(met, rms_error=w_e, u_std=w_s, max_du=w_d)
-    want = (w_e * met.rms_error).sum() + (w_s * met.u_std).sum() + (w_d * met.max_du).sum()
+    cost = metrics_cost(met, rms_error=w_e, u_std=w_s, max_rate=w_d)
+    want = (w_e * met.rms_error).sum() + (w_s * met.u_std).sum() + (w_d * met.max_rate).sum()
     np.testing.assert_allclose(cost, want, **TOL)
     # zero error: finite gradient (safe sqrt)
     g = jax.jit(jax.grad(lambda yy: metrics_cost(rollout_metrics(yy, ref, u))))(jnp.asarray(ref))

@@ -320,7 +320,7 @@ class RolloutMetrics(NamedTuple):
 
     rms_error: Array  # (..., r) sqrt(mean_t (r_j(t) - y_j(t))^2)
     u_std: Array  # (..., m) population std over time of u_j(t)
-    max_du: Array  # (..., m) max_t |u_j(t) - u_j(t-1)|
+    max_rate: Array  # (..., m) max_t |u_j(t) - u_j(t-1)|
 
 
 def _safe_sqrt(x: Array) -> Array:
@@ -338,11 +338,12 @@ def rollout_metrics(
       r: (..., T, r) references r(t) (same time alignment as ``y``).
       u: (..., T, m) controls u(t).
       u_prev: optional (..., m) control before the trajectory, u(-1); when given the first move
-        ``u(0) - u(-1)`` counts towards ``max_du``. Without it and with ``T = 1``, ``max_du = 0``.
+        ``u(0) - u(-1)`` counts towards ``max_rate``. Without it and with ``T = 1``,
+        ``max_rate = 0``.
 
     Returns:
       :class:`RolloutMetrics`. Square roots have gradient 0 at 0 (a valid subgradient), so the
-      metrics are differentiable a.e. (``max_du`` through ``max``/``abs``).
+      metrics are differentiable a.e. (``max_rate`` through ``max``/``abs``).
     """
     y = jnp.asarray(y)
     r = jnp.asarray(r)
@@ -371,10 +372,10 @@ def rollout_metrics(
     else:
         u_ext = u
     if u_ext.shape[-2] < 2:
-        max_du = jnp.zeros(u.shape[:-2] + u.shape[-1:], dtype=u.dtype)
+        max_rate = jnp.zeros(u.shape[:-2] + u.shape[-1:], dtype=u.dtype)
     else:
-        max_du = jnp.max(jnp.abs(jnp.diff(u_ext, axis=-2)), axis=-2)
-    return RolloutMetrics(rms, u_std, max_du)
+        max_rate = jnp.max(jnp.abs(jnp.diff(u_ext, axis=-2)), axis=-2)
+    return RolloutMetrics(rms, u_std, max_rate)
 
 
 def metrics_cost(
@@ -382,22 +383,26 @@ def metrics_cost(
     *,
     rms_error: ArrayLike = 1.0,
     u_std: ArrayLike = 0.0,
-    max_du: ArrayLike = 0.0,
+    max_rate: ArrayLike = 0.0,
 ) -> Array:
     """Scalar per-rollout cost: weighted sum of the metrics over channels.
 
-    ``cost = sum_j rms_error_j * e_j + sum_j u_std_j * s_j + sum_j max_du_j * d_j`` where the
+    ``cost = sum_j rms_error_j * e_j + sum_j u_std_j * s_j + sum_j max_rate_j * d_j`` where the
     weights are scalars or per-channel arrays ((r,) for ``rms_error``, (m,) for the others).
     Weights come straight from a config mapping: ``metrics_cost(m, **cfg["weights"])``.
 
+    Field names match ``npgmv_jax.closed_loop.Metrics`` (``rms_error``, ``u_std``,
+    ``max_rate``), so the rollout's own metrics can be passed directly.
+
     Args:
-      metrics: :class:`RolloutMetrics` with leading axes ``...``.
-      rms_error, u_std, max_du: non-negative weights (scalar or per channel).
+      metrics: :class:`RolloutMetrics` (or any object with those three fields) with leading
+        axes ``...``.
+      rms_error, u_std, max_rate: non-negative weights (scalar or per channel).
 
     Returns:
       (...,) cost.
     """
-    for name, w in (("rms_error", rms_error), ("u_std", u_std), ("max_du", max_du)):
+    for name, w in (("rms_error", rms_error), ("u_std", u_std), ("max_rate", max_rate)):
         if isinstance(w, bool) or isinstance(w, str):
             raise ValueError(f"metrics_cost.{name}: expected a float weight, got {w!r}")
         if _is_concrete_number(w) and not (math.isfinite(w) and w >= 0):
@@ -405,5 +410,5 @@ def metrics_cost(
     return (
         jnp.sum(jnp.asarray(rms_error) * metrics.rms_error, axis=-1)
         + jnp.sum(jnp.asarray(u_std) * metrics.u_std, axis=-1)
-        + jnp.sum(jnp.asarray(max_du) * metrics.max_du, axis=-1)
+        + jnp.sum(jnp.asarray(max_rate) * metrics.max_rate, axis=-1)
     )
