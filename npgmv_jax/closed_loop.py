@@ -223,12 +223,18 @@ class ClosedLoop:
         n = jnp.maximum(c["cnt"], 1.0)
         mean_u = c["su"] / n
         metrics = Metrics(
-            rms_error=jnp.sqrt(c["se"] / n), u_mean=mean_u,
-            u_std=jnp.sqrt(jnp.maximum(c["su2"] / n - mean_u**2, 0.0)), max_rate=c["mr"],
+            rms_error=_safe_sqrt(c["se"] / n), u_mean=mean_u,
+            u_std=_safe_sqrt(c["su2"] / n - mean_u**2), max_rate=c["mr"],
             max_cmd_rate=c["mcr"], clip_fraction=c["clip"] / n, diverged=c["div"],
             diverged_at=c["div_at"], max_residual=c["mres"], qp_failures=c["qpf"],
             max_violation=c["mviol"])
         return RolloutResult(metrics, traj)
+
+
+def _safe_sqrt(x):
+    """sqrt with a finite (zero) gradient at 0 and clipping of tiny negative round-off."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def batched(rollout: Callable, in_axes) -> Callable:
