@@ -321,8 +321,9 @@ def make_npgmv(
                 solver == "gpc" and nfc > 0):
             raise ValueError("Fc: solver 'gpc' needs Fc = 0 (use 'special' for NPGMV)")
         # model sizes / measurement through term at a nominal point
-        mats = model.matrices(jnp.zeros(model.n0, Rf.dtype), jnp.zeros(m, Rf.dtype),
-                              jnp.zeros(model.n_p, Rf.dtype), p.theta)
+        fdt = p.Rf.dtype
+        mats = model.matrices(jnp.zeros(model.n0, fdt), jnp.zeros(m, fdt),
+                              jnp.zeros(model.n_p, fdt), p.theta)
         msz = {"A0": (model.n0, model.n0), "B0": (model.n0, m), "C0": (model.r, model.n0),
                "E0": (model.r, m), "C0m": (model.rm, model.n0), "E0m": (model.rm, m),
                "D0": (model.n0, model.nw0)}

@@ -194,13 +194,13 @@ def diagonal_tf_ss(nums, dens, channels: int, field: str = "weighting"):
     return tuple(_block_diag([p[i] for p in parts]) for i in range(4))
 
 
-def error_weighting_tf(nums, dens, r: int, dtype=jnp.float64) -> ErrorWeighting:
+def error_weighting_tf(nums, dens, r: int, dtype=None) -> ErrorWeighting:
     """Diagonal error weighting ``Pc`` from per-channel transfer functions in ``z^-1``."""
     A, B, C, D = diagonal_tf_ss(nums, dens, r, "Pc")
     return ErrorWeighting(*(jnp.asarray(M, dtype) for M in (A, B, C, D)))
 
 
-def error_weighting_static(Ep, dtype=jnp.float64) -> ErrorWeighting:
+def error_weighting_static(Ep, dtype=None) -> ErrorWeighting:
     """Static error weighting ``ep = Ep e`` (no state). ``Ep``: (re, r)."""
     Ep = jnp.atleast_2d(jnp.asarray(Ep, dtype))
     re, r = Ep.shape
@@ -228,13 +228,13 @@ def pid_tf(kp: float, ki: float, kd: float, Ts: float, tf: float = 0.0):
     return num.tolist(), den.tolist()
 
 
-def control_weighting_tf(nums, dens, m: int, dtype=jnp.float64) -> ControlWeighting:
+def control_weighting_tf(nums, dens, m: int, dtype=None) -> ControlWeighting:
     """Diagonal control weighting ``Fc = F0 + F1(z^-1)`` from per-channel transfer functions."""
     A, B, C, D = diagonal_tf_ss(nums, dens, m, "Fc")
     return ControlWeighting(*(jnp.asarray(M, dtype) for M in (A, B, C, D)))
 
 
-def control_weighting_static(F0, m: int | None = None, dtype=jnp.float64) -> ControlWeighting:
+def control_weighting_static(F0, m: int | None = None, dtype=None) -> ControlWeighting:
     """Constant control weighting ``Fc = F0``: (m, m), or a scalar/vector made diagonal (needs m)."""
     F0 = jnp.asarray(F0, dtype)
     if F0.ndim < 2:
@@ -246,7 +246,7 @@ def control_weighting_static(F0, m: int | None = None, dtype=jnp.float64) -> Con
                             jnp.zeros((m, 0), dtype), F0)
 
 
-def no_disturbance(r: int, rm: int, dtype=jnp.float64) -> Disturbance:
+def no_disturbance(r: int, rm: int, dtype=None) -> Disturbance:
     """An empty disturbance model (nd = 0)."""
     return Disturbance(jnp.zeros((0, 0), dtype), jnp.zeros((0, 0), dtype),
                        jnp.zeros((r, 0), dtype), jnp.zeros((rm, 0), dtype))
