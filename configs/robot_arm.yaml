@@ -1,0 +1,131 @@
+# Two-link robot arm study (spec §11; the paper's §8, Table 1 and Figs 6-7), nominal arm.
+#
+#   npgmv run configs/robot_arm.yaml            # -> runs/robot_arm-<timestamp>/
+#   npgmv check configs/robot_arm.yaml          # validate and print the resolved config
+#
+# Compares three controllers on the same scenario: a discrete PD baseline, unconstrained NPGMV and
+# NPGMV with torque rate limits, reporting RMS error of q1, q2 [deg] and std of tau1, tau2 [N m].
+# The paper gives neither Ts, the reference, the noise levels nor the limits: every number below
+# is this project's documented choice (to be tuned by the study's author), not the paper's.
+#
+# Units: angles written as signals are degrees (reference, q0, noise, y limits) and so is `de`;
+# torques N m; torque rates N m per sample; times s; gains act on rad. Per-joint values are a
+# scalar (same for both joints) or a list [joint1, joint2]. Infinite limits: .inf or null.
+
+kind: run
+name: robot_arm
+description: >-
+  Two-link arm, nominal parameters: PD vs unconstrained vs rate-constrained NPGMV on a
+  changing reference known in advance, with coloured torque disturbances and measurement noise.
+seed: 0
+
+scenario:
+  Ts: 0.01               # sample time [s]
+  duration: 8.0          # simulated time [s] (800 samples)
+  substeps: 4            # RK4 substeps per sample for the true (continuous) arm
+  q0_deg: [0.0, 0.0]     # initial joint angles [deg], arm at rest
+  reference:
+    # per joint: [time_s, angle_deg] waypoints; steps of tens of degrees on both joints, at
+    # different times so the coupling between the joints shows.
+    waypoints:
+      - [[0.0, 0.0], [0.5, 30.0], [3.0, -20.0], [5.5, 10.0]]    # joint 1
+      - [[0.0, 0.0], [1.0, -40.0], [3.5, 20.0], [6.0, 0.0]]     # joint 2
+    interpolation: step  # step: jump at each waypoint; linear: ramp between waypoints
+    smoothing: 0.2       # first-order smoothing time constant of the reference [s]
+  torque_disturbance:
+    std: [5.0, 2.0]      # stationary std of the torque disturbance per joint [N m]
+    pole: 0.9            # colouring filter w+ = pole w + sqrt(1 - pole^2) std e; 0 = white
+  measurement_noise_deg: [0.05, 0.05]   # white noise std on the measured angles [deg]
+  samples: 1             # Monte-Carlo samples; 1 = nominal arm only
+  divergence:            # a rollout leaving these bounds (or non-finite) counts as diverged
+    max_abs_q_rad: 6.283 # [rad]
+    max_abs_tau: 10000.0 # [N m]
+
+plant:
+  kind: two_link_arm
+  params:                # Slotine & Li's arm (spec §11); `de` in degrees
+    m1: 1.0              # link 1 mass [kg]
+    l1: 1.0              # link 1 length [m]
+    me: 2.0              # link 2 + end effector mass [kg]
+    de: 30.0             # end-effector mass offset angle [deg]
+    I1: 0.12             # link 1 inertia [kg m^2]
+    lc1: 0.5             # joint 1 to link 1 centre of mass [m]
+    Ie: 0.25             # link 2 + end effector inertia [kg m^2]
+    lce: 0.6             # joint 2 to link 2 centre of mass [m]
+    d1: 0.0              # joint 1 viscous friction [N m s]
+    d2: 0.0              # joint 2 viscous friction [N m s]
+  uncertainty: {}        # nominal study: nothing varies (see robot_arm_mc.yaml)
+
+controllers:
+  pd:
+    type: pd
+    kp: [200.0, 100.0]   # [N m / rad]; stabilises the nominal arm at Ts = 0.01 s
+    kd: [40.0, 20.0]     # [N m s / rad]
+    derivative: error    # differentiate e = r - q (or: measurement)
+    derivative_filter: 0.0   # derivative filter time constant [s]; 0 = raw difference
+    rate_limit: null     # [N m per sample]; set e.g. [30.0, 30.0] to apply NPGMV's rate limits
+    amplitude_limit: null    # [N m]
+
+  npgmv:                 # unconstrained NPGMV
+    type: npgmv
+    horizon: 10          # N: errors t+k .. t+k+N are predicted
+    delay: 1             # k [samples]: the ZOH model has relative degree 1
+    beta: 1              # incremental control (Δu moves)
+    profile: null        # a move every sample; e.g. [[1, 3], [2, 2], [4, 1]] covers N+1 = 11
+    scheduling: previous # frozen | previous | {iterate: 2}
+    estimator: kalman    # kalman | kalman_full | state
+    discretisation: zoh  # zoh | euler
+    relative_degree: auto    # spec §9 re-parametrisation d: auto (zoh 1, euler 2) or an int
+    weights:
+      error:             # Pc: a PID on e = r - q (spec §9), one entry for both joints
+        kp: [200.0, 100.0]
+        ki: [0.0, 0.0]
+        kd: [40.0, 20.0]
+        td: 0.0          # derivative filter [s]
+      pid_form: auto     # velocity form Pc = (1 - z^-1) K for beta = 1
+      control:           # Fc = scale * (F0 + F1(z^-1))
+        F0: auto         # PID-derived (spec §9), or a value per joint
+        scale: 1.0
+        dynamic: null    # F1 per joint as {num: [0, ...], den: [1, ...]} in z^-1
+      lambda: 0.0        # move weights Lambda: scalar, or one per move (N+1 = 11 here)
+    noise:               # Kalman filter noise model; null = the scenario's values
+      process_std: null          # [N m]
+      measurement_std_deg: null  # [deg]
+    limits: {}           # no limits: unconstrained
+    qp: {iters: 100, tol: 1.0e-8}
+    solver: auto         # auto | special | newton
+    newton_iters: 20
+
+  npgmv_constrained:     # same controller, torque rate limits "taken account of directly"
+    type: npgmv
+    horizon: 10
+    delay: 1
+    beta: 1
+    profile: null
+    scheduling: previous
+    estimator: kalman
+    discretisation: zoh
+    relative_degree: auto
+    weights:
+      error: {kp: [200.0, 100.0], ki: [0.0, 0.0], kd: [40.0, 20.0], td: 0.0}
+      pid_form: auto
+      control: {F0: auto, scale: 1.0, dynamic: null}
+      lambda: 0.0
+    noise: {process_std: null, measurement_std_deg: null}
+    limits:
+      u_min: null        # torque [N m]
+      u_max: null
+      du_min: [-30.0, -30.0]   # torque change per sample [N m]
+      du_max: [30.0, 30.0]
+      y_min: null        # predicted angle [deg] (soft)
+      y_max: null
+      soft_penalty: 10000.0
+    qp: {iters: 100, tol: 1.0e-8}
+    solver: auto
+    newton_iters: 20
+
+output:
+  figures: true          # tracking (Fig. 6), torque zoom (Fig. 7), Monte-Carlo boxplots
+  formats: [png]         # png | pdf | svg
+  dpi: 150
+  trajectories: true     # save the nominal time series (npz)
