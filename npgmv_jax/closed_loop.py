@@ -115,10 +115,11 @@ class ClosedLoop:
     io_delay: int = 0  # extra transport delay of the true plant (samples)
     observe: Callable | None = None  # (x, theta, zm) -> controller observation (default zm)
     measure: Callable | None = None  # (x, theta) -> measured output (default plant.output)
-    x_bound: float = 1e6
+    x_bound: Any = 1e6  # float, or a per-state tuple (nx,) of bounds on |x|
     u_bound: float = 1e9
     record: str = "metrics"  # "metrics" or "full"
     warmup: int = 0  # samples excluded from the metrics
+    inform_controller: bool = True  # tell the controller the limited control (anti-windup)
 
     def __post_init__(self):
         for name, lo in (("steps", 1), ("substeps", 1), ("io_delay", 0), ("warmup", 0)):
@@ -177,6 +178,8 @@ class ClosedLoop:
             u_cmd, cs, diag = ctrl.step(ctrl_params, c["cs"], obs, r_prev)
             u_lim = jnp.clip(u_cmd, c["u_prev"] - sim.du_max, c["u_prev"] + sim.du_max)
             u_lim = jnp.clip(u_lim, sim.u_min, sim.u_max)
+            if self.inform_controller and hasattr(ctrl, "correct_applied"):
+                cs = ctrl.correct_applied(ctrl_params, cs, u_lim)
             if self.io_delay:
                 u_plant = c["dbuf"][0]
                 dbuf = jnp.concatenate([c["dbuf"][1:], u_lim[None]], axis=0)
@@ -186,7 +189,7 @@ class ClosedLoop:
             x_next = plant_step(plant, sim.theta, x, u_plant, w_in, self.Ts, self.substeps)
             a = sim.w_pole
             w_next = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * noise(k_w, t, nw) if nw else c["w"]
-            bad = (~jnp.all(jnp.isfinite(x_next))) | (jnp.max(jnp.abs(x_next)) > self.x_bound) | (
+            bad = (~jnp.all(jnp.isfinite(x_next))) | jnp.any(jnp.abs(x_next) > jnp.asarray(self.x_bound, dt)) | (
                 ~jnp.all(jnp.isfinite(u_cmd))) | (jnp.max(jnp.abs(u_cmd)) > self.u_bound)
             div = c["div"] | bad
             keep = lambda new, old: jax.tree_util.tree_map(

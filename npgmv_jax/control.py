@@ -87,6 +87,7 @@ class NPGMVState(NamedTuple):
     xf: Any  # (nfc,)        state of the dynamic control weighting F1
     V: Any  # (nv m,)        previous optimal moves (warm start)
     du0_plan: Any  # (N+1, m)  previous optimal Δu0(t) .. Δu0(t+N) (scheduling)
+    B_last: Any  # (n, m)    input matrix of the last time update (for correct_applied, k = 0)
     t: Any  # ()             step counter
 
 
@@ -114,6 +115,7 @@ class Controller:
     init: Callable
     step: Callable
     make_params: Callable
+    correct_applied: Callable
     model: StateDependentModel
     horizon: int
     delay: int
@@ -366,7 +368,7 @@ def make_npgmv(
             u0_prev=u0_prev, s_w=W1.init(params.theta),
             xf=jnp.zeros(params.Fc.Af.shape[0], dt),
             V=jnp.asarray(S_np, dt) @ plan.reshape(-1), du0_plan=jnp.asarray(plan),
-            t=jnp.zeros((), jnp.int32))
+            B_last=jnp.zeros((sz.n, m), dt), t=jnp.zeros((), jnp.int32))
 
     # ------------------------------------------------------------------ W1 over the horizon
     def w1_horizon(theta, s_w, u_prev, u0_prev, dU):
@@ -491,11 +493,37 @@ def make_npgmv(
         xf = params.Fc.Af @ state.xf + params.Fc.Bf @ v
         ep_pred = pred.Dt + (pred.YP @ dU0.reshape(-1)).reshape(N1, sz.re)
         y_pred = pred.y_free + (pred.Gy @ dU0.reshape(-1)).reshape(N1, model.r)
-        new_state = NPGMVState(est, buf, u, u0, s_w, xf, V, dU0, state.t + 1)
+        new_state = NPGMVState(est, buf, u, u0, s_w, xf, V, dU0, aug_p.B, state.t + 1)
         diag = Diagnostics(res, its, v, du0, ep_pred, y_pred, x_tk, innov, *qp_info)
         return u, new_state, diag
 
-    return Controller(init=init, step=step, make_params=make_params, model=model, horizon=N,
+    # ------------------------------------------------------------------ anti-windup
+    def correct_applied(params: NPGMVParams, state: NPGMVState, u_applied) -> NPGMVState:
+        """Tell the controller the control actually applied at t (after actuator limits).
+
+        Call it after ``step`` with the limited ``u_applied`` (m,): the controller's record of
+        ``u(t)``, ``u0(t)``, the delay buffer, the filter's prediction and the ``Fc`` state are
+        shifted by ``delta = u_applied - u_cmd``, so the estimator and the next move see what the
+        plant got (anti-windup). Needs ``W1 = I``. For ``k = 0`` the filter's prediction is
+        corrected with the last input matrix (exact when the model's matrices do not depend on
+        ``u0``, e.g. the robot arm).
+        """
+        if not W1.is_identity:
+            raise ValueError("correct_applied: needs W1 = I (input_subsystem is nonlinear)")
+        delta = jnp.asarray(u_applied, state.u_prev.dtype) - state.u_prev
+        if k:
+            buf = state.buf.at[-1].add(delta)
+            est = state.est
+        else:
+            buf = state.buf
+            est = state.est._replace(xhat=state.est.xhat + state.B_last @ delta)
+        xf = state.xf + params.Fc.Bf @ delta
+        return state._replace(est=est, buf=buf, u_prev=state.u_prev + delta,
+                              u0_prev=state.u0_prev + delta, xf=xf,
+                              du0_plan=state.du0_plan.at[0].add(delta))
+
+    return Controller(init=init, step=step, make_params=make_params,
+                      correct_applied=correct_applied, model=model, horizon=N,
                       delay=k, beta=int(beta), nv=nv, profile=prof, scheduling=sched,
                       iterations=n_iter, estimator=estimator, solver=solver, T_u=T_np, S=S_np,
                       input_subsystem=W1, constraints=constraints)
