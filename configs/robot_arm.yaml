@@ -6,7 +6,7 @@
 # Compares three controllers on the same scenario: a discrete PD baseline, unconstrained NPGMV and
 # NPGMV with torque rate limits, reporting RMS error of q1, q2 [deg] and std of tau1, tau2 [N m].
 # The paper gives neither Ts, the reference, the noise levels nor the limits: every number below
-# is this project's documented choice (to be tuned by the study's author), not the paper's.
+# is this project's documented choice, not the paper's.
 #
 # Units: angles written as signals are degrees (reference, q0, noise, y limits) and so is `de`;
 # torques N m; torque rates N m per sample; times s; gains act on rad. Per-joint values are a
@@ -40,6 +40,13 @@ scenario:
   divergence:            # a rollout leaving these bounds (or non-finite) counts as diverged
     max_abs_q_rad: 6.283 # [rad]
     max_abs_tau: 10000.0 # [N m]
+  io_delay: 1            # computation delay of the loop [samples]: tau computed at t acts from t+1
+  actuator:              # limits at the plant input of the predictive controllers (as in the paper)
+    rate_limit: [20.0, 20.0]     # |tau(t) - tau(t-1)| [N m per sample]
+    amplitude_limit: null        # |tau| [N m]
+    apply_to: [npgmv, npgmv_constrained]
+    inform_controller: true      # predictive controllers are told the limited torque (anti-windup)
+  mc_chunk: 64           # Monte-Carlo samples per batched call
 
 plant:
   kind: two_link_arm
@@ -57,46 +64,42 @@ plant:
   uncertainty: {}        # nominal study: nothing varies (see robot_arm_mc.yaml)
 
 controllers:
-  pd:
+  pd:                    # the baseline "well-tuned PD" (best of a kp x kd grid on this scenario)
     type: pd
-    kp: [200.0, 100.0]   # [N m / rad]; stabilises the nominal arm at Ts = 0.01 s
-    kd: [40.0, 20.0]     # [N m s / rad]
+    kp: [200.0, 100.0]   # [N m / rad]
+    kd: [20.0, 10.0]     # [N m s / rad]
     derivative: error    # differentiate e = r - q (or: measurement)
     derivative_filter: 0.0   # derivative filter time constant [s]; 0 = raw difference
-    rate_limit: null     # [N m per sample]; set e.g. [30.0, 30.0] to apply NPGMV's rate limits
-    amplitude_limit: null    # [N m]
+    rate_limit: null     # the PD's own output limits: none, as in the paper (the study also runs
+    amplitude_limit: null    # it with scenario.actuator limits, as pd_rate_limited)
 
-  npgmv:                 # unconstrained NPGMV
+  npgmv:                 # unconstrained NPGMV (the plant input is still rate limited: scenario.actuator)
     type: npgmv
-    horizon: 10          # N: errors t+k .. t+k+N are predicted
-    delay: 1             # k [samples]: the ZOH model has relative degree 1
-    beta: 1              # incremental control (Δu moves)
+    horizon: 10          # N: errors t+k .. t+k+N are predicted (0.1 s ahead)
+    delay: 1             # k [samples] = scenario.io_delay (one sample of computation delay)
+    beta: 1              # incremental control (Δu moves): integral action on the torque
     profile: null        # a move every sample; e.g. [[1, 3], [2, 2], [4, 1]] covers N+1 = 11
     scheduling: previous # frozen | previous | {iterate: 2}
-    estimator: kalman    # kalman | kalman_full | state
-    discretisation: zoh  # zoh | euler
-    relative_degree: auto    # spec §9 re-parametrisation d: auto (zoh 1, euler 2) or an int
+    estimator: kalman    # kalman (reduced filter) | kalman_full | state
+    discretisation: zoh  # the controller's model of the arm: zoh | euler
+    relative_degree: auto    # spec §9 re-parametrisation: auto = only with F0: auto (zoh 1, euler 2)
     weights:
-      error:             # Pc: a PID on e = r - q (spec §9), one entry for both joints
-        kp: [200.0, 100.0]
-        ki: [0.0, 0.0]
-        kd: [40.0, 20.0]
-        td: 0.0          # derivative filter [s]
-      pid_form: auto     # velocity form Pc = (1 - z^-1) K for beta = 1
-      control:           # Fc = scale * (F0 + F1(z^-1))
-        F0: auto         # PID-derived (spec §9), or a value per joint
+      error: {num: [100.0], den: [1.0]}   # Pc = 100 (static) on e = r - q [rad], both joints
+      pid_form: auto
+      control:           # Fc = scale * (F0 + F1(z^-1)); F0: auto = PID-derived (spec §9)
+        F0: [0.0, 0.0]
         scale: 1.0
         dynamic: null    # F1 per joint as {num: [0, ...], den: [1, ...]} in z^-1
-      lambda: 0.0        # move weights Lambda: scalar, or one per move (N+1 = 11 here)
+      lambda: 0.1        # move weights Lambda on Δtau: scalar, or one per move (N+1 = 11 here)
     noise:               # Kalman filter noise model; null = the scenario's values
       process_std: null          # [N m]
       measurement_std_deg: null  # [deg]
-    limits: {}           # no limits: unconstrained
-    qp: {iters: 100, tol: 1.0e-8}
+    limits: {}           # no limits in the optimisation: unconstrained
+    qp: {iters: 30, tol: 1.0e-8}
     solver: auto         # auto | special | newton
     newton_iters: 20
 
-  npgmv_constrained:     # same controller, torque rate limits "taken account of directly"
+  npgmv_constrained:     # the same controller, torque rate limits "taken account of directly" (QP)
     type: npgmv
     horizon: 10
     delay: 1
@@ -107,20 +110,20 @@ controllers:
     discretisation: zoh
     relative_degree: auto
     weights:
-      error: {kp: [200.0, 100.0], ki: [0.0, 0.0], kd: [40.0, 20.0], td: 0.0}
+      error: {num: [100.0], den: [1.0]}
       pid_form: auto
-      control: {F0: auto, scale: 1.0, dynamic: null}
-      lambda: 0.0
+      control: {F0: [0.0, 0.0], scale: 1.0, dynamic: null}
+      lambda: 0.1
     noise: {process_std: null, measurement_std_deg: null}
     limits:
       u_min: null        # torque [N m]
       u_max: null
-      du_min: [-30.0, -30.0]   # torque change per sample [N m]
-      du_max: [30.0, 30.0]
+      du_min: [-20.0, -20.0]   # torque change per sample [N m] (= scenario.actuator.rate_limit)
+      du_max: [20.0, 20.0]
       y_min: null        # predicted angle [deg] (soft)
       y_max: null
       soft_penalty: 10000.0
-    qp: {iters: 100, tol: 1.0e-8}
+    qp: {iters: 30, tol: 1.0e-8}
     solver: auto
     newton_iters: 20
 

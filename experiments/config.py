@@ -605,6 +605,24 @@ class Divergence(_Model):
     max_abs_tau: PosReal = Field(1e4, description="max |tau| over joints [N m]")
 
 
+class Actuator(_Model):
+    """Actuator limits at the plant input, applied to the controllers listed in ``apply_to``.
+
+    The paper applies the torque rate limits to both predictive controllers (the constrained one
+    also takes them into account in its QP) but not to the PD baseline; the study also runs the PD
+    loop with these limits (``pd_rate_limited``) to check that it then loses stability.
+    """
+
+    rate_limit: OptChanPos = Field(None, description="max |tau(t) - tau(t-1)| per joint [N m per sample]; null = none")
+    amplitude_limit: OptChanPos = Field(None, description="max |tau| per joint [N m]; null = none")
+    apply_to: tuple[Key, ...] = Field(
+        ("npgmv", "npgmv_constrained"), description="controller keys whose plant input is limited"
+    )
+    inform_controller: Bool = Field(
+        True, description="tell predictive controllers the limited torque (anti-windup)"
+    )
+
+
 class Scenario(_Model):
     """The simulated experiment: timing, reference, noise, Monte-Carlo count, divergence bounds."""
 
@@ -621,6 +639,11 @@ class Scenario(_Model):
     )
     samples: PosInt = Field(1, description="Monte-Carlo samples; 1 = the nominal arm only")
     divergence: Divergence = Field(default_factory=Divergence, description="divergence bounds")
+    io_delay: NonNegInt = Field(
+        1, description="computational delay of the true loop [samples]: tau computed at t acts from t + io_delay"
+    )
+    actuator: Actuator = Field(default_factory=Actuator, description="actuator limits at the plant")
+    mc_chunk: PosInt = Field(64, description="Monte-Carlo samples per batched call (progress, memory)")
 
     @model_validator(mode="after")
     def _check(self):

@@ -44,6 +44,7 @@ class PIDController:
     u_min: Any = None
     u_max: Any = None
     du_max: Any = None
+    derivative_on: str = "error"  # "error": d(r - y)/dt, "measurement": -dy/dt (no set-point kick)
 
     preview_length = 1
 
@@ -70,9 +71,11 @@ class PIDController:
         e = r_t - observation
         Ts = self.Ts
         integ = state.integ + Ts * e
-        # filtered derivative: d = (tf d_prev + (e - e_prev)) / (Ts + tf); first step: no kick
+        # filtered derivative: d = (tf d_prev + (e - e_prev)) / (Ts + tf); first step: no kick.
+        # On the measurement, e_prev stores -y so that the same difference gives -dy.
+        sig = e if self.derivative_on == "error" else -jnp.asarray(observation, e.dtype)
         first = state.t == 0
-        de = jnp.where(first, 0.0, e - state.e_prev)
+        de = jnp.where(first, 0.0, sig - state.e_prev)
         dfilt = (params.tf * state.dfilt + de) / (Ts + params.tf)
         v = params.kp * e + params.ki * integ + params.kd * dfilt
         u = v
@@ -83,13 +86,19 @@ class PIDController:
             lo = -jnp.inf if self.u_min is None else jnp.asarray(self.u_min, u.dtype)
             hi = jnp.inf if self.u_max is None else jnp.asarray(self.u_max, u.dtype)
             u = jnp.clip(u, lo, hi)
-        return u, PIDState(integ, e, dfilt, u, state.t + 1), PIDDiagnostics(e, v)
+        return u, PIDState(integ, sig, dfilt, u, state.t + 1), PIDDiagnostics(e, v)
 
 
-def make_pid(Ts: float, m: int, *, u_min=None, u_max=None, du_max=None) -> PIDController:
-    """A diagonal discrete PID/PD baseline (see module docstring)."""
+def make_pid(Ts: float, m: int, *, u_min=None, u_max=None, du_max=None,
+             derivative_on: str = "error") -> PIDController:
+    """A diagonal discrete PID/PD baseline (see module docstring).
+
+    ``derivative_on``: ``"error"`` differentiates ``e = r - y``; ``"measurement"`` only ``-y``.
+    """
+    if derivative_on not in ("error", "measurement"):
+        raise ValueError(f"derivative_on: expected 'error' or 'measurement', got {derivative_on!r}")
     if not (isinstance(Ts, (int, float)) and Ts > 0):
         raise ValueError(f"Ts: expected float > 0, got {Ts!r}")
     if isinstance(m, bool) or not isinstance(m, int) or m < 1:
         raise ValueError(f"m: expected int >= 1, got {m!r}")
-    return PIDController(float(Ts), m, u_min, u_max, du_max)
+    return PIDController(float(Ts), m, u_min, u_max, du_max, derivative_on)
