@@ -198,6 +198,7 @@ def make_npgmv(
     input_subsystem: InputSubsystem | None = None,
     solver: str = "auto",
     newton_iters: int = 8,
+    newton_backtracks: int = 12,
     constraints=None,
     qp_options: dict | None = None,
 ) -> Controller:
@@ -216,6 +217,8 @@ def make_npgmv(
       solver: ``"auto"`` (special form for ``W1 = I``, Newton otherwise), ``"special"``, ``"newton"``,
         or ``"gpc"`` (Cholesky on the symmetric GPC matrix; requires ``Fc = 0``).
       newton_iters: fixed Newton budget (general form).
+      newton_backtracks: step halvings tried per Newton iteration (damped Newton: the first
+        step length that decreases ``||Φ||`` is taken; none: the iterate is kept).
       constraints: optional limits (see :mod:`npgmv_jax.constraints`) making the step solve a QP.
       qp_options: options for the QP solver (iterations, tolerance).
     """
@@ -232,6 +235,7 @@ def make_npgmv(
     if solver not in SOLVERS:
         raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
     newton_iters = _check_int("newton_iters", newton_iters, 1)
+    newton_backtracks = _check_int("newton_backtracks", newton_backtracks, 1)
     W1 = input_subsystem if input_subsystem is not None else identity_input()
     if not isinstance(W1, InputSubsystem):
         raise ValueError(f"input_subsystem: expected an InputSubsystem, got {type(W1).__name__}")
@@ -282,9 +286,15 @@ def make_npgmv(
         Rf = 1e-4 if Rf is None else Rf
         Rf = cast(Rf)
         if Rf.ndim < 2:
+            if Rf.shape not in ((), (model.rm,)):
+                raise ValueError(f"Rf: expected a scalar, ({model.rm},) variances or "
+                                 f"({model.rm}, {model.rm}), got shape {Rf.shape}")
             Rf = jnp.diag(jnp.broadcast_to(Rf, (model.rm,)))
-        q_std = jnp.ones((model.nw0,), dt) if q_std is None else jnp.broadcast_to(
-            cast(q_std), (model.nw0,))
+        q_std = jnp.ones((model.nw0,), dt) if q_std is None else cast(q_std)
+        if q_std.shape not in ((), (model.nw0,)):
+            raise ValueError(f"q_std: expected a scalar or ({model.nw0},), got shape "
+                             f"{q_std.shape}")
+        q_std = jnp.broadcast_to(q_std, (model.nw0,))
         p = NPGMVParams(jax.tree_util.tree_map(cast, theta), Pc, Fc, lam, dist, Rf, q_std)
         validate_params(p)
         return p
@@ -292,14 +302,15 @@ def make_npgmv(
     def validate_params(p: NPGMVParams):
         Ap, Bp, Cp, Ep = p.Pc
         npp = Ap.shape[0] if np.ndim(Ap) == 2 else -1
+        re = Ep.shape[0] if np.ndim(Ep) == 2 else -1
         expect = {
-            "Pc.Ap": (npp, npp), "Pc.Bp": (npp, model.r), "Pc.Cp": (Ep.shape[0], npp),
-            "Pc.Ep": (Ep.shape[0], model.r),
+            "Pc.Ap": (npp, npp), "Pc.Bp": (npp, model.r), "Pc.Cp": (re, npp),
+            "Pc.Ep": (re, model.r),
         }
         nfc = p.Fc.Af.shape[0]
         expect.update({"Fc.Af": (nfc, nfc), "Fc.Bf": (nfc, m), "Fc.Cf": (m, nfc), "Fc.F0": (m, m)})
-        nd = p.dist.Ad.shape[0]
-        nw = p.dist.Dd.shape[1] if np.ndim(p.dist.Dd) == 2 else -1
+        nd = p.dist.Ad.shape[0] if np.ndim(p.dist.Ad) == 2 else -1
+        nw = p.dist.Dd.shape[1] if np.ndim(p.dist.Dd) == 2 else "nw"
         expect.update({"dist.Ad": (nd, nd), "dist.Dd": (nd, nw), "dist.Cd": (model.r, nd),
                        "dist.Cdm": (model.rm, nd), "Rf": (model.rm, model.rm)})
         leaves = {"Pc." + f: v for f, v in p.Pc._asdict().items()}
@@ -403,11 +414,22 @@ def make_npgmv(
                         + T.T @ (f_free + TF @ dU.reshape(-1)))
 
             def newton(V, _):
+                # damped Newton: backtrack a = 1, 1/2, ... until ||Φ|| decreases (Armijo-like)
+                F = phi(V)
                 J = jax.jacfwd(phi)(V)
-                step = jnp.linalg.solve(J, phi(V))
-                Vn = V - step
-                ok = jnp.all(jnp.isfinite(Vn))
-                return jnp.where(ok, Vn, V), None
+                step = jnp.linalg.solve(J, F)
+                nF = jnp.linalg.norm(F)
+
+                def trial(carry, a):
+                    best, found = carry
+                    Vt = V - a * step
+                    nt = jnp.linalg.norm(phi(Vt))
+                    ok = (~found) & jnp.isfinite(nt) & (nt <= (1.0 - 1e-4 * a) * nF)
+                    return (jnp.where(ok, Vt, best), found | ok), None
+
+                alphas = 0.5 ** jnp.arange(newton_backtracks, dtype=V.dtype)
+                (Vn, _), _ = jax.lax.scan(trial, (V, jnp.zeros((), bool)), alphas)
+                return Vn, None
 
             V, _ = jax.lax.scan(newton, V_warm, None, length=newton_iters)
             res = jnp.linalg.norm(phi(V))

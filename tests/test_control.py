@@ -255,15 +255,12 @@ def test_newton_with_nonlinear_w1_drives_residual_to_zero(name):
         assert r_ind < 1e-9, (t, r_ind)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="control.py Newton has no globalisation: the full step diverges from the "
-                          "warm start under deep saturation although a root exists")
 def test_newton_deep_saturation_converges_when_a_root_exists():
     """Static tanh ``W1`` with ``umax = 1.5`` and a reference 1.5 times larger: at ``t = 1`` a
     damped (backtracking) Newton from the controller's own warm start finds ``Φ(V) = 0``
-    (||Φ|| < 1e-12, |V| < 5), so the engine's Newton should too (residual < 1e-10). Observed: the
-    undamped iteration diverges (||Φ|| 54 -> 334 over 8 iterations, 349 with 50 iterations) and
-    the loop applies |u| ~ 140."""
+    (||Φ|| < 1e-12, |V| < 5), so the engine's Newton should too (residual < 1e-10). Before the
+    engine's Newton was damped, the full step diverged (||Φ|| 54 -> 334 over 8 iterations) and
+    the loop applied |u| ~ 140."""
     W1, beta, k = W1_CASES["tanh"]
     ctrl = W1_CTRL["tanh"]
     theta = _theta(11, k, umax=1.5, a=0.4)
