@@ -235,7 +235,7 @@ def test_diverged_fraction():
     div = jnp.array([[False, True, False, False], [True, True, False, False]])
     rms = jnp.ones((2, 4, 2)).at[0, 2, 1].set(jnp.nan)
     z = jnp.zeros((2, 4))
-    met = Metrics(rms, z, z, z, z, z, div, z, z, z, z)
+    met = Metrics(**{**{f: z for f in Metrics._fields}, "rms_error": rms, "diverged": div})
     np.testing.assert_allclose(diverged_fraction(met), [0.5, 0.5], rtol=0, atol=0)
     assert float(diverged_fraction(met, axis=None)) == 0.5
     assert float(diverged_fraction(jnp.array([True, False, False, False]))) == 0.25
