@@ -1,0 +1,188 @@
+"""Sharded Monte-Carlo rollouts (npgmv_jax/sharding.py) equal the unsharded batched rollout.
+
+Four host-platform CPU devices need ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before
+jax is imported, so the multi-device checks run in a subprocess. Tolerance: 1e-12 absolute (the
+same per-sample computation, only its placement differs). A two-process run through
+``jax.distributed`` (coordinator on localhost, two CPU devices per process) checks the multi-host
+path the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from npgmv_jax.sharding import _leaf_axes, pad_samples, padded_size, sample_mesh, sharded_batched
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Shared by the subprocesses: a small batched arm rollout (N = 4, 15 steps, perturbed plants).
+SETUP = textwrap.dedent("""
+    import dataclasses, json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from benchmarks.scenario import Scenario, jax_setup, perturbed_thetas
+    from npgmv_jax.closed_loop import batched
+    from npgmv_jax.sharding import sample_mesh, sharded_batched, device_count_summary
+
+    sc = Scenario(N=4, k=1, steps=15, v_std=1e-3, w_std=0.2)
+    loop, ctrl, cparams, sim, ref = jax_setup(sc)
+    loop = dataclasses.replace(loop, record="full")
+    axes = (jax.tree_util.tree_map(lambda _: None, sim)._replace(theta=0, x_init=0), None, None,
+            None)
+
+    def inputs(n):
+        th = perturbed_thetas(n, seed=n)
+        x0 = np.tile(np.asarray(sim.x_init), (n, 1)) * np.linspace(0.5, 1.5, n)[:, None]
+        return (sim._replace(theta=th, x_init=x0), cparams, ref, jax.random.PRNGKey(1))
+
+    def max_diff(a, b):
+        la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+        assert len(la) == len(lb)
+        out = 0.0
+        for x, y in zip(la, lb):
+            x, y = np.asarray(x, float), np.asarray(y, float)
+            assert x.shape == y.shape, (x.shape, y.shape)
+            if x.size:
+                out = max(out, float(np.max(np.abs(x - y))))
+        return out
+""")
+
+SINGLE_HOST = SETUP + textwrap.dedent("""
+    mesh = sample_mesh()
+    f_sh = sharded_batched(loop.rollout, axes, mesh)
+    f_un = batched(loop.rollout, axes)
+    report = {"devices": device_count_summary(mesh), "cases": {}}
+    for n in (8, 6, 3):
+        args = inputs(n)
+        un = f_un(*args)
+        sh = f_sh(*args)
+        out_sh, n_back = sharded_batched(loop.rollout, axes, mesh, gather=False)(*args)
+        spec = str(jax.tree_util.tree_leaves(out_sh)[0].sharding.spec)
+        report["cases"][n] = {
+            "max_diff": max_diff(un, sh), "n_back": int(n_back),
+            "rows": int(np.asarray(sh.trajectory.u).shape[0]),
+            "padded_rows": int(jax.tree_util.tree_leaves(out_sh)[0].shape[0]),
+            "n_shards": len(jax.tree_util.tree_leaves(out_sh)[0].addressable_shards),
+            "spec": spec, "diverged": bool(np.any(np.asarray(sh.metrics.diverged))),
+            "u_spread": float(np.ptp(np.asarray(sh.metrics.u_std)[:, 0])),
+        }
+    print("RESULT " + json.dumps(report))
+""")
+
+MULTI_HOST = textwrap.dedent("""
+    import sys
+    from npgmv_jax.sharding import initialize_distributed
+    initialize_distributed(sys.argv[1], 2, int(sys.argv[2]))
+""") + SETUP + textwrap.dedent("""
+    mesh = sample_mesh()
+    args = inputs(6)
+    sh = sharded_batched(loop.rollout, axes, mesh)(*args)
+    local = sample_mesh(jax.local_devices())
+    un = sharded_batched(loop.rollout, axes, local)(*args)
+    print("RESULT " + json.dumps({"devices": device_count_summary(mesh),
+                                  "rows": int(np.asarray(sh.trajectory.u).shape[0]),
+                                  "max_diff": max_diff(un, sh)}))
+""")
+
+
+def _env(n_devices: int) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _result(stdout: str) -> dict:
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
+    assert lines, f"no RESULT line in the subprocess output:\n{stdout}"
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def test_sharded_equals_unsharded_on_4_devices():
+    proc = subprocess.run([sys.executable, "-c", SINGLE_HOST], env=_env(4), cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rep = _result(proc.stdout)
+    assert rep["devices"] == {"devices": 4, "processes": 1, "local_devices": 4}
+    for n, case in rep["cases"].items():
+        n = int(n)
+        assert case["max_diff"] <= 1e-12, (n, case)
+        assert case["rows"] == n and case["n_back"] == n  # padding dropped
+        assert case["padded_rows"] == padded_size(n, 4)  # 8 -> 8, 6 -> 8, 3 -> 4
+        assert case["n_shards"] == 4 and "samples" in case["spec"]
+        assert not case["diverged"] and case["u_spread"] > 0.0  # samples really differ
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_via_jax_distributed():
+    """Two processes x two CPU devices: the global 4-device sharded rollout equals each process's
+    own 2-device run, and every process gets all 6 samples back."""
+    coord = f"127.0.0.1:{_free_port()}"
+    procs = [subprocess.Popen([sys.executable, "-c", MULTI_HOST, coord, str(i)], env=_env(2),
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outs = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=600)
+            outs.append((p.returncode, out, err))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for rc, out, err in outs:
+        assert rc == 0, err[-4000:]
+        rep = _result(out)
+        assert rep["devices"] == {"devices": 4, "processes": 2, "local_devices": 2}
+        assert rep["rows"] == 6
+        assert rep["max_diff"] <= 1e-12, rep
+
+
+# ------------------------------------------------------------------ in-process unit tests
+
+
+def test_pad_samples_repeats_last_row():
+    x = np.arange(6.0).reshape(3, 2)
+    np.testing.assert_array_equal(pad_samples(x, 5), np.array(
+        [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]], float))
+    assert pad_samples(x, 3) is not None and pad_samples(x, 3).shape == (3, 2)
+    with pytest.raises(ValueError, match="n_to"):
+        pad_samples(x, 2)
+    assert [padded_size(n, 4) for n in (1, 4, 5, 8, 9)] == [4, 4, 8, 8, 12]
+
+
+def test_in_axes_validation():
+    with pytest.raises(ValueError, match="in_axes"):
+        _leaf_axes((0, 1), (np.zeros(3), np.zeros(3)))
+    with pytest.raises(ValueError, match="one per argument"):
+        _leaf_axes((0,), (np.zeros(3), np.zeros(3)))
+
+
+def test_single_device_mesh_matches_vmap():
+    """On whatever devices this process has, sharded_batched equals jax.vmap (1e-12)."""
+    f = lambda a, b: {"s": a * b + 1.0, "v": a[None] * np.ones(3)}
+    a = np.linspace(0.0, 1.0, 5)
+    got = sharded_batched(f, (0, None), sample_mesh())(a, 2.0)
+    want = jax.vmap(f, in_axes=(0, None))(a, 2.0)
+    for k in ("s", "v"):
+        np.testing.assert_allclose(got[k], np.asarray(want[k]), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="share one sample count"):
+        sharded_batched(f, (0, 0), sample_mesh())(a, np.zeros(4))
