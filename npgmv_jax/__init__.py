@@ -33,6 +33,14 @@ from .model import (
 )
 from .predictor import Prediction, Signals, predict_horizon, predict_k_steps
 from .profiles import connection_matrix, first_sample_selector, validate_profile
+from .stability import (
+    diverged_fraction,
+    linearise_closed_loop,
+    linearise_loop,
+    small_gain_margin,
+    spectral_radius,
+)
+from .transforms import expose_through_term, relative_degree
 
 __version__ = "0.1.0"
 
@@ -43,5 +51,6 @@ __all__ = [
     "control_weighting_static", "control_weighting_tf", "error_weighting_static",
     "error_weighting_tf", "first_sample_selector", "identity_input", "make_gpc", "make_npgmv",
     "no_disturbance", "pid_tf", "predict_horizon", "predict_k_steps", "preview_window",
-    "tf_to_ss", "validate_profile",
+    "tf_to_ss", "validate_profile", "diverged_fraction", "linearise_closed_loop", "linearise_loop",
+    "small_gain_margin", "spectral_radius", "expose_through_term", "relative_degree",
 ]
