@@ -68,7 +68,7 @@ def test_shipped_configs_load_and_round_trip(name):
     assert config.scenario.Ts == 0.01 and 6.0 <= config.scenario.duration <= 10.0
     npgmv, constrained = config.controllers["npgmv"], config.controllers["npgmv_constrained"]
     assert isinstance(npgmv, NPGMVConfig) and not npgmv.limits.active
-    assert constrained.limits.active and per_channel(constrained.limits.du_max) == (30.0, 30.0)
+    assert constrained.limits.active and per_channel(constrained.limits.du_max) == (20.0, 20.0)
     assert (npgmv.horizon, npgmv.delay, npgmv.beta) == (10, 1, 1)
     # resolve -> validate gives the same (frozen) config back, and plain YAML-able data
     data = resolve(config)
@@ -192,7 +192,7 @@ def test_bad_profile_coverage(base):
 def test_lower_limit_above_upper(base):
     limits = base["controllers"]["npgmv_constrained"]["limits"]
     limits["du_min"] = [50.0, -30.0]
-    bad(base, "controllers.npgmv_constrained.limits.du_min[0]: expected <= du_max (30), got 50.0")
+    bad(base, "controllers.npgmv_constrained.limits.du_min[0]: expected <= du_max (20), got 50.0")
     limits["du_min"] = -30.0
     limits["u_min"], limits["u_max"] = 10.0, 5.0
     bad(base, "controllers.npgmv_constrained.limits.u_min: expected <= u_max (5), got 10.0")
@@ -244,6 +244,8 @@ def test_kind_mismatch_and_top_level(base):
 
 def test_tune_config(base):
     base.update(kind="tune", tune="npgmv")
+    # PID-gain axes need a PID error weighting on the tuned controller
+    base["controllers"]["npgmv"]["weights"]["error"] = {"kp": 100.0, "ki": 0.0, "kd": 0.0}
     base["search"] = {
         "candidates": {
             "kind": "random",
