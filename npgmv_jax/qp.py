@@ -1,0 +1,361 @@
+"""Dense convex QP solver for the constrained NPGMV step (spec §7).
+
+Problem, for one sample (batch with ``jax.vmap``)::
+
+    minimise   1/2 x' H x + g' x        H (n, n) symmetric positive definite
+    subject to lo <= G x <= hi          G (mc, n); entries of lo, hi may be -inf / +inf
+
+Rows with ``lo == hi`` are equalities. Multipliers ``y`` follow the OSQP sign convention
+``H x + g + G' y = 0``: ``y_i > 0`` at an active upper bound, ``y_i < 0`` at an active lower bound.
+
+Method: a primal-dual interior point method with Mehrotra's predictor-corrector, written for the
+two-sided rows directly (one slack/dual pair per finite side, no doubling of ``G``). Each iteration
+forms and Cholesky-factors the ``n x n`` normal matrix ``H + G' W G``. The problem is scaled first
+(rows of ``G`` to unit infinity norm, the cost to unit mean diagonal). A ``lax.while_loop`` with a
+small, fixed maximum number of iterations stops when all lanes of a batch have converged; converged
+lanes are frozen (no drift) while others finish.
+
+Derivatives (``jax.jvp``, ``jax.grad``) are implicit: a ``custom_jvp`` differentiates the KKT
+system at the active set found by the solver,
+``[H, G_A'; G_A, 0] [dx; dy_A] = -[dH x + dg + dG' y; dG_A x - db_A]``, inactive multipliers fixed
+at zero. This is the exact derivative wherever the active set is locally constant (strict
+complementarity, independent active rows); at degenerate points it is a one-sided derivative.
+
+Failures inside jit are data: ``QPInfo.status`` is 0 (solved to ``tol``), 1 (iteration budget
+spent), 2 (infeasible bounds ``lo > hi``, stalled primal residual, or non-finite values).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+SOLVED, MAX_ITER, INFEASIBLE = 0, 1, 2
+S0_WARM = 1e-2  # least slack / dual when warm-started from (x, y); 1 otherwise
+
+
+class QPInfo(NamedTuple):
+    """Solver diagnostics (all scalars except ``y``); batched leading axes under ``vmap``."""
+
+    status: jax.Array  # () int32: 0 solved, 1 max iterations, 2 infeasible / non-finite
+    iterations: jax.Array  # () int32: interior-point iterations taken
+    primal_residual: jax.Array  # () max row violation max(lo - Gx, Gx - hi, 0), unscaled
+    dual_residual: jax.Array  # () ||H x + g + G' y||_inf / (1 + ||g||_inf), unscaled
+    objective: jax.Array  # () 1/2 x'Hx + g'x (differentiable)
+    y: jax.Array  # (mc,) multipliers, OSQP convention H x + g + G' y = 0 (for warm starts)
+
+
+def default_tol(dtype) -> float:
+    """Default relative KKT tolerance: 1e-10 in float64, 1e-6 in float32."""
+    return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-6
+
+
+def solve_qp(
+    H: jax.Array,
+    g: jax.Array,
+    G: jax.Array,
+    lo: jax.Array,
+    hi: jax.Array,
+    x_warm: jax.Array | None = None,
+    y_warm: jax.Array | None = None,
+    *,
+    iters: int = 30,
+    tol: float | None = None,
+) -> tuple[jax.Array, QPInfo]:
+    """Solve ``min 1/2 x'Hx + g'x  s.t.  lo <= G x <= hi`` (jittable, vmappable, differentiable).
+
+    Args:
+      H: (n, n) symmetric positive definite cost matrix (only its symmetric part is used).
+      g: (n,) linear cost.
+      G: (mc, n) constraint rows (``mc`` may be 0).
+      lo, hi: (mc,) bounds; ``-inf`` / ``+inf`` mean no bound, ``lo == hi`` an equality.
+      x_warm: optional (n,) primal warm start (e.g. the previous step's shifted solution).
+      y_warm: optional (mc,) multiplier warm start (``QPInfo.y`` of a previous solve).
+      iters: static maximum number of interior-point iterations.
+      tol: static relative tolerance on the scaled primal and dual residuals; the mean
+        complementarity must fall below ``1e-3 tol`` (default ``default_tol(dtype)``).
+
+    Returns:
+      ``x`` (n,) and ``QPInfo``. Gradients flow to ``H, g, G, lo, hi`` (not to the warm starts).
+    """
+    H = jnp.asarray(H)
+    dtype = jnp.result_type(H, g, G, lo, hi)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    H, g, G, lo, hi = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi))
+    n, mc = g.shape[0], lo.shape[0]
+    if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,):
+        raise ValueError(
+            f"solve_qp: expected H (n, n), g (n,), G (mc, n), lo (mc,), hi (mc,); got H "
+            f"{H.shape}, g {g.shape}, G {G.shape}, lo {lo.shape}, hi {hi.shape}"
+        )
+    tol = default_tol(dtype) if tol is None else float(tol)
+    warm_x, warm_y = x_warm is not None, y_warm is not None
+    xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
+    yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
+    H = 0.5 * (H + H.T)
+    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, int(iters), tol, warm_x, warm_y)
+    objective = 0.5 * x @ (H @ x) + g @ x
+    info = QPInfo(
+        status=stats[0].astype(jnp.int32),
+        iterations=stats[1].astype(jnp.int32),
+        primal_residual=stats[2],
+        dual_residual=stats[3],
+        objective=objective,
+        y=y,
+    )
+    return x, info
+
+
+def row_violation(G: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> jax.Array:
+    """Max violation ``max_i max(lo_i - G_i x, G_i x - hi_i, 0)`` (scalar; 0 when ``mc == 0``)."""
+    Gx = G @ x
+    v = jnp.maximum(jnp.maximum(lo - Gx, Gx - hi), 0.0)
+    return jnp.max(v, initial=0.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Interior point core (primal values only; derivatives come from the custom_jvp below).
+
+
+class _IPState(NamedTuple):
+    x: jax.Array  # (n,)
+    sl: jax.Array  # (mc,) slack of G x - lo >= 0 (1 where lo = -inf)
+    su: jax.Array  # (mc,) slack of hi - G x >= 0 (1 where hi = +inf)
+    zl: jax.Array  # (mc,) dual of the lower side (0 where lo = -inf)
+    zu: jax.Array  # (mc,) dual of the upper side (0 where hi = +inf)
+    k: jax.Array  # () int32 iterations taken
+    done: jax.Array  # () bool converged (or stopped on a non-finite step)
+    bad: jax.Array  # () bool a non-finite step was seen
+
+
+def _max_step(v, dv, mask):
+    """Largest alpha in (0, 1] with v + alpha dv >= 0 on the masked entries."""
+    ratio = jnp.where(mask & (dv < 0), -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+
+
+def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
+    dtype = g.dtype
+    n, mc = g.shape[0], lo.shape[0]
+    eps = jnp.finfo(dtype).eps
+    fin_l, fin_u = jnp.isfinite(lo), jnp.isfinite(hi)
+    infeasible_bounds = jnp.any(fin_l & fin_u & (lo > hi))
+    eq = fin_l & fin_u & (lo == hi)  # equality rows: free multiplier (kept in zu), no slacks
+    fl, fu = fin_l & ~eq, fin_u & ~eq  # inequality sides
+    lo0, hi0 = jnp.where(fin_l, lo, 0.0), jnp.where(fin_u, hi, 0.0)
+
+    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal.
+    rn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+    rs = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)  # (mc,)
+    Gs, los, his = G * rs[:, None], lo0 * rs, hi0 * rs
+    hd = jnp.mean(jnp.abs(jnp.diag(H))) if n else jnp.ones((), dtype)
+    cs = 1.0 / jnp.where(hd > 0, hd, 1.0)
+    Hs, gs = H * cs, g * cs
+    reg = 10 * eps * jnp.eye(n, dtype=dtype)
+    nfin = jnp.maximum(jnp.sum(fl) + jnp.sum(fu), 1).astype(dtype)
+    bscale = 1.0 + jnp.max(jnp.abs(jnp.concatenate([los, his])), initial=0.0)
+    dscale = 1.0 + jnp.max(jnp.abs(gs), initial=0.0)
+
+    # --- starting point
+    if warm_x:
+        x = xw
+    else:
+        x = jsl.cho_solve(jsl.cho_factor(Hs + reg), -gs)
+    Gx = Gs @ x
+    if warm_y:
+        ys = yw * cs / rs  # scaled multipliers
+        zl0, zu0 = jnp.maximum(-ys, 0.0), jnp.maximum(ys, 0.0)
+    else:
+        ys = zl0 = zu0 = jnp.zeros(mc, dtype)
+    s0 = S0_WARM if (warm_x and warm_y) else 1.0  # least slack / dual at the start
+    sl = jnp.where(fl, jnp.maximum(Gx - los, s0), 1.0)
+    su = jnp.where(fu, jnp.maximum(his - Gx, s0), 1.0)
+    zl = jnp.where(fl, jnp.maximum(zl0, s0), 0.0)
+    zu = jnp.where(fu, jnp.maximum(zu0, s0), jnp.where(eq, ys, 0.0))
+    floor = eps * eps  # keeps slacks and duals > 0 (0.99 of the step to the boundary)
+    # Primal regularisation delta: each side's Newton row reads G dx -+ ds = -r_p +- delta dz, so
+    # the weights W = z / (s + delta z) <= 1 / delta stay bounded (Cholesky-safe in float32) and
+    # equality rows get W = 1 / delta with a free multiplier. The residuals are exact, so this only
+    # slows the final convergence by a factor ~ delta ||G H^-1 G'||.
+    delta = 1e-2 * jnp.sqrt(eps)
+    mu_tol = 1e-3 * tol  # complementarity governs the accuracy of x: ask for more
+
+    def residuals(st):
+        Gx = Gs @ st.x
+        rd = Hs @ st.x + gs - Gs.T @ (st.zl - st.zu)
+        rpl = jnp.where(fl, Gx - st.sl - los, 0.0)
+        rpu = jnp.where(fu, Gx + st.su - his, 0.0)
+        rpe = jnp.where(eq, Gx - his, 0.0)
+        mu = (
+            jnp.sum(jnp.where(fl, st.sl * st.zl, 0.0)) + jnp.sum(jnp.where(fu, st.su * st.zu, 0.0))
+        ) / nfin
+        pres = jnp.max(jnp.abs(jnp.concatenate([rpl, rpu, rpe])), initial=0.0) / bscale
+        dres = jnp.max(jnp.abs(rd), initial=0.0) / dscale
+        return rd, rpl, rpu, rpe, mu, pres, dres
+
+    def weights(st):
+        Wl = jnp.where(fl, st.zl / (st.sl + delta * st.zl), 0.0)
+        Wu = jnp.where(fu, st.zu / (st.su + delta * st.zu), jnp.where(eq, 1.0 / delta, 0.0))
+        return Wl, Wu
+
+    def newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu):
+        cl = jnp.where(fl, (st.zl * rpl + rcl) / (st.sl + delta * st.zl), 0.0)
+        cu = jnp.where(
+            fu, (st.zu * rpu - rcu) / (st.su + delta * st.zu), jnp.where(eq, rpe / delta, 0.0)
+        )
+        dx = jsl.cho_solve(K_chol, -rd - Gs.T @ (cl + cu))
+        Gdx = Gs @ dx
+        dzl = jnp.where(fl, -Wl * Gdx - cl, 0.0)
+        dzu = jnp.where(fu | eq, Wu * Gdx + cu, 0.0)
+        dsl = jnp.where(fl, Gdx + rpl + delta * dzl, 0.0)
+        dsu = jnp.where(fu, -rpu - Gdx + delta * dzu, 0.0)
+        return dx, dsl, dsu, dzl, dzu
+
+    def step_len(st, dsl, dsu, dzl, dzu):
+        return jnp.minimum(
+            jnp.minimum(_max_step(st.sl, dsl, fl), _max_step(st.su, dsu, fu)),
+            jnp.minimum(_max_step(st.zl, dzl, fl), _max_step(st.zu, dzu, fu)),
+        )
+
+    def body(st):
+        rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
+        conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
+        Wl, Wu = weights(st)
+        K = Hs + (Gs.T * (Wl + Wu)) @ Gs + reg
+        K_chol = jsl.cho_factor(K)
+        # predictor (affine scaling)
+        rcl, rcu = st.sl * st.zl, st.su * st.zu
+        dx, dsl, dsu, dzl, dzu = newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu)
+        a = step_len(st, dsl, dsu, dzl, dzu)
+        mu_aff = (
+            jnp.sum(jnp.where(fl, (st.sl + a * dsl) * (st.zl + a * dzl), 0.0))
+            + jnp.sum(jnp.where(fu, (st.su + a * dsu) * (st.zu + a * dzu), 0.0))
+        ) / nfin
+        sigma = jnp.clip((mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny)) ** 3, 0.0, 1.0)
+        # corrector
+        rcl = jnp.where(fl, rcl + dsl * dzl - sigma * mu, 0.0)
+        rcu = jnp.where(fu, rcu + dsu * dzu - sigma * mu, 0.0)
+        dx, dsl, dsu, dzl, dzu = newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu)
+        a = 0.99 * step_len(st, dsl, dsu, dzl, dzu)
+        new = _IPState(
+            x=st.x + a * dx,
+            sl=jnp.where(fl, jnp.maximum(st.sl + a * dsl, floor), 1.0),
+            su=jnp.where(fu, jnp.maximum(st.su + a * dsu, floor), 1.0),
+            zl=jnp.where(fl, jnp.maximum(st.zl + a * dzl, floor), 0.0),
+            zu=jnp.where(
+                fu, jnp.maximum(st.zu + a * dzu, floor), jnp.where(eq, st.zu + a * dzu, 0.0)
+            ),
+            k=st.k,
+            done=st.done,
+            bad=st.bad,
+        )
+        finite = jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.zl + new.zu))
+        finite &= jnp.all(jnp.isfinite(new.sl + new.su))
+        keep = conv | ~finite
+        out = jax.tree_util.tree_map(lambda o, nw: jnp.where(keep, o, nw), st, new)
+        return out._replace(
+            k=st.k + jnp.where(keep, 0, 1).astype(jnp.int32),
+            done=keep,
+            bad=st.bad | ~finite,
+        )
+
+    st = _IPState(
+        x, sl, su, zl, zu, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool)
+    )
+    st = jax.lax.while_loop(lambda s: (s.k < iters) & ~s.done, body, st)
+    rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
+    conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
+
+    x = st.x
+    y = (st.zu - st.zl) * rs / cs  # unscaled multipliers, OSQP convention
+    viol = row_violation(G, lo, hi, x)
+    dres_u = jnp.max(jnp.abs(H @ x + g + G.T @ y), initial=0.0) / (
+        1.0 + jnp.max(jnp.abs(g), initial=0.0)
+    )
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    # A non-finite step stops the loop at the last finite iterate; it counts as a failure only if
+    # that iterate has not converged.
+    failed = ~finite | (~conv & (st.bad | (pres > jnp.sqrt(tol))))
+    status = jnp.where(infeasible_bounds | failed, INFEASIBLE, jnp.where(conv, SOLVED, MAX_ITER))
+    stats = jnp.stack(
+        [status.astype(dtype), st.k.astype(dtype), viol.astype(dtype), dres_u.astype(dtype)]
+    )
+    return x, y, stats
+
+
+# ------------------------------------------------------------------------------------------------
+# Implicit differentiation at the active set.
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10))
+def _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
+    return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+
+
+def active_set(G, lo, hi, x, y):
+    """Active rows at a solution: ``(act_lo, act_hi)`` bool (mc,) each.
+
+    A side is active when its multiplier exceeds its slack (the interior-point indicator), which is
+    scale-consistent: inactive multipliers are ``O(mu / slack)``. An equality row is active on the
+    side its multiplier's sign selects, so its bound derivative goes to ``hi`` (``y >= 0``) or
+    ``lo`` (``y < 0``); moving ``lo == hi`` together gets the sum.
+    """
+    fl, fu = jnp.isfinite(lo), jnp.isfinite(hi)
+    Gx = G @ x
+    su = jnp.where(fu, hi - Gx, jnp.inf)
+    sl = jnp.where(fl, Gx - lo, jnp.inf)
+    eq = fl & fu & (lo == hi)
+    act_hi = (eq & (y >= 0)) | (fu & (jnp.maximum(y, 0.0) > su))
+    act_lo = ~act_hi & ((eq & (y < 0)) | (fl & (jnp.maximum(-y, 0.0) > sl)))
+    return act_lo, act_hi
+
+
+@_solve.defjvp
+def _solve_jvp(iters, tol, warm_x, warm_y, primals, tangents):
+    H, g, G, lo, hi, xw, yw = primals
+    dH, dg, dG, dlo, dhi, _, _ = tangents
+    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+    n, mc = g.shape[0], lo.shape[0]
+    act_lo, act_hi = active_set(G, lo, hi, x, y)
+    act = act_lo | act_hi
+    dH = 0.5 * (dH + dH.T)
+    db = jnp.where(act_hi, dhi, jnp.where(act_lo, dlo, 0.0))
+    r1 = -(dH @ x + dg + dG.T @ y)
+    r2 = jnp.where(act, db - dG @ x, 0.0)
+    eps = jnp.finfo(g.dtype).eps
+    K = jnp.block(
+        [
+            [H, G.T],
+            [jnp.where(act[:, None], G, 0.0), jnp.diag(jnp.where(act, -eps, 1.0))],
+        ]
+    )
+    sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
+    dx, dy = sol[:n], sol[n : n + mc]
+    return (x, y, stats), (dx, dy, jnp.zeros_like(stats))
+
+
+# ------------------------------------------------------------------------------------------------
+# Reference: the same problem through qpax (second implementation, used in tests and benchmarks).
+
+
+def solve_qp_qpax(H, g, G, lo, hi, *, iters: int = 30, tol: float | None = None):
+    """Solve the same QP with ``qpax`` (two-sided rows doubled into ``[G; -G] x <= [hi; -lo]``).
+
+    Equalities are passed as two inequalities (qpax needs a static equality count). Returns
+    ``(x (n,), converged (), iterations ())``. Needs the optional ``qpax`` package.
+    """
+    import qpax
+
+    dtype = jnp.result_type(H, g, G, lo, hi)
+    tol = (1e-9 if jnp.finfo(dtype).bits >= 64 else 1e-4) if tol is None else tol
+    n = g.shape[0]
+    Gq = jnp.concatenate([G, -G])
+    hq = jnp.concatenate([hi, -lo])
+    A, b = jnp.zeros((0, n), dtype), jnp.zeros((0,), dtype)
+    x, _, _, _, conv, it = qpax.solve_qp(H, g, A, b, Gq, hq, solver_tol=tol, max_iter=iters)
+    return x, conv, it
