@@ -1,0 +1,794 @@
+"""``npgmv bench``: performance and scale of the robot-arm NPGMV closed loop (issue 6).
+
+Measured in one run, side by side (so ratios are meaningful on a shared, noisy machine):
+
+1. machine peak: a large jitted matmul (float64 and float32), the roofline reference;
+2. single jitted control step (``jax.jit(ctrl.step)``): compile time, latency median / p90, for
+   N = 10, 30 in float64 and float32 (the latency inputs are states of a real closed-loop run);
+3. three implementations of the same closed loop, outputs checked equal (float64, 1e-8) before
+   anything is timed: (a) plain NumPy (:mod:`benchmarks.numpy_ref`), (b) the jitted single-sample
+   step (controller + RK4 plant) called from a Python loop, (c) the batched ``lax.scan`` rollout;
+4. closed-loop throughput in sample-steps/s at several batch sizes (``jax.vmap`` of the rollout,
+   metrics only), with wall-clock and process-CPU time (CPU time is less sensitive to other
+   processes on the machine);
+5. an analytic flop count per sample-step (see :func:`flop_count`) and the achieved GFLOP/s as a
+   fraction of the measured peak;
+6. a component profile of one control step under ``vmap`` (model evaluation / ZOH ``expm``,
+   horizon prediction, normal equations, LU, Kalman filter, RK4);
+7. cost vs horizon N, vs state size (disturbance-model states) and vs batch (``scaling.png``);
+8. peak memory (``ru_maxrss``) of an 8192-sample metrics-only run, in a subprocess.
+
+Outputs: ``bench.json``, ``bench.md`` (Markdown tables, printed) and ``scaling.png`` in ``out``
+(default ``bench_out/``). ``quick=True`` shrinks steps, batches and repeats: about 3 minutes on
+two CPU cores, most of it XLA compilation (~30 compiles of 2-9 s). The full plan is long on a CPU:
+8192 samples x 1000 steps at N = 30 is ~1 hour per dtype at the ~2.5k sample-steps/s measured on
+two cores; run it on an accelerator or trim ``FULL``.
+
+NumPy's and SciPy's OpenBLAS are set to one thread (:func:`numpy_ref.limit_blas_threads`): with
+matrices of at most ((N+1) m)^2 a threaded BLAS only adds synchronisation. jaxlib's CPU LAPACK
+kernels (the batched LU and Cholesky) go through SciPy's LAPACK, so this applies to them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from benchmarks import numpy_ref as nr
+from benchmarks.scenario import X_INIT, Scenario, jax_setup, perturbed_thetas, theta_np
+from npgmv_jax.closed_loop import ClosedLoop
+from npgmv_jax.control import preview_window
+from npgmv_jax.simulate import plant_step
+
+# ---------------------------------------------------------------------------------------------
+# Plans
+# ---------------------------------------------------------------------------------------------
+
+FULL = dict(
+    steps=1000, batches=(1, 64, 1024, 8192), latency_calls=1000, eq_steps=50,
+    impl_steps=1000, impl_samples=2, impl_repeats=1, scale_N=(10, 20, 30, 50),
+    scale_nd=(0, 2, 4, 8), scale_batch=1024, scale_steps=200, profile_batch=1024,
+    mem_samples=8192, mem_steps=1000,
+    peak_n=2048, repeats=2, throughput_configs=((10, "float64"), (30, "float64"),
+                                                (10, "float32"), (30, "float32")),
+)
+QUICK = dict(
+    steps=50, batches=(1, 64, 256), latency_calls=200, eq_steps=50, impl_steps=50,
+    impl_samples=1, impl_repeats=3, scale_N=(10, 20, 30, 50), scale_nd=(0, 4, 8), scale_batch=64,
+    scale_steps=50, profile_batch=256, mem_samples=8192, mem_steps=5, peak_n=1024, repeats=1,
+    throughput_configs=((10, "float64"), (30, "float64"), (30, "float32")),
+)
+QUICK_BATCHES_F32 = (64,)  # quick mode: float32 throughput at one batch only
+DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
+
+
+def _timed(fn, *args, repeats=1, min_time=0.5, max_repeats=7):
+    """Run ``fn(*args)`` (already compiled) at least ``repeats`` times and until ``min_time``
+    seconds have been spent (at most ``max_repeats``); best wall and best CPU seconds."""
+    walls, cpus = [], []
+    out = None
+    while len(walls) < max(repeats, 1) or (sum(walls) < min_time and len(walls) < max_repeats):
+        t, c = time.perf_counter(), time.process_time()
+        out = jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus), out
+
+
+def _compile(fn, *args):
+    """``(compiled, trace+lower seconds, compile seconds)``."""
+    t = time.perf_counter()
+    low = jax.jit(fn).lower(*args)
+    t1 = time.perf_counter()
+    comp = low.compile()
+    return comp, t1 - t, time.perf_counter() - t1
+
+
+_ROLLOUTS: dict = {}
+_STATES: dict = {}
+
+
+def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0):
+    """Compiled metrics-only rollout of ``B`` samples (cached per configuration).
+
+    ``B = 1`` is the plain jitted single-sample rollout (no ``vmap``: under ``vmap`` every
+    ``lax.cond`` becomes a select of both branches); ``B > 1`` is ``jax.vmap`` over the true
+    plant parameters (``perturbed_thetas(B, seed=B)``). Returns ``(compiled, args, compile_s)``.
+    """
+    key = (N, dname, B, steps, nd)
+    if key not in _ROLLOUTS:
+        dt = DTYPES[dname]
+        sc = Scenario(N=N, nd=nd, steps=steps)
+        loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
+        lm = dataclasses.replace(loop, record="metrics")
+        thetas = perturbed_thetas(B, seed=B, dtype=dt)
+        if B == 1:
+            f = lm.rollout
+            simB = sim._replace(theta=jax.tree_util.tree_map(lambda a: a[0], thetas))
+        else:
+            f = jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))
+            simB = sim._replace(theta=thetas)
+        args = (simB, cparams, ref, jax.random.PRNGKey(0))
+        comp, t_low, t_comp = _compile(f, *args)
+        jax.block_until_ready(comp(*args))
+        _ROLLOUTS[key] = (comp, args, t_low + t_comp)
+    return _ROLLOUTS[key]
+
+
+def _rollout_axes(sim):
+    return (jax.tree_util.tree_map(lambda _: None, sim)._replace(theta=0), None, None, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Analytic flop count
+# ---------------------------------------------------------------------------------------------
+
+
+def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, pade_products: int = 3):
+    """Flops per sample-step (a multiply-add = 2 flops) of the benchmark loop.
+
+    Sizes: ``n0 = 4`` plant states, ``m = r = rm = re = 2``, ``nd`` disturbance states,
+    ``n = n0 + nd + m`` augmented states (integrator, ``np = 0``), ``nf = n0 + nd`` filtered,
+    ``N1 = N + 1``, ``nV = N1 m`` moves, ``z = n0 + m = 6`` (ZOH block matrix).
+
+    Terms (the engine's algorithm as written; ``essential`` drops the work a structure-aware
+    implementation avoids):
+
+    - model evaluation, ``N1 + k + 1`` per step (filter, k-step, horizon): ``H, C, H^-1`` and the
+      ZOH ``expm`` of a z x z matrix by Padé with ``pade_products`` matrix products (3 for the
+      degree-5 approximant the arm's ``||M Ts||_1 < 0.25`` selects) plus an LU solve with z
+      right-hand sides: ``(2 pade_products + 8/3) z^3``. Under ``vmap`` JAX's ``expm`` evaluates
+      all five Padé branches (20 products) and 16 masked squarings: ``expm_vmap``;
+    - Kalman measurement update (Joseph form) and time update: ``~8 nf^3 + 8 nf^2 rm``;
+    - k-step prediction: ``2 k (n^2 + n m)``;
+    - ``Y_P`` recursion: per horizon step ``A X``, ``Cpa X``, ``C X`` on ``X`` (n, nV):
+      ``N1 (2 n^2 + 4 r n) nV`` (the engine multiplies the full ``X``; only the first i+1 column
+      blocks are non-zero, so ``essential`` halves it);
+    - normal equations: ``YT = Y_P T_u`` (``2 N1 re nV^2``), ``YT'YT`` (``2 nV^2 N1 re``),
+      ``T_u' TF T_u`` (``4 nV^3``), ``YT' Dt`` and the residual (``~6 nV^2``). With ``T_u = I``
+      and a static ``Fc`` only the Gram product is needed (``essential``: ``nV^2 N1 re``,
+      exploiting the triangular ``Y_P`` and the symmetric result);
+    - LU solve: ``2/3 nV^3 + 2 nV^2``;
+    - true plant: RK4, ``4 substeps`` right-hand sides of ~70 flops.
+    """
+    n0, m, r = 4, 2, 2
+    n, nf, N1, z = n0 + nd + m, n0 + nd, N + 1, n0 + m
+    nV = N1 * m
+    n_eval = N1 + k + 1
+    expm = (2 * pade_products + 8 / 3) * z**3 + 60
+    expm_vmap = (2 * 36 + 8 / 3) * z**3 + 60
+    terms = {
+        "model_eval_zoh": n_eval * expm,
+        "kalman": 8 * nf**3 + 8 * nf**2 * r + 4 * n**2,
+        "k_step": 2 * k * (n**2 + n * m),
+        "yp_recursion": N1 * (2 * n**2 + 4 * r * n) * nV + N1 * 4 * n**2,
+        "normal_equations": 2 * N1 * r * nV**2 + 2 * nV**2 * N1 * r + 4 * nV**3 + 6 * nV**2,
+        "lu_solve": 2 / 3 * nV**3 + 2 * nV**2,
+        "rk4_plant": 4 * substeps * 70,
+    }
+    essential = dict(terms)
+    essential["yp_recursion"] = terms["yp_recursion"] / 2
+    essential["normal_equations"] = nV**2 * N1 * r + 4 * nV**2
+    total = sum(terms.values())
+    return {
+        "terms": terms, "total": total, "essential_total": sum(essential.values()),
+        "executed_under_vmap": total + n_eval * (expm_vmap - expm),
+        "sizes": {"n": n, "nf": nf, "N1": N1, "nV": nV, "model_evals": n_eval},
+    }
+
+
+FLOP_NOTES = """Flop count (multiply-add = 2; n0 = 4, m = r = 2, n = n0 + nd + m, nf = n0 + nd,
+N1 = N + 1, nV = N1 m, z = 6):
+- `model_eval_zoh`: N1 + k + 1 evaluations of the arm matrices and of the ZOH `expm` of a 6x6
+  block matrix, Padé degree 5 (3 products) + LU with 6 right-hand sides = (6 + 8/3) z^3 each;
+  `executed under vmap` adds what JAX's `expm` does under `vmap`: all five Padé branches
+  (20 products) and 16 masked squarings per evaluation;
+- `kalman`: Joseph-form update and covariance time update, ~8 nf^3 + 8 nf^2 rm;
+- `k_step`: 2 k (n^2 + n m);
+- `yp_recursion`: per horizon step A X, Cpa X, C X on the (n, nV) sensitivity X:
+  N1 (2 n^2 + 4 r n) nV (`essential`: half, the upper column blocks of X are zero);
+- `normal_equations`: as built, Y_P T_u, Gram, T_u' TF T_u (dense products with T_u = I):
+  4 N1 r nV^2 + 4 nV^3 (`essential`: the triangular, symmetric Gram only, N1 r nV^2);
+- `lu_solve`: 2/3 nV^3 + 2 nV^2;  `rk4_plant`: 4 substeps right-hand sides of ~70 flops."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Sections
+# ---------------------------------------------------------------------------------------------
+
+
+def machine_info() -> dict:
+    return {
+        "platform": platform.platform(), "python": platform.python_version(),
+        "jax": jax.__version__, "numpy": np.__version__, "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+        "loadavg_start": list(os.getloadavg()),
+    }
+
+
+def peak_matmul(n: int) -> dict:
+    """Achieved GFLOP/s of a jitted n x n matmul, float64 and float32 (best of 3)."""
+    out = {}
+    for name, dt in DTYPES.items():
+        a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), dt)
+        f = jax.jit(lambda x: x @ x)
+        jax.block_until_ready(f(a))
+        wall, cpu, _ = _timed(f, a, repeats=3)
+        out[name] = {"n": n, "seconds": wall, "gflops": 2 * n**3 / wall / 1e9,
+                     "gflops_per_cpu_second": 2 * n**3 / cpu / 1e9}
+    return out
+
+
+def _loop_step_fn(loop: ClosedLoop):
+    """One closed-loop sample-step (controller + limits + RK4 plant + noise) as one function,
+    the body of ``ClosedLoop.rollout`` without the metrics: ``(c, t) -> c``."""
+    plant, ctrl = loop.plant, loop.controller
+
+    def step(cparams, sim, ref, key, c, t):
+        k_w, k_v = jax.random.split(key)
+        dt = sim.x_init.dtype
+        x = c["x"]
+        zm = plant.output(x, sim.theta) + sim.v_std * jax.random.normal(
+            jax.random.fold_in(k_v, t), (plant.ny,), dt)
+        u_cmd, cs, _ = ctrl.step(cparams, c["cs"], zm, preview_window(ref, t, ctrl.preview_length))
+        u_lim = jnp.clip(u_cmd, c["u_prev"] - sim.du_max, c["u_prev"] + sim.du_max)
+        u_lim = jnp.clip(u_lim, sim.u_min, sim.u_max)
+        x_next = plant_step(plant, sim.theta, x, u_lim, c["w"] + sim.w_const, loop.Ts,
+                            loop.substeps)
+        a = sim.w_pole
+        w = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * jax.random.normal(
+            jax.random.fold_in(k_w, t), (plant.nw,), dt)
+        return dict(x=x_next, cs=cs, w=w, u_prev=u_lim), u_lim, x[:2]
+
+    return step
+
+
+def _python_loop(loop, cparams, sim, ref, key, steps, step_c):
+    """Closed loop driven from Python, one jitted sample-step per call."""
+    dt = sim.x_init.dtype
+    nw = loop.plant.nw
+    w0 = sim.w_std * jax.random.normal(jax.random.fold_in(key, 7), (nw,), dt)
+    c = dict(x=sim.x_init, cs=loop.controller.init(cparams), w=w0,
+             u_prev=jnp.zeros(loop.plant.m, dt))
+    us, ys = [], []
+    for t in range(steps):
+        c, u, y = step_c(cparams, sim, ref, key, c, jnp.asarray(t, jnp.int32))
+        us.append(u)
+        ys.append(y)
+    return np.asarray(jnp.stack(us)), np.asarray(jnp.stack(ys))
+
+
+def latency_section(plan, bar) -> list[dict]:
+    """Compile time and per-call latency of ``jax.jit(ctrl.step)``, timed inside a real-time
+    style closed loop (the compiled step, then a jitted RK4 plant sample, from Python)."""
+    rows = []
+    for N in (10, 30):
+        for dname, dt in DTYPES.items():
+            sc = Scenario(N=N, steps=plan["latency_calls"])
+            loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
+            ref_np = np.asarray(ref)
+            cs = ctrl.init(cparams)
+            x = sim.x_init
+            args0 = (cparams, cs, x[:2], ref[: sc.L])
+            comp, t_low, t_comp = _compile(ctrl.step, *args0)
+            jax.block_until_ready(comp(*args0))
+            zeros_w = jnp.zeros(loop.plant.nw, dt)
+            plant_c = jax.jit(lambda th, x, u, lp=loop, w=zeros_w: plant_step(
+                lp.plant, th, x, u, w, lp.Ts, lp.substeps))
+            lat = []
+            for t in range(sc.steps):
+                rp = jnp.asarray(ref_np[np.minimum(t + np.arange(sc.L), len(ref_np) - 1)])
+                zm = jax.block_until_ready(x[:2])
+                t0 = time.perf_counter()
+                u, cs, _ = jax.block_until_ready(comp(cparams, cs, zm, rp))
+                lat.append(time.perf_counter() - t0)
+                x = plant_c(sim.theta, x, u)
+            lat = np.asarray(lat[1:]) * 1e6
+            _STATES[(N, dname)] = (cs, x)
+            # dispatch floor: a jitted function with the same arguments and outputs that does
+            # no work (Python-side argument handling + launch + synchronisation)
+            ident = jax.jit(lambda p, c, z, r: (z, c, z)).lower(cparams, cs, x[:2], rp).compile()
+            jax.block_until_ready(ident(cparams, cs, x[:2], rp))
+            floor = []
+            for _ in range(min(len(lat), 200)):
+                t0 = time.perf_counter()
+                jax.block_until_ready(ident(cparams, cs, zm, rp))
+                floor.append(time.perf_counter() - t0)
+            rows.append({"N": N, "dtype": dname, "trace_lower_s": t_low, "compile_s": t_comp,
+                         "latency_median_us": float(np.median(lat)),
+                         "latency_p90_us": float(np.percentile(lat, 90)),
+                         "latency_min_us": float(np.min(lat)), "calls": len(lat),
+                         "dispatch_floor_median_us": float(np.median(floor) * 1e6),
+                         "final_abs_error": float(np.max(np.abs(np.asarray(x[:2]) - ref_np[
+                             sc.steps - 1])))})
+            bar.update(1)
+    return rows
+
+
+def compare_section(plan, bar) -> list[dict]:
+    """Outputs of NumPy, the Python-looped jitted step and the scan rollout checked equal
+    (float64, 1e-8), then the three timed on the same work."""
+    rows = []
+    nr.limit_blas_threads(1)
+    for N in (10, 30):
+        sc = Scenario(N=N, steps=plan["eq_steps"])
+        loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
+        key = jax.random.PRNGKey(0)
+        # (c) scan rollout, batch 1, full record
+        roll = jax.jit(loop.rollout)
+        tr = jax.block_until_ready(roll(sim, cparams, ref, key)).trajectory
+        u_c, y_c = np.asarray(tr.u), np.asarray(tr.y)
+        # (b) jitted single-sample step from Python
+        step_c = jax.jit(_loop_step_fn(loop))
+        u_b, y_b = _python_loop(loop, cparams, sim, ref, key, sc.steps, step_c)
+        # (a) NumPy
+        ctrl_np = nr.from_scenario(sc, theta_np())
+        out_a = nr.rollout(ctrl_np, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts,
+                           sc.substeps)
+        u_a, y_a = out_a["u"], out_a["y"]
+        u_scale = max(1.0, float(np.max(np.abs(u_c))))
+        diffs = {
+            "y_numpy_vs_scan": float(np.max(np.abs(y_a - y_c))),
+            "y_pyloop_vs_scan": float(np.max(np.abs(y_b - y_c))),
+            "u_numpy_vs_scan": float(np.max(np.abs(u_a - u_c))),
+            "u_pyloop_vs_scan": float(np.max(np.abs(u_b - u_c))),
+        }
+        ok = (diffs["y_numpy_vs_scan"] <= 1e-8 and diffs["y_pyloop_vs_scan"] <= 1e-8
+              and diffs["u_numpy_vs_scan"] <= 1e-8 * u_scale
+              and diffs["u_pyloop_vs_scan"] <= 1e-8 * u_scale)
+        if not ok:
+            raise RuntimeError(f"implementations disagree (N={N}): {diffs}")
+        # timing on the same work: impl_samples x impl_steps (the scan's compile excluded)
+        S, ns = plan["impl_steps"], plan["impl_samples"]
+        comp, args, _ = rollout_compiled(N, "float64", ns, S)
+        sc_wall, sc_cpu, _ = _timed(comp, *args, repeats=plan["repeats"])
+        sim_t, _, ref_t, _ = args
+        loop_t = dataclasses.replace(loop, steps=S)
+        if ns == 1:
+            th_list = [sim_t.theta]
+        else:
+            th_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], sim_t.theta)
+                       for i in range(ns)]
+        th_np = [theta_np(th) for th in th_list]
+        np_wall, np_cpu, py_wall, py_cpu = np.inf, np.inf, np.inf, np.inf
+        for _ in range(plan["impl_repeats"]):  # best of a few: less sensitive to other load
+            t, c = time.perf_counter(), time.process_time()
+            nr.rollout_batch(ctrl_np, th_np, X_INIT, np.asarray(ref_t), S, sc.Ts, sc.substeps)
+            np_wall = min(np_wall, time.perf_counter() - t)
+            np_cpu = min(np_cpu, time.process_time() - c)
+            t, c = time.perf_counter(), time.process_time()
+            for th in th_list:
+                _python_loop(loop_t, cparams, sim._replace(theta=th), ref_t, key, S, step_c)
+            py_wall = min(py_wall, time.perf_counter() - t)
+            py_cpu = min(py_cpu, time.process_time() - c)
+        work = ns * S
+        rows.append({
+            "N": N, "dtype": "float64", "check_steps": sc.steps, "max_abs_diff": diffs,
+            "u_scale": u_scale, "equal_1e-8": ok, "samples": ns, "steps": S,
+            "numpy_sps": work / np_wall, "pyloop_sps": work / py_wall, "scan_sps": work / sc_wall,
+            "numpy_sps_cpu": work / np_cpu, "pyloop_sps_cpu": work / py_cpu,
+            "scan_sps_cpu": work / sc_cpu,
+        })
+        bar.update(1)
+    return rows
+
+
+def throughput_section(plan, bar, quick) -> list[dict]:
+    rows = []
+    for N, dname in plan["throughput_configs"]:
+        batches = QUICK_BATCHES_F32 if (quick and dname == "float32") else plan["batches"]
+        for B in batches:
+            comp, args, t_c = rollout_compiled(N, dname, B, plan["steps"])
+            wall, cpu, res = _timed(comp, *args, repeats=plan["repeats"])
+            rows.append({"N": N, "dtype": dname, "batch": B, "steps": plan["steps"],
+                         "vmapped": B > 1, "compile_s": t_c, "wall_s": wall, "cpu_s": cpu,
+                         "sps": B * plan["steps"] / wall, "sps_cpu": B * plan["steps"] / cpu,
+                         "diverged": int(np.sum(np.asarray(res.metrics.diverged)))})
+            bar.update(1)
+    return rows
+
+
+def profile_section(plan, bar) -> list[dict]:
+    """Per-component cost of one control step under vmap (float64, N = 30), microseconds per
+    sample (wall and CPU), from separately jitted pieces fed with realistic inputs."""
+    from jax.scipy.linalg import cho_factor, cho_solve
+
+    from npgmv_jax.control import _markov_toeplitz
+    from npgmv_jax.predictor import Signals, eval_aug, predict_horizon, sizes_of
+
+    B, N = plan["profile_batch"], 30
+    sc = Scenario(N=N, steps=40)
+    loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
+    model = ctrl.model
+    sz = sizes_of(model, cparams, 1)
+    # realistic states: the end of the latency section's closed-loop run (N = 30, float64),
+    # perturbed per sample
+    cs_end, x_end = _STATES.get((N, "float64"), (ctrl.init(cparams), sim.x_init))
+    rng = np.random.default_rng(5)
+    thetas = perturbed_thetas(B, seed=5)
+    X = jnp.asarray(np.asarray(x_end) + 0.05 * rng.standard_normal((B, 4)))  # (B, 4)
+    csB = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), cs_end)
+    xa = csB.est.xhat.at[:, :4].set(X)  # (B, n)
+    csB = csB._replace(est=csB.est._replace(xhat=xa))
+    plan_du = csB.du0_plan
+    n_eval = N + 1 + sc.k + 1
+    xs_eval = xa[:, None, :] + jnp.asarray(0.05 * rng.standard_normal((B, n_eval, sz.n)))
+    rp = ref[: sc.L]
+    sig = Signals(rp[sc.k:], jnp.zeros((N + 1, 0)), jnp.zeros((N + 1, 2)),
+                  jnp.zeros((N + 1, 2)), jnp.zeros((N + 1, 4)))
+    T = jnp.asarray(ctrl.T_u)
+
+    def p_of(th):
+        return cparams._replace(theta=th)
+
+    pieces = {}
+    pieces["full control step"] = (lambda th, cs, x: jax.vmap(
+        lambda th, cs, x: ctrl.step(p_of(th), cs, x[:2], rp)[0])(th, cs, x), (thetas, csB, X))
+    pieces[f"model evaluations (ZOH expm), {n_eval} per step"] = (lambda th, xs: jax.vmap(
+        lambda th, xs: jax.vmap(lambda x: eval_aug(model, p_of(th), sz, 1, x, jnp.zeros(2),
+                                                   jnp.zeros(0)).A)(xs))(th, xs),
+        (thetas, xs_eval))
+    pieces["horizon prediction (Dt, Y_P; incl. N+1 model evals)"] = (
+        lambda th, x, pl: jax.vmap(lambda th, x, pl: predict_horizon(
+            model, p_of(th), sz, 1, x, pl, sig).YP)(th, x, pl), (thetas, xa, plan_du))
+    pred = jax.jit(jax.vmap(lambda th, x, pl: predict_horizon(
+        model, p_of(th), sz, 1, x, pl, sig)))(thetas, xa, plan_du)
+    TF = _markov_toeplitz(cparams.Fc, N + 1, 2)
+    lam2 = cparams.lam.reshape(-1) ** 2
+
+    def normal_eq(YP, Dt):
+        YT = YP @ T
+        return YT.T @ YT + T.T @ TF @ T + jnp.diag(lam2), YT.T @ Dt.reshape(-1)
+
+    pieces["normal equations as built (Y_P T_u, Gram, T_u' TF T_u)"] = (
+        lambda YP, Dt: jax.vmap(normal_eq)(YP, Dt), (pred.YP, pred.Dt))
+    pieces["normal equations, Gram only"] = (
+        lambda YP, Dt: jax.vmap(lambda Y, d: (Y.T @ Y, Y.T @ d.reshape(-1)))(YP, Dt),
+        (pred.YP, pred.Dt))
+    Mb = jax.jit(jax.vmap(normal_eq))(pred.YP, pred.Dt)
+    pieces["LU solve (jnp.linalg.solve)"] = (lambda M, b: jax.vmap(jnp.linalg.solve)(M, b), Mb)
+    pieces["Cholesky solve (same matrix)"] = (
+        lambda M, b: jax.vmap(lambda M, b: cho_solve(cho_factor(M), b))(M, b), Mb)
+
+    from npgmv_jax import estimator as est_mod
+
+    def kalman(th, cs, x):
+        def one(th, cs, x):
+            aug = eval_aug(model, p_of(th), sz, 1, cs.est.xhat, jnp.zeros(2), jnp.zeros(0))
+            x_tt, P_tt, _ = est_mod.correct("kalman", aug, cs.est, x[:2], jnp.zeros(2),
+                                            jnp.zeros(2), cparams.Rf, sz.n0 + sz.nd)
+            return est_mod.time_update(aug, x_tt, P_tt, jnp.zeros(2), jnp.zeros(sz.n))
+        return jax.vmap(one)(th, cs, x)
+
+    pieces["Kalman correct + time update (incl. 1 model eval)"] = (kalman, (thetas, csB, X))
+    pieces["RK4 true plant (2 substeps)"] = (lambda th, x: jax.vmap(
+        lambda th, x: plant_step(loop.plant, th, x, jnp.ones(2), jnp.zeros(2), sc.Ts,
+                                 sc.substeps))(th, x), (thetas, X))
+    rows = []
+    for name, (fn, args) in pieces.items():
+        comp, _, t_comp = _compile(fn, *args)
+        jax.block_until_ready(comp(*args))
+        wall, cpu, _ = _timed(comp, *args, repeats=3)
+        rows.append({"component": name, "batch": B, "us_per_sample": wall / B * 1e6,
+                     "us_per_sample_cpu": cpu / B * 1e6, "compile_s": t_comp})
+        bar.update(1)
+    full = rows[0]["us_per_sample_cpu"]
+    for r in rows:
+        r["share_of_step_cpu"] = r["us_per_sample_cpu"] / full
+    return rows
+
+
+def scaling_section(plan, bar) -> dict:
+    """Cost per sample-step vs N (nd = 0) and vs the state size (N = 10), float64."""
+    B, S = plan["scale_batch"], plan["scale_steps"]
+    out = {"vs_N": [], "vs_state": []}
+    cases = [("vs_N", N, 0) for N in plan["scale_N"]] + [
+        ("vs_state", 10, nd) for nd in plan["scale_nd"]]
+    for kind, N, nd in cases:
+        comp, args, t_c = rollout_compiled(N, "float64", B, S, nd)
+        wall, cpu, _ = _timed(comp, *args, repeats=plan["repeats"])
+        fl = flop_count(N, nd, Scenario.k, Scenario.substeps)
+        out[kind].append({"N": N, "nd": nd, "n": fl["sizes"]["n"], "batch": B, "steps": S,
+                          "us_per_sample_step": wall / (B * S) * 1e6,
+                          "us_per_sample_step_cpu": cpu / (B * S) * 1e6,
+                          "flops": fl["total"], "compile_s": t_c})
+        bar.update(1)
+    return out
+
+
+MEMORY_PROBE = "--memory-probe"
+
+
+def _memory_probe(N: int, B: int, steps: int) -> dict:
+    """Runs in a fresh process: peak RSS of a B-sample metrics-only rollout."""
+    def rss():
+        """Peak resident set of this process image (VmHWM). ``ru_maxrss`` is not used: Linux
+        carries the parent's high-water mark across fork + exec into it."""
+        try:
+            with open("/proc/self/status") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        return int(line.split()[1]) * 1024
+        except OSError:
+            pass
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+
+    jnp.zeros(1).block_until_ready()
+    r_imp = rss()
+    sc = Scenario(N=N, steps=steps)
+    loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
+    lm = dataclasses.replace(loop, record="metrics")
+    simB = sim._replace(theta=perturbed_thetas(B, seed=2))
+    key = jax.random.PRNGKey(0)
+    jax.block_until_ready(simB)
+    r_setup = rss()
+    comp = jax.jit(jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))).lower(
+        simB, cparams, ref, key).compile()
+    r_comp = rss()
+    t = time.perf_counter()
+    res = jax.block_until_ready(comp(simB, cparams, ref, key))
+    wall = time.perf_counter() - t
+    r_run = rss()
+    ma = comp.memory_analysis()
+    xla = {}
+    for f in ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
+              "generated_code_size_in_bytes"):
+        xla[f] = int(getattr(ma, f, -1)) if ma is not None else -1
+    return {"N": N, "batch": B, "steps": steps, "peak_rss_bytes": r_run,
+            "rss_after_import_bytes": r_imp,
+            "rss_after_setup_bytes": r_setup, "rss_after_compile_bytes": r_comp,
+            "run_increment_bytes": r_run - r_comp, "xla": xla, "run_wall_s": wall,
+            "diverged": int(np.sum(np.asarray(res.metrics.diverged)))}
+
+
+def memory_section(plan) -> dict:
+    cmd = [sys.executable, "-m", "benchmarks.run", MEMORY_PROBE, "10", str(plan["mem_samples"]),
+           str(plan["mem_steps"])]
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=root, env=env, timeout=3600)
+    if proc.returncode != 0:
+        return {"error": proc.stderr[-2000:]}
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("MEMORY ")][-1]
+    return json.loads(line[len("MEMORY "):])
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+
+def _fmt(x, nd=0):
+    if isinstance(x, float):
+        if x != 0 and (abs(x) < 1e-3 or abs(x) >= 1e7):
+            return f"{x:.2e}"
+        return f"{x:,.{nd}f}"
+    return str(x)
+
+
+def _table(headers, rows) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def render_markdown(res: dict) -> str:
+    md = [f"# npgmv bench ({'quick' if res['quick'] else 'full'})", ""]
+    m = res["machine"]
+    md.append(f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['backend']}, jax "
+              f"{m['jax']}, load average at start {m['loadavg_start'][0]:.1f} / at end "
+              f"{res['loadavg_end'][0]:.1f}. Total run {res['total_s']:.0f} s. Throughput is "
+              "sample-steps/s (one controller step + one RK4 plant sample); `cpu` columns use "
+              "process CPU time (less sensitive to other load).")
+    pk = res["peak"]
+    md += ["", "## Peak (jitted matmul)", "", _table(
+        ["dtype", "n", "GFLOP/s (wall)", "GFLOP/s (per CPU-s)"],
+        [[d, v["n"], _fmt(v["gflops"], 1), _fmt(v["gflops_per_cpu_second"], 1)]
+         for d, v in pk.items()])]
+    md += ["", "## Single jitted control step (`jax.jit(ctrl.step)`)", "", _table(
+        ["N", "dtype", "trace+lower s", "compile s", "latency median µs", "p90 µs", "min µs",
+         "dispatch floor µs"],
+        [[r["N"], r["dtype"], _fmt(r["trace_lower_s"], 2), _fmt(r["compile_s"], 2),
+          _fmt(r["latency_median_us"], 0), _fmt(r["latency_p90_us"], 0),
+          _fmt(r["latency_min_us"], 0), _fmt(r["dispatch_floor_median_us"], 0)]
+         for r in res["latency"]])]
+    md += ["", "Latency is timed inside a closed loop driven from Python (the compiled step, then "
+           "a jitted RK4 plant sample); the dispatch floor is a jitted no-op with the same "
+           "argument and result pytrees."]
+    rows = []
+    for r in res["compare"]:
+        d = r["max_abs_diff"]
+        thr = [t for t in res["throughput"] if t["N"] == r["N"] and t["dtype"] == "float64"]
+        best = max(thr, key=lambda t: t["sps"]) if thr else None
+        rows.append([r["N"], f"{r['samples']}x{r['steps']}", _fmt(r["numpy_sps"], 0),
+                     _fmt(r["pyloop_sps"], 0), _fmt(r["scan_sps"], 0),
+                     _fmt(r["scan_sps"] / r["numpy_sps"], 1),
+                     _fmt(r["scan_sps"] / r["pyloop_sps"], 1),
+                     _fmt(r["pyloop_sps"] / r["numpy_sps"], 1),
+                     (f"{_fmt(best['sps'] / r['numpy_sps'], 1)} (batch {best['batch']})"
+                      if best else "-"),
+                     f"{max(d['y_numpy_vs_scan'], d['y_pyloop_vs_scan']):.1e} / "
+                     f"{max(d['u_numpy_vs_scan'], d['u_pyloop_vs_scan']):.1e}"])
+    md += ["", "## Three implementations, same work (float64)", "",
+           "(a) NumPy (`benchmarks/numpy_ref.py`), (b) jitted single-sample step from a Python "
+           "loop, (c) `lax.scan` rollout (vmap over the samples). Outputs checked equal before "
+           "timing (max |Δy| / max |Δu| over the check run; u up to ~200 N m). NumPy and (b) "
+           "loop over samples, so their throughput does not depend on the batch: `best vmap / a` "
+           "is the best batched throughput of the next table over NumPy's.", "",
+           _table(["N", "samples x steps", "(a) NumPy sps", "(b) py-loop sps", "(c) scan sps",
+                   "c/a", "c/b", "b/a", "best vmap / a", "max |Δy| / |Δu|"], rows)]
+    rows = []
+    best = {}
+    for r in res["throughput"]:
+        fl = res["flops"][str(r["N"])]
+        gf = fl["total"] * r["sps"] / 1e9
+        gf_e = fl["essential_total"] * r["sps"] / 1e9
+        frac = gf / res["peak"][r["dtype"]]["gflops"]
+        rows.append([r["N"], r["dtype"], r["batch"], r["steps"], _fmt(r["compile_s"], 1),
+                     _fmt(r["sps"], 0), _fmt(r["sps_cpu"], 0), _fmt(gf, 2),
+                     f"{100 * frac:.2f}%", _fmt(gf_e, 2)])
+        key = (r["N"], r["dtype"])
+        best[key] = max(best.get(key, 0.0), r["sps"])
+    md += ["", "## Closed-loop throughput (vmap of the rollout, metrics only)", "", _table(
+        ["N", "dtype", "batch", "steps", "compile s", "sample-steps/s", "sps (CPU time)",
+         "GFLOP/s", "of peak", "essential GFLOP/s"], rows)]
+    md += ["", "Batch 1 is the plain jitted rollout (no vmap). GFLOP/s = analytic flops of the "
+           "algorithm as the engine runs it x throughput; `essential` counts only the work a "
+           "structure-aware implementation needs (see the flop table); peak = the jitted "
+           "matmul above."]
+    fl_rows = []
+    for N, fl in res["flops"].items():
+        t = fl["terms"]
+        fl_rows.append([N] + [_fmt(float(t[k]), 0) for k in t] + [
+            _fmt(float(fl["total"]), 0), _fmt(float(fl["essential_total"]), 0),
+            _fmt(float(fl["executed_under_vmap"]), 0)])
+    md += ["", "## Analytic flops per sample-step (see `benchmarks.run.flop_count`)", "",
+           _table(["N"] + list(next(iter(res["flops"].values()))["terms"]) + [
+               "total", "essential", "executed under vmap"], fl_rows)]
+    md += ["", FLOP_NOTES]
+    md += ["", f"## Profile of one control step under vmap (float64, N = 30, batch "
+           f"{res['profile'][0]['batch']})", "", _table(
+               ["component", "µs/sample (wall)", "µs/sample (CPU)", "share of step (CPU)"],
+               [[r["component"], _fmt(r["us_per_sample"], 1), _fmt(r["us_per_sample_cpu"], 1),
+                 f"{100 * r['share_of_step_cpu']:.0f}%"] for r in res["profile"]])]
+    sc = res["scaling"]
+    md += ["", "## Scaling (float64, µs per sample-step)", "", _table(
+        ["case", "N", "nd", "n (augmented)", "batch x steps", "µs (wall)", "µs (CPU)",
+         "analytic flops", "compile s"],
+        [[k, r["N"], r["nd"], r["n"], f"{r['batch']}x{r['steps']}",
+          _fmt(r["us_per_sample_step"], 1), _fmt(r["us_per_sample_step_cpu"], 1),
+          _fmt(float(r["flops"]), 0), _fmt(r["compile_s"], 1)]
+         for k in ("vs_N", "vs_state") for r in sc[k]])]
+    mem = res["memory"]
+    if "error" in mem:
+        md += ["", "## Memory", "", f"memory probe failed: {mem['error'][-300:]}"]
+    else:
+        x = mem["xla"]
+        md += ["", f"## Memory ({mem['batch']}-sample metrics-only run, N = {mem['N']}, "
+               f"{mem['steps']} steps, subprocess)", "", _table(
+                   ["peak RSS MiB", "after import MiB", "after setup MiB", "after compile MiB",
+                    "run increment MiB", "XLA temp MiB", "XLA args+out MiB", "run s"],
+                   [[_fmt(mem["peak_rss_bytes"] / 2**20, 0),
+                     _fmt(mem["rss_after_import_bytes"] / 2**20, 0),
+                     _fmt(mem["rss_after_setup_bytes"] / 2**20, 0),
+                     _fmt(mem["rss_after_compile_bytes"] / 2**20, 0),
+                     _fmt(mem["run_increment_bytes"] / 2**20, 1),
+                     _fmt(x["temp_size_in_bytes"] / 2**20, 1),
+                     _fmt((x["argument_size_in_bytes"] + x["output_size_in_bytes"]) / 2**20, 2),
+                     _fmt(mem["run_wall_s"], 1)]])]
+    md.append("")
+    return "\n".join(md)
+
+
+def plot_scaling(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 3, figsize=(13, 3.8))
+    sc = res["scaling"]
+    for ax, kind, xk, xl in ((axs[0], "vs_N", "N", "horizon N"),
+                             (axs[1], "vs_state", "n", "augmented state size n")):
+        rows = sc[kind]
+        x = [r[xk] for r in rows]
+        ax.plot(x, [r["us_per_sample_step"] for r in rows], "o-", label="wall")
+        ax.plot(x, [r["us_per_sample_step_cpu"] for r in rows], "s--", label="CPU time")
+        ax.set_xlabel(xl)
+        ax.set_ylabel("µs per sample-step")
+        ax.set_title(f"cost {kind.replace('_', ' ')} (batch {rows[0]['batch']})")
+        ax2 = ax.twinx()
+        ax2.plot(x, [r["flops"] / 1e3 for r in rows], "k:", label="analytic kflop")
+        ax2.set_ylabel("analytic kflop / sample-step")
+        ax.legend(loc="upper left", fontsize=8)
+    ax = axs[2]
+    for (N, dname) in sorted({(r["N"], r["dtype"]) for r in res["throughput"]}):
+        rows = [r for r in res["throughput"] if r["N"] == N and r["dtype"] == dname]
+        ax.plot([r["batch"] for r in rows], [r["sps"] for r in rows], "o-",
+                label=f"N={N} {dname}")
+    for r in res["compare"]:
+        ax.axhline(r["numpy_sps"], ls=":", color="gray")
+        ax.text(1, r["numpy_sps"], f" NumPy N={r['N']}", fontsize=7, va="bottom")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("batch (Monte-Carlo samples)")
+    ax.set_ylabel("sample-steps/s")
+    ax.set_title("throughput vs batch")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(out=None, quick: bool = False) -> dict:
+    """Run the benchmark; write ``bench.json``, ``bench.md``, ``scaling.png`` to ``out``."""
+    jax.config.update("jax_enable_x64", True)  # float64 runs need it; float32 is by dtype
+    out = Path(out or "bench_out")
+    out.mkdir(parents=True, exist_ok=True)
+    plan = QUICK if quick else FULL
+    t_start = time.perf_counter()
+    nr.limit_blas_threads(1)
+    res = {"quick": bool(quick), "plan": {k: list(v) if isinstance(v, tuple) else v
+                                          for k, v in plan.items()},
+           "machine": machine_info()}
+    n_thr = sum(len(QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
+                for _, d in plan["throughput_configs"])
+    total = 1 + 4 + 2 + n_thr + 9 + len(plan["scale_N"]) + len(plan["scale_nd"]) + 1
+    with tqdm(total=total, desc="npgmv bench", file=sys.stderr, dynamic_ncols=True) as bar:
+        bar.set_postfix_str("peak")
+        res["peak"] = peak_matmul(plan["peak_n"])
+        bar.update(1)
+        bar.set_postfix_str("latency")
+        res["latency"] = latency_section(plan, bar)
+        bar.set_postfix_str("3 implementations")
+        res["compare"] = compare_section(plan, bar)
+        bar.set_postfix_str("throughput")
+        res["throughput"] = throughput_section(plan, bar, quick)
+        bar.set_postfix_str("profile")
+        res["profile"] = profile_section(plan, bar)
+        bar.set_postfix_str("scaling")
+        res["scaling"] = scaling_section(plan, bar)
+        bar.set_postfix_str("memory")
+        res["memory"] = memory_section(plan)
+        bar.update(1)
+    res["flops"] = {str(N): flop_count(N) for N in sorted(
+        {r["N"] for r in res["throughput"]} | set(plan["scale_N"]))}
+    res["total_s"] = time.perf_counter() - t_start
+    res["loadavg_end"] = list(os.getloadavg())
+    md = render_markdown(res)
+    (out / "bench.json").write_text(json.dumps(res, indent=2, default=float))
+    (out / "bench.md").write_text(md)
+    plot_scaling(res, out / "scaling.png")
+    print(md)
+    return res
+
+
+def _cli(argv=None):
+    p = argparse.ArgumentParser(prog="npgmv bench", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default=None, help="output folder (default bench_out/)")
+    p.add_argument("--quick", action="store_true", help="fewer steps and batches (minutes)")
+    args = p.parse_args(argv)
+    main(args.out, args.quick)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == MEMORY_PROBE:
+        N, B, S = (int(a) for a in sys.argv[2:5])
+        jax.config.update("jax_enable_x64", True)
+        print("MEMORY " + json.dumps(_memory_probe(N, B, S)))
+    else:
+        _cli()
