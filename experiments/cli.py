@@ -177,7 +177,7 @@ def _cmd_run(args) -> int:
 
 def _cmd_tune(args) -> int:
     config = _load(args.config, "tune", _parse_sets(args.set))
-    run_tune = _entry("tuning.cli_tune", "run_tune", "tune")
+    run_tune = _entry("experiments.tune", "run_tune", "tune")
     out = _out_dir(args.out, config, resume=args.resume, guard=True)
     _write_config(out, config)
     print(f"{PROG}: tune {config.name!r}: results in {out}", file=sys.stderr)
@@ -186,7 +186,7 @@ def _cmd_tune(args) -> int:
 
 def _cmd_sweep(args) -> int:
     config = _load(args.config, "sweep", _parse_sets(args.set))
-    run_sweep = _entry("tuning.cli_sweep", "run_sweep", "sweep")
+    run_sweep = _entry("experiments.sweep", "run_sweep", "sweep")
     out = _out_dir(args.out, config, resume=args.resume, guard=True)
     _write_config(out, config)
     print(f"{PROG}: sweep {config.name!r}: results in {out}", file=sys.stderr)

@@ -39,9 +39,10 @@ Schema (``RunConfig``; defaults in the field descriptions)::
     output:      figures, formats, dpi, trajectories
 
 ``TuneConfig`` adds ``tune`` (the controller key tuned), ``search`` {candidates (grid | random),
-chunk_size, objective {kind, kappa, alpha, diverged_penalty, terms}, n_train, n_heldout} and
-``refine`` {steps, learning_rate, schedule, top_k}. ``SweepConfig`` adds ``grid`` (dotted field path
--> list of values, each validated against the schema), ``mode`` and ``objective``.
+chunk_size, objective {kind, kappa, alpha, diverged_penalty, terms}, n_train, n_heldout, stability}
+and ``refine`` {steps, learning_rate, schedule, top_k}. ``SweepConfig`` adds ``grid`` (dotted field
+path -> list of values, each validated against the schema), ``mode``, ``objective``, ``evaluate``
+(the controllers simulated at each point) and ``chunk_size``.
 
 API: :func:`load_config`, :func:`validate_config`, :func:`resolve`, :func:`apply_overrides`,
 :func:`per_channel`, :func:`parse_path`, :func:`load_yaml`.
@@ -1254,8 +1255,9 @@ class AxisRange(_Model):
         return self
 
 
-AXES = ("kp", "ki", "kd", "f0_scale", "lambda_scale")
-"""Candidate axes: PID gains of the error weighting (absolute), ``F0`` and ``Lambda`` scales."""
+AXES = ("kp", "ki", "kd", "error_scale", "f0_scale", "lambda_scale")
+"""Candidate axes: PID gains of the error weighting (absolute), scales of the error weighting
+``Pc``, of the control weighting ``F0`` (with its dynamic part) and of ``Lambda``."""
 
 
 def _axis_name(v):
@@ -1331,6 +1333,11 @@ class SearchConfig(_Model):
     )
     n_train: PosInt = Field(64, description="Monte-Carlo samples used to rank candidates")
     n_heldout: NonNegInt = Field(64, description="fresh samples used to report the winners")
+    stability: Bool = Field(
+        True,
+        description="screen every candidate's frozen loop at the nominal operating point "
+        "(spectral radius, small-gain margin; spec §8)",
+    )
 
 
 class RefineConfig(_Model):
@@ -1396,7 +1403,7 @@ class TuneConfig(StudyConfig):
         return self
 
 
-_SWEEP_ONLY = ("kind", "grid", "mode", "objective")
+_SWEEP_ONLY = ("kind", "grid", "mode", "objective", "evaluate", "chunk_size")
 
 
 class SweepConfig(StudyConfig):
@@ -1410,6 +1417,12 @@ class SweepConfig(StudyConfig):
     objective: ObjectiveConfig = Field(
         default_factory=ObjectiveConfig, description="reported objective"
     )
+    evaluate: tuple[Key, ...] | None = Field(
+        None,
+        description="controllers simulated at each point; null = those the grid's paths name "
+        "(controllers.<key>...), or every controller if none is named",
+    )
+    chunk_size: PosInt = Field(64, description="points evaluated per vmapped batch")
 
     def base(self) -> RunConfig:
         """The study without the sweep fields, as a :class:`RunConfig`."""
@@ -1442,6 +1455,15 @@ class SweepConfig(StudyConfig):
                     problems.extend((sub, str(p)) for p in e.problems)
                     if _is_path_problem(e):
                         break
+        for i, key in enumerate(self.evaluate or ()):
+            if key not in self.controllers:
+                problems.append(
+                    (
+                        f"evaluate[{i}]",
+                        f"expected one of the controllers ({', '.join(self.controllers)}), "
+                        f"got {key!r}",
+                    )
+                )
         if self.mode == "zip" and len(lengths) > 1:
             problems.append(
                 (
