@@ -19,6 +19,7 @@ description: >-
   Two-link arm, Monte-Carlo over masses, inertias (+-20 %) and joint damping (0..2): PD vs
   unconstrained vs rate-constrained NPGMV, all designed on the nominal arm.
 seed: 0
+precision: float64      # float64 | float32 (the QP's normal equations square the conditioning)
 
 scenario:
   Ts: 0.01               # sample time [s]
@@ -43,7 +44,8 @@ scenario:
     max_abs_tau: 10000.0 # [N m]
   io_delay: 1            # computation delay of the loop [samples]: tau computed at t acts from t+1
   actuator:              # limits at the plant input of the predictive controllers (as in the paper)
-    rate_limit: [20.0, 20.0]     # |tau(t) - tau(t-1)| [N m per sample]
+    rate_limit: [15.0, 15.0]     # |tau(t) - tau(t-1)| [N m per sample] (at 10 the clipped
+                                 # unconstrained NPGMV diverges, the constrained one does not)
     amplitude_limit: null        # |tau| [N m]
     apply_to: [npgmv, npgmv_constrained]
     inform_controller: true      # predictive controllers are told the limited torque (anti-windup)
@@ -85,10 +87,11 @@ controllers:
 
   npgmv:                 # unconstrained NPGMV (the plant input is still rate limited: scenario.actuator)
     type: npgmv
-    horizon: 10          # N: errors t+k .. t+k+N are predicted (0.1 s ahead)
+    horizon: 40          # N: errors t+k .. t+k+N are predicted (0.4 s ahead)
     delay: 1             # k [samples] = scenario.io_delay (one sample of computation delay)
     beta: 1              # incremental control (Δu moves): integral action on the torque
-    profile: null        # a move every sample; e.g. [[1, 3], [2, 2], [4, 1]] covers N+1 = 11
+    profile: [[1, 5], [4, 9]]    # 14 moves: one per sample for 5 samples, then one every 4
+                                 # (covers N+1 = 41; null = a move every sample)
     scheduling: previous # frozen | previous | {iterate: 2}
     estimator: kalman    # kalman (reduced filter) | kalman_full | state
     discretisation: zoh  # the controller's model of the arm: zoh | euler
@@ -100,7 +103,7 @@ controllers:
         F0: [0.0, 0.0]
         scale: 1.0
         dynamic: null    # F1 per joint as {num: [0, ...], den: [1, ...]} in z^-1
-      lambda: 0.1        # move weights Lambda on Δtau: scalar, or one per move (N+1 = 11 here)
+      lambda: 0.1        # move weights Lambda on Δtau: scalar, or one per move (14 here)
     noise:               # Kalman filter noise model; null = the scenario's values
       process_std: null          # [N m]
       measurement_std_deg: null  # [deg]
@@ -111,10 +114,10 @@ controllers:
 
   npgmv_constrained:     # the same controller, torque rate limits "taken account of directly" (QP)
     type: npgmv
-    horizon: 10
+    horizon: 40
     delay: 1
     beta: 1
-    profile: null
+    profile: [[1, 5], [4, 9]]
     scheduling: previous
     estimator: kalman
     discretisation: zoh
@@ -128,8 +131,8 @@ controllers:
     limits:
       u_min: null        # torque [N m]
       u_max: null
-      du_min: [-20.0, -20.0]   # torque change per sample [N m] (= scenario.actuator.rate_limit)
-      du_max: [20.0, 20.0]
+      du_min: [-15.0, -15.0]   # torque change per sample [N m] (= scenario.actuator.rate_limit)
+      du_max: [15.0, 15.0]
       y_min: null        # predicted angle [deg] (soft)
       y_max: null
       soft_penalty: 10000.0

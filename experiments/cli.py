@@ -14,7 +14,7 @@ numerical layers or compiled; overrides (``--samples``, ``--seed``, ``--set``) g
 a missing file or invalid YAML prints ``npgmv: error: ...`` (one line per problem, with the file and
 line) to stderr and exits with status 2, without a traceback. The resolved configuration (defaults
 filled) is written to ``DIR/config.yaml``, then the work is dispatched by a lazy import to
-``experiments.robot_arm.run_study``, ``tuning.cli_tune.run_tune``, ``tuning.cli_sweep.run_sweep`` or
+``experiments.robot_arm.run_study``, ``experiments.tune.run_tune``, ``experiments.sweep.run_sweep`` or
 ``benchmarks.run.main``; if that module is missing the command exits with status 1.
 
 Without ``--out``, results go to a fresh ``runs/<name>-<timestamp>/``. ``--resume`` continues a

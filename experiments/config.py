@@ -1194,6 +1194,9 @@ class StudyConfig(_Model):
     name: Name = Field("robot_arm", description="study name; names the output folder")
     description: Str = Field("", description="free text, copied into the report")
     seed: NonNegInt = Field(0, description="seed of every random draw (jax.random)")
+    precision: _choice_type("float64", "float32") = Field(
+        "float64", description="floating-point precision of the whole study (jax_enable_x64)"
+    )
     scenario: Scenario = Field(default_factory=Scenario, description="the simulated experiment")
     plant: PlantConfig = Field(description="the true plant")
     controllers: Annotated[dict[Key, Controller], Field(min_length=1)] = Field(

@@ -193,7 +193,7 @@ def build_npgmv(ccfg, scn, theta_nom):
         constraints = make_limits(
             u_min=_chan(lim.u_min), u_max=_chan(lim.u_max), du_min=_chan(lim.du_min),
             du_max=_chan(lim.du_max), y_min=np.radians(_chan(lim.y_min)),
-            y_max=np.radians(_chan(lim.y_max)), soft_penalty=lim.soft_penalty, m=M, r=M)
+            y_max=np.radians(_chan(lim.y_max)), slack_l2=lim.soft_penalty, m=M, r=M)
     sched = ccfg.scheduling
     if not isinstance(sched, str):
         sched = ("iterate", sched.iterate)
@@ -309,6 +309,7 @@ def run_study(config, out_dir, samples: int | None = None, seed: int | None = No
     from tqdm.auto import tqdm
 
     t_start = time.perf_counter()
+    jax.config.update("jax_enable_x64", config.precision == "float64")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scn = config.scenario
@@ -381,7 +382,7 @@ def run_study(config, out_dir, samples: int | None = None, seed: int | None = No
         for s0 in range(0, S, C):
             idx = np.arange(s0, s0 + C) % S  # pad the last chunk (one compiled shape)
             sim_c = sim_b._replace(theta=jax.tree_util.tree_map(lambda a: a[idx], thetas))
-            m = f(sim_c, cparams, ref, keys[idx])
+            m = f(sim_c, cparams, ref, keys[idx]).metrics
             n_real = min(C, S - s0)
             chunks.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_real], m))
             bar.update(1)

@@ -96,6 +96,8 @@ class Trajectory(NamedTuple):
     u: Any  # (T, m)    control applied over [t, t+1)
     u_cmd: Any  # (T, m)  commanded control
     zm: Any  # (T, ny)  observation
+    residual: Any  # (T,)  controller's optimality residual (0 if none)
+    qp_status: Any  # (T,) controller's QP status (0 solved / unconstrained; 0 if none)
 
 
 class RolloutResult(NamedTuple):
@@ -219,7 +221,8 @@ class ClosedLoop:
             out = None
             if self.record == "full":
                 out = Trajectory(x, y, reference[jnp.clip(t, 0, reference.shape[0] - 1)], u_lim,
-                                 u_cmd, zm)
+                                 u_cmd, zm, res,
+                                 jnp.zeros((), jnp.int32) if qps is None else qps)
             return nc, out
 
         c, traj = jax.lax.scan(body, carry0, jnp.arange(self.steps, dtype=jnp.int32))

@@ -58,6 +58,7 @@ from .predictor import (
     predict_k_steps,
     sizes_of,
 )
+from .constraints import constraint_rows, solve_constrained
 from .profiles import connection_matrix, first_sample_selector, validate_profile
 
 SCHEDULING = ("frozen", "previous", "iterate")
@@ -252,6 +253,23 @@ def make_npgmv(
     nv = sum(r for _, r in prof)
     nV = nv * m
     qp_options = dict(qp_options or {})
+    bad_opts = set(qp_options) - {"iters", "tol"}
+    if bad_opts:
+        raise ValueError(f"qp_options: unknown keys {sorted(bad_opts)}, expected 'iters', 'tol'")
+    if constraints is not None:
+        from .constraints import Limits, has_output_limits, limit_blocks
+
+        if not isinstance(constraints, Limits):
+            raise ValueError(f"constraints: expected npgmv_jax.constraints.Limits (make_limits), "
+                             f"got {type(constraints).__name__}")
+        if constraints.u_min.shape != (m,) or constraints.y_min.shape not in ((0,), (model.r,)):
+            raise ValueError(f"constraints: expected limits for m = {m} inputs and r = {model.r} "
+                             f"outputs, got u {constraints.u_min.shape}, y {constraints.y_min.shape}")
+        cons_blocks = limit_blocks(constraints)
+        cons_soft = has_output_limits(constraints)
+        cons_limits = constraints
+        if not cons_blocks and not cons_soft:
+            constraints = None  # all limits infinite: the unconstrained step exactly
 
     # ------------------------------------------------------------------ params construction
     def make_params(theta, *, Pc=None, Fc=None, lam=0.0, dist=None, Rf=None, q_std=None,
@@ -442,9 +460,14 @@ def make_npgmv(
         else:
             M = YT.T @ YT + T.T @ TF @ T + jnp.diag(lam2)
         if constraints is not None:
-            from .constraints import solve_constrained_step
-            V, qp_info = solve_constrained_step(constraints, M, b, T, beta, state.u_prev, pred,
-                                                V_warm, cons_ctx, **qp_options)
+            hard, soft = constraint_rows(
+                cons_limits, T_np, beta, state.u_prev, m,
+                pred.y_free if cons_soft else None, pred.Gy if cons_soft else None,
+                blocks=cons_blocks)
+            V, ci = solve_constrained(
+                M, b, hard.G, hard.lo, hard.hi, (V_warm, None), soft=soft,
+                objective="cost" if solver == "gpc" else "signal", **qp_options)
+            qp_info = (ci.status, ci.iterations, ci.max_violation, ci.soft_violation)
         elif solver == "gpc":
             V = -cho_solve(cho_factor(M), b)
         else:

@@ -43,7 +43,12 @@ SHIPPED = ["robot_arm.yaml", "robot_arm_mc.yaml"]
 @pytest.fixture
 def base() -> dict:
     """The default study as plain data (fresh copy per test)."""
-    return yaml.safe_load((CONFIGS / "robot_arm.yaml").read_text())
+    data = yaml.safe_load((CONFIGS / "robot_arm.yaml").read_text())
+    # the tests below were written for a horizon of 10 with a move every sample
+    for key in ("npgmv", "npgmv_constrained"):
+        data["controllers"][key]["horizon"] = 10
+        data["controllers"][key]["profile"] = None
+    return data
 
 
 def bad(data, message, kind="run") -> ConfigError:
@@ -68,8 +73,8 @@ def test_shipped_configs_load_and_round_trip(name):
     assert config.scenario.Ts == 0.01 and 6.0 <= config.scenario.duration <= 10.0
     npgmv, constrained = config.controllers["npgmv"], config.controllers["npgmv_constrained"]
     assert isinstance(npgmv, NPGMVConfig) and not npgmv.limits.active
-    assert constrained.limits.active and per_channel(constrained.limits.du_max) == (20.0, 20.0)
-    assert (npgmv.horizon, npgmv.delay, npgmv.beta) == (10, 1, 1)
+    assert constrained.limits.active and per_channel(constrained.limits.du_max) == (15.0, 15.0)
+    assert (npgmv.horizon, npgmv.delay, npgmv.beta) == (40, 1, 1)
     # resolve -> validate gives the same (frozen) config back, and plain YAML-able data
     data = resolve(config)
     assert validate_config(data) == config
@@ -192,7 +197,7 @@ def test_bad_profile_coverage(base):
 def test_lower_limit_above_upper(base):
     limits = base["controllers"]["npgmv_constrained"]["limits"]
     limits["du_min"] = [50.0, -30.0]
-    bad(base, "controllers.npgmv_constrained.limits.du_min[0]: expected <= du_max (20), got 50.0")
+    bad(base, "controllers.npgmv_constrained.limits.du_min[0]: expected <= du_max (15), got 50.0")
     limits["du_min"] = -30.0
     limits["u_min"], limits["u_max"] = 10.0, 5.0
     bad(base, "controllers.npgmv_constrained.limits.u_min: expected <= u_max (5), got 10.0")
@@ -306,10 +311,12 @@ def test_yaml_problems_have_lines(tmp_path):
 def test_overrides_return_a_new_validated_config():
     config = load_config(CONFIGS / "robot_arm.yaml")
     new = apply_overrides(
-        config, {"controllers.npgmv.horizon": 20, "controllers.pd.kp[1]": 50.0, "seed": 7}
+        config,
+        {"controllers.npgmv.horizon": 20, "controllers.npgmv.profile": None,
+         "controllers.pd.kp[1]": 50.0, "seed": 7},
     )
     assert new.controllers["npgmv"].horizon == 20 and new.controllers["pd"].kp == (200.0, 50.0)
-    assert new.seed == 7 and config.controllers["npgmv"].horizon == 10 and config.seed == 0
+    assert new.seed == 7 and config.controllers["npgmv"].horizon == 40 and config.seed == 0
     with pytest.raises(
         ConfigError, match=re.escape("controllers.npgmv.horizon: expected int >= 0, got -2")
     ):
@@ -321,7 +328,9 @@ def test_overrides_return_a_new_validated_config():
     with pytest.raises(ConfigError, match=re.escape("controllers.pd.kp[5]: index out of range")):
         apply_overrides(config, {"controllers.pd.kp[5]": 1.0})
     # cross-field checks run again: a profile no longer covers the new horizon
-    profiled = apply_overrides(config, {"controllers.npgmv.profile": [[1, 3], [2, 2], [4, 1]]})
+    profiled = apply_overrides(
+        config, {"controllers.npgmv.profile": [[1, 3], [2, 2], [4, 1]], "controllers.npgmv.horizon": 10}
+    )
     with pytest.raises(
         ConfigError,
         match=re.escape("controllers.npgmv.profile: covers 11 samples, expected N + 1 = 21"),
@@ -413,6 +422,8 @@ def test_cli_dispatches_validated_overrides(monkeypatch, capsys, tmp_path):
         "3",
         "--set",
         "controllers.npgmv.horizon=12",
+        "--set",
+        "controllers.npgmv.profile=null",
     ]
     code, _, _ = run_cli(argv, capsys)
     assert code == 0 and len(calls) == 1
@@ -427,9 +438,9 @@ def test_cli_dispatches_validated_overrides(monkeypatch, capsys, tmp_path):
 
 
 def test_cli_resume_checks_the_config(monkeypatch, capsys, tmp_path):
-    fake = types.ModuleType("tuning.cli_tune")
+    fake = types.ModuleType("experiments.tune")
     fake.run_tune = lambda config, out, resume: None
-    monkeypatch.setitem(sys.modules, "tuning.cli_tune", fake)
+    monkeypatch.setitem(sys.modules, "experiments.tune", fake)
     data = yaml.safe_load((CONFIGS / "robot_arm.yaml").read_text())
     data["kind"] = "tune"
     cfg = tmp_path / "tune.yaml"
@@ -449,7 +460,7 @@ def test_cli_resume_checks_the_config(monkeypatch, capsys, tmp_path):
 def test_cli_check_prints_resolved_config(capsys):
     code, out, _ = run_cli(["check", str(CONFIGS / "robot_arm.yaml")], capsys)
     assert code == 0 and "valid run config" in out
-    assert yaml.safe_load(out)["controllers"]["npgmv"]["horizon"] == 10
+    assert yaml.safe_load(out)["controllers"]["npgmv"]["horizon"] == 40
 
 
 def test_cli_subprocess_exit_status(bad_file):
