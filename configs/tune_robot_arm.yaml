@@ -1,6 +1,6 @@
 # Robust tuning of the unconstrained NPGMV weights on the uncertain two-link arm (spec §9-10).
 #
-#   npgmv tune configs/tune_robot_arm.yaml --out runs/tune        # ~6-8 min on 2 CPU cores
+#   npgmv tune configs/tune_robot_arm.yaml --out runs/tune        # ~5 min on 2 CPU cores
 #   npgmv tune configs/tune_robot_arm.yaml --out runs/tune --resume   # continue an interrupted run
 #   npgmv run runs/tune/best.yaml                                 # the study with the tuned weights
 #
@@ -20,6 +20,8 @@
 # Budget (2 CPU cores, float32, compile included): one 3 s rollout of this controller costs about
 # 0.1 s, a refinement step about 6x that per sample (forward mode, 6 parameters); the counts
 # below fit in 10 minutes.
+# Measured (float32, 2 shared cores): 4.8 min wall; held-out CVaR start 1000 (13 of 32 samples
+# diverged: the penalty) -> search best 5.26 -> refined 5.04 (none diverged).
 # The scenario is robot_arm.yaml's with the reference waypoints compressed into 3 s (same steps,
 # 1 s apart instead of 2.5 s) to keep the rollouts short.
 #

@@ -33,7 +33,6 @@ Entry point: :func:`run_sweep`.
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import json
 import math
@@ -69,6 +68,7 @@ from experiments.robot_arm import (
 )
 from experiments.tune import (
     Weights,
+    _sha,
     candidate_summary,
     draw_samples,
     make_evaluate,
@@ -88,11 +88,6 @@ TRACED = {"npgmv": ("weights",), "pd": ("kp", "kd", "derivative_filter")}
 
 def _log(msg: str) -> None:
     print(f"npgmv sweep: {msg}", file=sys.stderr, flush=True)
-
-
-def _sha(obj: Any) -> str:
-    text = json.dumps(io.to_jsonable(obj, "string"), sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def grid_points(config: SweepConfig) -> list[dict[str, Any]]:
@@ -154,17 +149,6 @@ class Group:
     hashes: dict = field(default_factory=dict)  # traced-parameter hash -> index into ``traced``
 
 
-def _leaf_hash(tree) -> str:
-    h = hashlib.sha256()
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    h.update(str(treedef).encode())
-    for x in leaves:
-        a = np.ascontiguousarray(np.asarray(x))
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
 def _structure(tree) -> str:
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     return str(treedef) + str([(np.shape(x), str(np.asarray(x).dtype)) for x in leaves])
@@ -216,7 +200,7 @@ def build_groups(configs: list[RunConfig], controllers: list[str]) -> list[Group
                 else:
                     merge = lambda p: p
                 g.build = (loop, sim, ref, merge, _samples_for(cfg))
-            h = _leaf_hash(traced)
+            h = _sha(jax.tree_util.tree_map(np.asarray, traced))
             if h not in g.hashes:
                 g.hashes[h] = len(g.traced)
                 g.traced.append(traced)

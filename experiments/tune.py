@@ -40,15 +40,18 @@ Stability screen (``search.stability``): the frozen (LTI) loop of the nominal tr
 each candidate's controller, rate limits left out (:mod:`npgmv_jax.stability`): spectral radius of
 its reachable modes and the small-gain margin ``1/||S1||_inf``. Recorded, not used for ranking.
 
-Refinement (``refine``): for each of the ``top_k`` best candidates, optax (Adam) on the log of the
-per-joint scales of ``Pc``, ``Fc`` and ``Lambda`` (a scale whose weighting is zero is left out),
-minimising the train objective through the differentiable rollouts. The gradient is computed in
-*forward mode* (:func:`forward_mode`): a handful of parameters, and forward mode does not turn a
-diverged (frozen) sample's non-finite intermediate values into NaN gradients, as reverse mode
-through ``jnp.where`` does. The held-out objective is recorded at every iteration, never used.
+Refinement (``refine``): for each of the ``top_k`` best candidates, optax (Adam) on the logs of
+positive multipliers of its continuous weighting parameters, per joint: the PID gains ``kp, ki,
+kd`` of a PID error weighting (those not zero; ``Pc``, and with ``F0: auto`` ``F0``, are linear in
+the gains for a fixed filter constant, :class:`GainBasis`, so this is exact), otherwise the scale
+of ``Pc``; then the scales of ``Fc`` and ``Lambda`` where these are not zero. It minimises the
+train objective through the differentiable rollouts. The gradient is computed in *forward mode*
+(:func:`forward_mode`): a handful of parameters, and forward mode does not turn a diverged
+(frozen) sample's non-finite intermediate values into NaN gradients, as reverse mode through
+``jnp.where`` does. The held-out objective is recorded at every iteration, never used.
 The final weights are those with the lowest *train* objective among the search's best and the
 refined candidates; ``best.yaml`` is the study as a run config with them written into the tuned
-controller's ``weights``.
+controller's ``weights`` (per-joint error entries, ``F0`` and ``lambda`` lists).
 
 Resumption (``--resume``): the search, the held-out/report evaluations (chunk files of
 :func:`tuning.search.run_search`), the stability screen and each finished refinement are
@@ -1351,7 +1354,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
             if stab is not None
             else {"available": False}
         ),
-        "compiles": {k: c["traces"] for k, c in problem.counters.items()},
+        "rollout_traces": {k: c["traces"] for k, c in problem.counters.items()},
         "timings_s": timings,
         "wall_time_s": wall,
     }
