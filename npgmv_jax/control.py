@@ -250,6 +250,7 @@ def make_npgmv(
     T_np = connection_matrix(prof, m, incremental=bool(beta))
     S_np = first_sample_selector(prof, m)
     N1 = N + 1
+    T_identity = T_np.shape[0] == T_np.shape[1] and bool(np.all(T_np == np.eye(T_np.shape[0])))
     nv = sum(r for _, r in prof)
     nV = nv * m
     qp_options = dict(qp_options or {})
@@ -416,7 +417,7 @@ def make_npgmv(
     # ------------------------------------------------------------------ one solve
     def solve(params, state, pred, TF, f_free, V_warm, cons_ctx):
         T = jnp.asarray(T_np, pred.YP.dtype)
-        YT = pred.YP @ T  # ((N+1) re, nV)
+        YT = pred.YP if T_identity else pred.YP @ T  # ((N+1) re, nV)
         dt_vec = pred.Dt.reshape(-1)
         lam2 = params.lam.reshape(-1) ** 2
         zero = jnp.zeros((), jnp.int32)
@@ -454,11 +455,11 @@ def make_npgmv(
             dU = (T @ V).reshape(N1, m)
             dU0 = w1_horizon(params.theta, state.s_w, state.u_prev, state.u0_prev, dU)
             return V, dU, dU0, res, jnp.asarray(newton_iters, jnp.int32), qp_info
-        b = YT.T @ dt_vec + T.T @ f_free
+        b = YT.T @ dt_vec + (f_free if T_identity else T.T @ f_free)
         if solver == "gpc":
             M = YT.T @ YT + jnp.diag(lam2)
         else:
-            M = YT.T @ YT + T.T @ TF @ T + jnp.diag(lam2)
+            M = YT.T @ YT + (TF if T_identity else T.T @ TF @ T) + jnp.diag(lam2)
         if constraints is not None:
             hard, soft = constraint_rows(
                 cons_limits, T_np, beta, state.u_prev, m,

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from npgmv_jax.linalg import expm_fixed
 from npgmv_jax.model import SDMatrices, StateDependentModel
 from npgmv_jax.simulate import ContinuousPlant
 
@@ -201,7 +202,7 @@ def discretise(Ac: jax.Array, Bc: jax.Array, Ts: float, method: str) -> tuple[ja
         return eye + Ts * Ac, Ts * Bc
     if method == "zoh":
         M = jnp.zeros((n + m, n + m), Ac.dtype).at[:n, :n].set(Ac).at[:n, n:].set(Bc)
-        E = jax.scipy.linalg.expm(M * Ts)
+        E = expm_fixed(M * Ts)  # fixed-cost expm (npgmv_jax.linalg): ~2x faster under vmap
         return E[:n, :n], E[:n, n:]
     if method == "rk4":
         F = Ts * Ac
