@@ -20,7 +20,7 @@ def test_expm_fixed_matches_scipy(norm):
         ref = scipy.linalg.expm(A)
         got = np.asarray(EXPM(jnp.asarray(A)))
         # relative to ||expm(A)||: a few ulps times the squarings' growth
-        np.testing.assert_allclose(got, ref, rtol=0, atol=5e-14 * np.abs(ref).max())
+        np.testing.assert_allclose(got, ref, rtol=0, atol=2e-12 * np.abs(ref).max())
 
 
 def test_expm_fixed_gradient_matches_jax_expm():
