@@ -78,6 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from npgmv_jax.model import _block_diag
 from npgmv_jax.model import ControlWeighting, ErrorWeighting, StateDependentModel
 
 __all__ = [
@@ -272,18 +273,6 @@ def _check_Ts(Ts) -> float:
             not Ts > 0):
         raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
     return float(Ts)
-
-
-def _block_diag(mats):
-    rows = sum(M.shape[0] for M in mats)
-    cols = sum(M.shape[1] for M in mats)
-    out = np.zeros((rows, cols))
-    i = j = 0
-    for M in mats:
-        out[i: i + M.shape[0], j: j + M.shape[1]] = M
-        i += M.shape[0]
-        j += M.shape[1]
-    return out
 
 
 def pid_error_weighting(gains: PIDGains, Ts: float, *, form: str = "absolute",
