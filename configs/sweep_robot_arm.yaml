@@ -22,6 +22,7 @@ description: >-
   Robust objective (CVaR over the uncertain arm) of the unconstrained NPGMV over its horizon and
   move weight Lambda; masses, inertias +-20 %, joint damping 0..2.
 seed: 0
+precision: float64      # float64 | float32 (on this CPU float64 is no slower, and gradients are exact)
 
 grid:                    # dotted field path -> values (each validated against the schema)
   controllers.npgmv.horizon: [5, 10, 20]            # static (shapes): one compile per value

@@ -1,6 +1,6 @@
 # Robust tuning of the unconstrained NPGMV weights on the uncertain two-link arm (spec §9-10).
 #
-#   npgmv tune configs/tune_robot_arm.yaml --out runs/tune        # ~5 min on 2 CPU cores
+#   npgmv tune configs/tune_robot_arm.yaml --out runs/tune        # ~3 min on 2 CPU cores
 #   npgmv tune configs/tune_robot_arm.yaml --out runs/tune --resume   # continue an interrupted run
 #   npgmv run runs/tune/best.yaml                                 # the study with the tuned weights
 #
@@ -17,11 +17,14 @@
 # reference steps); scaling Pc and Lambda alone only moves their ratio and does not fix it, while
 # a derivative term kd (1 - z^-1)/Ts in Pc (penalising the predicted error's rate) does.
 #
-# Budget (2 CPU cores, float32, compile included): one 3 s rollout of this controller costs about
-# 0.1 s, a refinement step about 6x that per sample (forward mode, 6 parameters); the counts
-# below fit in 10 minutes.
-# Measured (float32, 2 shared cores): 4.8 min wall; held-out CVaR start 1000 (13 of 32 samples
-# diverged: the penalty) -> search best 5.26 -> refined 5.04 (none diverged).
+# Budget (2 CPU cores, float64, compile included): one 3 s rollout of this controller costs about
+# 0.03-0.1 s, a refinement step about 7x that per sample (forward mode, 6 parameters); the counts
+# below fit in 10 minutes with room for a loaded machine.
+# Measured (float64, 2 shared cores, load ~5): 2.8 min wall (search 48 s, stability 17 s,
+# refinement 82 s); held-out CVaR: start 1000 (14 of 32 samples diverged, each costing the
+# penalty), search best 5.22, refined 4.97 (none diverged).
+# The controller is robot_arm.yaml's unconstrained NPGMV as it was with N = 10 and no move
+# profile (robot_arm.yaml now uses N = 40 with a profile, ~2.4x the cost per step).
 # The scenario is robot_arm.yaml's with the reference waypoints compressed into 3 s (same steps,
 # 1 s apart instead of 2.5 s) to keep the rollouts short.
 #
@@ -35,6 +38,7 @@ description: >-
   Robust (CVaR over the uncertain arm) search and gradient refinement of the unconstrained NPGMV
   weights Pc and Lambda on the two-link arm; masses, inertias +-20 %, joint damping 0..2.
 seed: 0
+precision: float64      # float64 | float32 (on this CPU float64 is no slower, and gradients are exact)
 
 tune: npgmv              # the controller whose weights are tuned (an npgmv entry below)
 
@@ -69,7 +73,8 @@ search:
 
 refine:
   steps: 10              # Adam steps on log kp, log kd, log Lambda per joint (6 parameters)
-  learning_rate: 0.1     # in log space: ~10 % change per step
+  learning_rate: 0.05    # in log space: ~5 % change per step (0.1 overshot onto the stability
+                         # edge: train still fell, 3 of 32 held-out samples diverged)
   schedule: cosine       # constant | cosine | exponential
   top_k: 1               # candidates refined (the best of the search)
 

@@ -236,6 +236,7 @@ def _value_key(v) -> str:
 def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool = True) -> dict:
     """Run ``npgmv sweep`` (see the module docstring); returns the metrics dictionary."""
     t_start = time.perf_counter()
+    jax.config.update("jax_enable_x64", config.precision == "float64")  # as run_study
     out = Path(out_dir)
     points = grid_points(config)
     paths = list(config.grid)

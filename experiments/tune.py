@@ -1121,6 +1121,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     ``refine/``). Returns the metrics dictionary.
     """
     t_start = time.perf_counter()
+    jax.config.update("jax_enable_x64", config.precision == "float64")  # as run_study
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

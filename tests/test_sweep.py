@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def tiny_data() -> dict:
     data = yaml.safe_load((ROOT / "configs" / "sweep_robot_arm.yaml").read_text())
+    data["precision"] = "float64"  # run_tune / run_sweep set jax_enable_x64 from it
     data["name"] = "tiny_sweep"
     scn = data["scenario"]
     scn.update(duration=0.2, substeps=1, samples=2)
