@@ -108,6 +108,7 @@ from tuning.uncertainty import MonteCarloSamples, make_samples, noise_keys, spli
 
 __all__ = [
     "Candidate",
+    "GainBasis",
     "TuneProblem",
     "Weights",
     "apply_scales",
@@ -117,9 +118,12 @@ __all__ = [
     "draw_samples",
     "evaluate_weights",
     "forward_mode",
+    "gain_weights",
     "make_evaluate",
     "make_losses",
     "objective_spec",
+    "refine_keys",
+    "refined_weights",
     "rollout_cost",
     "run_tune",
     "search",
