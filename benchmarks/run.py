@@ -16,13 +16,17 @@ Measured in one run, side by side (so ratios are meaningful on a shared, noisy m
 6. a component profile of one control step under ``vmap`` (model evaluation / ZOH ``expm``,
    horizon prediction, normal equations, LU, Kalman filter, RK4);
 7. cost vs horizon N, vs state size (disturbance-model states) and vs batch (``scaling.png``);
-8. peak memory (``ru_maxrss``) of an 8192-sample metrics-only run, in a subprocess.
+8. peak memory (``ru_maxrss``) of an 8192-sample metrics-only run, in a subprocess;
+9. the batched constrained control step (QP, torque rate limits) beside the unconstrained one on
+   the study's N = 40 robot-arm controllers (:mod:`benchmarks.bench_constrained`).
 
-Outputs: ``bench.json``, ``bench.md`` (Markdown tables, printed) and ``scaling.png`` in ``out``
-(default ``bench_out/``). ``quick=True`` shrinks steps, batches and repeats: about 3 minutes on
-two CPU cores, most of it XLA compilation (~30 compiles of 2-9 s). The full plan is long on a CPU:
-8192 samples x 1000 steps at N = 30 is ~1 hour per dtype at the ~2.5k sample-steps/s measured on
-two cores; run it on an accelerator or trim ``FULL``.
+Outputs: ``bench.json``, ``bench.md`` (Markdown tables, printed), ``scaling.png`` and
+``bench_constrained.json`` / ``.md`` in ``out`` (default ``bench_out/``). ``quick=True`` shrinks
+steps, batches and repeats, and drops some compile-heavy cases (latency at N = 30 only, the
+three-implementation check at N = 10 only, scaling at N = 10, 30, 50 and nd = 0, 8): about
+3 minutes on two CPU cores, most of it XLA compilation (~30 compiles of 2-9 s). The full plan
+is long on a CPU: 8192 samples x 1000 steps at N = 30 is ~1 hour per dtype at the ~2.5k
+sample-steps/s measured on two cores; run it on an accelerator or trim ``FULL``.
 
 NumPy's and SciPy's OpenBLAS are set to one thread (:func:`numpy_ref.limit_blas_threads`): with
 matrices of at most ((N+1) m)^2 a threaded BLAS only adds synchronisation. jaxlib's CPU LAPACK
@@ -47,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from benchmarks import bench_constrained as bc
 from benchmarks import numpy_ref as nr
 from benchmarks.scenario import X_INIT, Scenario, jax_setup, perturbed_thetas, theta_np
 from npgmv_jax.closed_loop import ClosedLoop
@@ -64,12 +69,14 @@ FULL = dict(
     mem_samples=8192, mem_steps=1000,
     peak_n=2048, repeats=2, throughput_configs=((10, "float64"), (30, "float64"),
                                                 (10, "float32"), (30, "float32")),
+    latency_N=(10, 30), compare_N=(10, 30),
 )
 QUICK = dict(
     steps=50, batches=(1, 64, 256), latency_calls=200, eq_steps=50, impl_steps=50,
-    impl_samples=1, impl_repeats=3, scale_N=(10, 20, 30, 50), scale_nd=(0, 4, 8), scale_batch=64,
+    impl_samples=1, impl_repeats=3, scale_N=(10, 30, 50), scale_nd=(0, 8), scale_batch=64,
     scale_steps=50, profile_batch=256, mem_samples=8192, mem_steps=5, peak_n=1024, repeats=1,
     throughput_configs=((10, "float64"), (30, "float64"), (30, "float32")),
+    latency_N=(30,), compare_N=(10,),  # quick: fewer compiles (room for the constrained step)
 )
 QUICK_BATCHES_F32 = (64,)  # quick mode: float32 throughput at one batch only
 DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
@@ -275,7 +282,7 @@ def latency_section(plan, bar) -> list[dict]:
     """Compile time and per-call latency of ``jax.jit(ctrl.step)``, timed inside a real-time
     style closed loop (the compiled step, then a jitted RK4 plant sample, from Python)."""
     rows = []
-    for N in (10, 30):
+    for N in plan["latency_N"]:
         for dname, dt in DTYPES.items():
             sc = Scenario(N=N, steps=plan["latency_calls"])
             loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
@@ -323,7 +330,7 @@ def compare_section(plan, bar) -> list[dict]:
     (float64, 1e-8), then the three timed on the same work."""
     rows = []
     nr.limit_blas_threads(1)
-    for N in (10, 30):
+    for N in plan["compare_N"]:
         sc = Scenario(N=N, steps=plan["eq_steps"])
         loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
         key = jax.random.PRNGKey(0)
@@ -660,6 +667,8 @@ def render_markdown(res: dict) -> str:
            _table(["N"] + list(next(iter(res["flops"].values()))["terms"]) + [
                "total", "essential", "executed under vmap"], fl_rows)]
     md += ["", FLOP_NOTES]
+    if "constrained" in res:
+        md += ["", bc.render_markdown(res["constrained"], level=2)]
     md += ["", f"## Profile of one control step under vmap (float64, N = 30, batch "
            f"{res['profile'][0]['batch']})", "", _table(
                ["component", "µs/sample (wall)", "µs/sample (CPU)", "share of step (CPU)"],
@@ -747,7 +756,8 @@ def main(out=None, quick: bool = False) -> dict:
            "machine": machine_info()}
     n_thr = sum(len(QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
                 for _, d in plan["throughput_configs"])
-    total = 1 + 4 + 2 + n_thr + 9 + len(plan["scale_N"]) + len(plan["scale_nd"]) + 1
+    total = (1 + 2 * len(plan["latency_N"]) + len(plan["compare_N"]) + n_thr + 9
+             + len(plan["scale_N"]) + len(plan["scale_nd"]) + 1 + 1)
     with tqdm(total=total, desc="npgmv bench", file=sys.stderr, dynamic_ncols=True) as bar:
         bar.set_postfix_str("peak")
         res["peak"] = peak_matmul(plan["peak_n"])
@@ -758,6 +768,9 @@ def main(out=None, quick: bool = False) -> dict:
         res["compare"] = compare_section(plan, bar)
         bar.set_postfix_str("throughput")
         res["throughput"] = throughput_section(plan, bar, quick)
+        bar.set_postfix_str("constrained step")
+        res["constrained"] = bc.run(quick=quick)
+        bar.update(1)
         bar.set_postfix_str("profile")
         res["profile"] = profile_section(plan, bar)
         bar.set_postfix_str("scaling")
@@ -772,6 +785,9 @@ def main(out=None, quick: bool = False) -> dict:
     md = render_markdown(res)
     (out / "bench.json").write_text(json.dumps(res, indent=2, default=float))
     (out / "bench.md").write_text(md)
+    (out / "bench_constrained.json").write_text(json.dumps(res["constrained"], indent=2,
+                                                           default=float))
+    (out / "bench_constrained.md").write_text(bc.render_markdown(res["constrained"]))
     plot_scaling(res, out / "scaling.png")
     print(md)
     return res

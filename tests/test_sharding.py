@@ -1,10 +1,13 @@
 """Sharded Monte-Carlo rollouts (npgmv_jax/sharding.py) equal the unsharded batched rollout.
 
 Four host-platform CPU devices need ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before
-jax is imported, so the multi-device checks run in a subprocess. Tolerance: 1e-12 absolute (the
-same per-sample computation, only its placement differs). A two-process run through
+jax is imported, so the multi-device checks run in a subprocess: one Python process checks a
+sample count divisible by the device count (8) and one that is not (6, padded to 8), with two
+compiles in all (the unsharded reference at 8 samples, whose first 6 rows are the reference for
+6, and the sharded function, whose padded shape is 8 in both cases). Tolerance: 1e-12 absolute
+(the same per-sample computation, only its placement differs). A two-process run through
 ``jax.distributed`` (coordinator on localhost, two CPU devices per process) checks the multi-host
-path the same way.
+path the same way (``slow``).
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from npgmv_jax.sharding import _leaf_axes, pad_samples, padded_size, sample_mesh
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Shared by the subprocesses: a small batched arm rollout (N = 4, 15 steps, perturbed plants).
+# Shared by the subprocesses: a small batched arm rollout (N = 2, 6 steps, perturbed plants).
+# inputs(n) are the first n of 8 samples, so a reference for 8 samples covers every n <= 8.
 SETUP = textwrap.dedent("""
     import dataclasses, json, sys
     import jax
@@ -35,15 +39,15 @@ SETUP = textwrap.dedent("""
     from npgmv_jax.closed_loop import batched
     from npgmv_jax.sharding import sample_mesh, sharded_batched, device_count_summary
 
-    sc = Scenario(N=4, k=1, steps=15, v_std=1e-3, w_std=0.2)
+    sc = Scenario(N=2, k=1, steps=6, substeps=1, v_std=1e-3, w_std=0.2)
     loop, ctrl, cparams, sim, ref = jax_setup(sc)
     loop = dataclasses.replace(loop, record="full")
     axes = (jax.tree_util.tree_map(lambda _: None, sim)._replace(theta=0, x_init=0), None, None,
             None)
 
-    def inputs(n):
-        th = perturbed_thetas(n, seed=n)
-        x0 = np.tile(np.asarray(sim.x_init), (n, 1)) * np.linspace(0.5, 1.5, n)[:, None]
+    def inputs(n, n_all=8):
+        th = jax.tree_util.tree_map(lambda a: a[:n], perturbed_thetas(n_all, seed=n_all))
+        x0 = np.tile(np.asarray(sim.x_init), (n, 1)) * np.linspace(0.5, 1.5, n_all)[:n, None]
         return (sim._replace(theta=th, x_init=x0), cparams, ref, jax.random.PRNGKey(1))
 
     def max_diff(a, b):
@@ -59,22 +63,25 @@ SETUP = textwrap.dedent("""
 """)
 
 SINGLE_HOST = SETUP + textwrap.dedent("""
+    from npgmv_jax.sharding import gather_samples
     mesh = sample_mesh()
-    f_sh = sharded_batched(loop.rollout, axes, mesh)
-    f_un = batched(loop.rollout, axes)
+    f_sh = sharded_batched(loop.rollout, axes, mesh, gather=False)
+    un_all = jax.tree_util.tree_map(np.asarray, batched(loop.rollout, axes)(*inputs(8)))
     report = {"devices": device_count_summary(mesh), "cases": {}}
-    for n in (8, 6, 3):
-        args = inputs(n)
-        un = f_un(*args)
-        sh = f_sh(*args)
-        out_sh, n_back = sharded_batched(loop.rollout, axes, mesh, gather=False)(*args)
-        spec = str(jax.tree_util.tree_leaves(out_sh)[0].sharding.spec)
+    for n in (8, 6):
+        out_sh, n_back = f_sh(*inputs(n))
+        sh = gather_samples(out_sh, n_back)
+        un = jax.tree_util.tree_map(lambda a: a[:n], un_all)
+        full = jax.tree_util.tree_map(np.asarray, out_sh)
+        pad = jax.tree_util.tree_map(lambda a: a[n:], full)
+        last = jax.tree_util.tree_map(lambda a: np.broadcast_to(a[n - 1:n], a[n:].shape), full)
+        leaf = jax.tree_util.tree_leaves(out_sh)[0]
         report["cases"][n] = {
             "max_diff": max_diff(un, sh), "n_back": int(n_back),
             "rows": int(np.asarray(sh.trajectory.u).shape[0]),
-            "padded_rows": int(jax.tree_util.tree_leaves(out_sh)[0].shape[0]),
-            "n_shards": len(jax.tree_util.tree_leaves(out_sh)[0].addressable_shards),
-            "spec": spec, "diverged": bool(np.any(np.asarray(sh.metrics.diverged))),
+            "padded_rows": int(leaf.shape[0]), "pad_diff": max_diff(pad, last),
+            "n_shards": len(leaf.addressable_shards), "spec": str(leaf.sharding.spec),
+            "diverged": bool(np.any(np.asarray(sh.metrics.diverged))),
             "u_spread": float(np.ptp(np.asarray(sh.metrics.u_std)[:, 0])),
         }
     print("RESULT " + json.dumps(report))
@@ -88,11 +95,13 @@ MULTI_HOST = textwrap.dedent("""
     mesh = sample_mesh()
     args = inputs(6)
     sh = sharded_batched(loop.rollout, axes, mesh)(*args)
-    local = sample_mesh(jax.local_devices())
-    un = sharded_batched(loop.rollout, axes, local)(*args)
-    print("RESULT " + json.dumps({"devices": device_count_summary(mesh),
-                                  "rows": int(np.asarray(sh.trajectory.u).shape[0]),
-                                  "max_diff": max_diff(un, sh)}))
+    report = {"devices": device_count_summary(mesh),
+              "rows": int(np.asarray(sh.trajectory.u).shape[0])}
+    if jax.process_index() == 0:  # the unsharded reference, on this process's first device
+        dev = jax.local_devices()[0]
+        un = batched(loop.rollout, axes)(*jax.device_put(args, dev))
+        report["max_diff"] = max_diff(jax.tree_util.tree_map(np.asarray, un), sh)
+    print("RESULT " + json.dumps(report))
 """)
 
 
@@ -111,16 +120,20 @@ def _result(stdout: str) -> dict:
 
 
 def test_sharded_equals_unsharded_on_4_devices():
+    """8 samples (a multiple of 4) and 6 (padded to 8 by repeating the last sample) on four
+    devices equal the unsharded ``batched`` rollout; the padding is dropped."""
     proc = subprocess.run([sys.executable, "-c", SINGLE_HOST], env=_env(4), cwd=ROOT,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     rep = _result(proc.stdout)
     assert rep["devices"] == {"devices": 4, "processes": 1, "local_devices": 4}
+    assert sorted(int(n) for n in rep["cases"]) == [6, 8]
     for n, case in rep["cases"].items():
         n = int(n)
         assert case["max_diff"] <= 1e-12, (n, case)
         assert case["rows"] == n and case["n_back"] == n  # padding dropped
-        assert case["padded_rows"] == padded_size(n, 4)  # 8 -> 8, 6 -> 8, 3 -> 4
+        assert case["padded_rows"] == padded_size(n, 4) == 8
+        assert case["pad_diff"] <= 1e-12, (n, case)  # padding rows = the last sample's results
         assert case["n_shards"] == 4 and "samples" in case["spec"]
         assert not case["diverged"] and case["u_spread"] > 0.0  # samples really differ
 
@@ -133,8 +146,9 @@ def _free_port() -> int:
 
 @pytest.mark.slow
 def test_two_processes_via_jax_distributed():
-    """Two processes x two CPU devices: the global 4-device sharded rollout equals each process's
-    own 2-device run, and every process gets all 6 samples back."""
+    """Two processes x two CPU devices: the global 4-device sharded rollout of 6 samples (padded
+    to 8) equals the unsharded batched rollout (computed by process 0 only, one compile fewer),
+    and every process gets all 6 samples back."""
     coord = f"127.0.0.1:{_free_port()}"
     procs = [subprocess.Popen([sys.executable, "-c", MULTI_HOST, coord, str(i)], env=_env(2),
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -148,12 +162,13 @@ def test_two_processes_via_jax_distributed():
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    for rc, out, err in outs:
+    for i, (rc, out, err) in enumerate(outs):
         assert rc == 0, err[-4000:]
         rep = _result(out)
         assert rep["devices"] == {"devices": 4, "processes": 2, "local_devices": 2}
         assert rep["rows"] == 6
-        assert rep["max_diff"] <= 1e-12, rep
+        if i == 0:
+            assert rep["max_diff"] <= 1e-12, rep
 
 
 # ------------------------------------------------------------------ in-process unit tests

@@ -1,0 +1,404 @@
+"""Batched constrained NPGMV control-step throughput beside the unconstrained step (robot arm).
+
+The two controllers are the study's ``npgmv`` and ``npgmv_constrained`` from
+``configs/robot_arm.yaml`` (N = 40, profile ``[[1, 5], [4, 9]]`` = 14 moves, torque rate limit
+±15 N m per sample in the constrained one's QP), built by ``experiments.robot_arm.build_npgmv``,
+float64. They differ only in the limits, so the unconstrained step is the constrained step minus
+the QP.
+
+Inputs: controller states, observations and reference windows recorded along nominal closed
+loops of the study's scenario (the constrained controller, actuator rate limit at the plant
+input, the controller told the limited torque; ``SEEDS`` noise seeds of the full
+``scenario.duration``, driven from Python by the compiled unbatched step). The recorded pool
+therefore holds the realistic share of samples where the rate limit binds, which is reported
+(``qp_iterations > 0``: the special-form solution broke a rate row of the plan and the QP was
+solved). Batches are drawn from the pool by a fixed permutation.
+
+Timed, side by side in one run (each repeat times every case once, in turn, a short case called
+back to back for about 20 ms; median over repeats):
+
+- ``jax.jit(jax.vmap(ctrl.step))`` over B different (state, observation, reference window)
+  triples for B = 1, 64, 1024, both controllers, the shared params unbatched. Batch 1 is a state
+  where the rate limit binds. Under ``vmap`` the ``lax.cond`` that skips the QP when the
+  special-form solution is feasible becomes a select of both branches, and the QP's
+  ``lax.while_loop`` runs until the slowest lane has converged: every lane pays for the QP.
+- ``jax.jit(ctrl.step)`` without ``vmap`` on one state (latency): the constrained step on a
+  state where the limit binds and on one where it does not (there the ``lax.cond`` skips the QP),
+  and the unconstrained step.
+
+Checks on every timed batch (raise ``RuntimeError``): where the QP was not needed the
+constrained control equals the unconstrained one to 1e-10 N m; the QP ran wherever the
+unconstrained first move breaks the rate limit; every QP status is 0 (solved); the hard-row
+violation is at most 1e-8 and the applied rate at most the limit + 1e-8.
+
+Quick mode (``npgmv bench --quick``) takes fewer repeats only; the run is compile-bound
+(8 compiles of the N = 40 step, about 40 s on two CPU cores).
+
+Outputs in ``out`` (default ``bench_out/``): ``bench_constrained.json`` and
+``bench_constrained.md`` (printed).
+
+    python -m benchmarks.bench_constrained [--out DIR] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_arm.yaml"
+NAMES = ("npgmv_constrained", "npgmv")  # constrained first
+BATCHES = (1, 64, 1024)
+SEEDS = 2  # noise seeds of the recorded closed loops (pool = SEEDS x steps states)
+FULL = dict(repeats=15, latency_calls=200)
+QUICK = dict(repeats=5, latency_calls=50)
+EQ_TOL = 1e-10  # constrained == unconstrained where no limit is active [N m]
+VIOL_TOL = 1e-8  # hard-row violation accepted at a QP solution [N m]
+
+
+def _compile(fn, *args):
+    """``(compiled, seconds)``: trace, lower and compile ``jax.jit(fn)`` for ``args``."""
+    t = time.perf_counter()
+    comp = jax.jit(fn).lower(*args).compile()
+    return comp, time.perf_counter() - t
+
+
+def setup(config_path=CONFIG):
+    """Both controllers, their params, the scenario and the reference (float64)."""
+    from experiments.config import load_config
+    from experiments.robot_arm import arm_theta, build_npgmv, reference_signal
+
+    config = load_config(config_path)
+    if config.precision != "float64":
+        raise ValueError(f"precision: expected float64 in {config_path}, got {config.precision!r}")
+    scn = config.scenario
+    theta = arm_theta(config.plant.params, jnp.float64)
+    built = {}
+    for name in NAMES:
+        ctrl, params, _ = build_npgmv(config.controllers[name], scn, theta)
+        built[name] = (ctrl, params)
+    c_con = built["npgmv_constrained"][0]
+    if c_con.constraints is None:
+        raise ValueError("controllers.npgmv_constrained: expected finite limits, got none")
+    if built["npgmv"][0].constraints is not None:
+        raise ValueError("controllers.npgmv: expected no limits, got some")
+    steps = int(round(scn.duration / scn.Ts))
+    L = max(c.preview_length for c, _ in built.values())
+    ref = jnp.asarray(reference_signal(scn, steps + L + 1), jnp.float64)
+    return config, theta, built, ref, steps
+
+
+def record_states(config, theta, ctrl, params, ref, steps, step_c, seeds=SEEDS):
+    """Controller inputs along nominal closed loops of the study's scenario (``seeds`` noise
+    seeds), driven from Python with the compiled unbatched step ``step_c`` (the one timed for
+    latency: no extra compile of a ``lax.scan`` rollout).
+
+    Returns ``((states, observations, windows), qp_iterations, seconds)``, leading axis
+    ``seeds * steps`` (the inputs of each step, before it ran).
+    """
+    from experiments.robot_arm import _sim_for
+    from npgmv_jax.control import preview_window
+    from npgmv_jax.plants.arm import arm_plant
+    from npgmv_jax.simulate import plant_step
+
+    scn = config.scenario
+    plant = arm_plant()
+    sim = _sim_for(scn, theta, limited=True)
+    inform = scn.actuator.inform_controller
+    Lp, m, D = ctrl.preview_length, plant.m, scn.io_delay
+    dt = sim.x_init.dtype
+
+    def observe(x, t, k_v):
+        zm = plant.output(x, sim.theta) + sim.v_std * jax.random.normal(
+            jax.random.fold_in(k_v, t), (plant.ny,), dt)
+        return zm, preview_window(ref, t, Lp)
+
+    @jax.jit
+    def advance(c, u_cmd, cs, t, key):
+        """Actuator limits, anti-windup, io delay, RK4 plant, disturbance; next inputs."""
+        k_w, k_v, _ = jax.random.split(key, 3)
+        u = jnp.clip(u_cmd, c["u"] - sim.du_max, c["u"] + sim.du_max)
+        u = jnp.clip(u, sim.u_min, sim.u_max)
+        if inform:
+            cs = ctrl.correct_applied(params, cs, u)
+        if D:
+            u_plant, dbuf = c["dbuf"][0], jnp.concatenate([c["dbuf"][1:], u[None]])
+        else:
+            u_plant, dbuf = u, c["dbuf"]
+        x = plant_step(plant, sim.theta, c["x"], u_plant, c["w"] + sim.w_const, scn.Ts,
+                       scn.substeps)
+        a = sim.w_pole
+        w = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * jax.random.normal(
+            jax.random.fold_in(k_w, t), (plant.nw,), dt)
+        return dict(x=x, w=w, u=u, dbuf=dbuf), cs, observe(x, t + 1, k_v)
+
+    t0 = time.perf_counter()
+    rec, its = [], []
+    for key in jax.random.split(jax.random.PRNGKey(config.seed), seeds):
+        _, k_v, k_0 = jax.random.split(key, 3)
+        c = dict(x=sim.x_init, w=sim.w_std * jax.random.normal(k_0, (plant.nw,), dt),
+                 u=jnp.zeros(m, dt), dbuf=jnp.zeros((D, m), dt))
+        cs = ctrl.init(params)
+        zm, rp = jax.jit(observe)(sim.x_init, 0, k_v)
+        for t in range(steps):
+            rec.append(jax.device_get((cs, zm, rp)))
+            u_cmd, cs, d = step_c(params, cs, zm, rp)
+            its.append(d.qp_iterations)
+            c, cs, (zm, rp) = advance(c, u_cmd, cs, t, key)
+        x_end = np.asarray(c["x"])
+        if not np.all(np.isfinite(x_end)) or np.max(np.abs(x_end[:2])) > 3:
+            raise RuntimeError(f"the recorded closed loop diverged: final state {x_end}")
+    pool = jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *rec)
+    return pool, np.asarray(jax.device_get(its)), time.perf_counter() - t0
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[np.asarray(idx)], tree)
+
+
+def _timed_side_by_side(cases: dict, repeats: int, min_s: float = 0.02) -> dict:
+    """Median / min wall seconds per call of each compiled ``(fn, args)``. Every repeat runs all
+    cases in turn; a case whose call is shorter than ``min_s`` is called back to back enough
+    times to last about ``min_s`` per repeat (the mean per call is recorded)."""
+    inner = {}
+    for k, (fn, args) in cases.items():
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        inner[k] = max(1, int(min_s / max(time.perf_counter() - t, 1e-6)))
+    times = {k: [] for k in cases}
+    for _ in range(repeats):
+        for k, (fn, args) in cases.items():
+            t = time.perf_counter()
+            for _ in range(inner[k]):
+                out = fn(*args)
+            jax.block_until_ready(out)
+            times[k].append((time.perf_counter() - t) / inner[k])
+    return {k: (float(np.median(v)), float(np.min(v))) for k, v in times.items()}
+
+
+def _problem_stats(u_con, u_unc, diag, u_prev, du_max) -> dict:
+    """Share of problems needing the QP, iterations, statuses and the equality checks."""
+    its = np.asarray(diag.qp_iterations)
+    status = np.asarray(diag.qp_status)
+    viol = np.asarray(diag.max_violation)
+    u_con, u_unc, u_prev = (np.asarray(a) for a in (u_con, u_unc, u_prev))
+    active = its > 0
+    unc_breaks = np.any(np.abs(u_unc - u_prev) > du_max + VIOL_TOL, axis=-1)
+    inactive_diff = float(np.max(np.abs(u_con - u_unc)[~active])) if np.any(~active) else 0.0
+    a_its = its[active]
+    vals, counts = np.unique(status, return_counts=True)
+    return {
+        "problems": int(its.size), "qp_needed": int(active.sum()),
+        "qp_needed_share": float(active.mean()),
+        "unconstrained_first_move_breaks_limit": int(unc_breaks.sum()),
+        # the QP must run wherever the unconstrained first move breaks the limit (it may also
+        # run where only a later move of the plan does)
+        "qp_needed_where_first_move_breaks": bool(np.all(active[unc_breaks])),
+        "qp_iterations_mean_active": float(a_its.mean()) if a_its.size else 0.0,
+        "qp_iterations_max": int(its.max()) if its.size else 0,
+        "qp_status_counts": {str(int(v)): int(c) for v, c in zip(vals, counts, strict=True)},
+        "max_hard_violation": float(viol.max()),
+        "max_abs_u_diff_inactive": inactive_diff,
+        "max_abs_u_diff_active": (float(np.max(np.abs(u_con - u_unc)[active]))
+                                  if np.any(active) else 0.0),
+        "max_rate_constrained": float(np.max(np.abs(u_con - u_prev))),
+    }
+
+
+def _check(stats: dict, where: str, du_max: float):
+    errs = []
+    if stats["max_abs_u_diff_inactive"] > EQ_TOL:
+        errs.append(f"constrained != unconstrained where no limit is active: max |du| "
+                    f"{stats['max_abs_u_diff_inactive']:.2e} > {EQ_TOL}")
+    if not stats["qp_needed_where_first_move_breaks"]:
+        errs.append("the QP was skipped on a problem whose unconstrained move breaks the limit")
+    if set(stats["qp_status_counts"]) - {"0"}:
+        errs.append(f"QP statuses other than 0 (solved): {stats['qp_status_counts']}")
+    if stats["max_hard_violation"] > VIOL_TOL:
+        errs.append(f"hard-row violation {stats['max_hard_violation']:.2e} > {VIOL_TOL}")
+    if stats["max_rate_constrained"] > du_max + VIOL_TOL:
+        errs.append(f"constrained torque rate {stats['max_rate_constrained']:.6f} > {du_max}")
+    if errs:
+        raise RuntimeError(f"bench_constrained ({where}): " + "; ".join(errs))
+
+
+def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None) -> dict:
+    """Measure; returns the results dictionary (see the module docstring)."""
+    jax.config.update("jax_enable_x64", True)
+    plan = QUICK if quick else FULL
+    note = progress or (lambda s: None)
+    t_start = time.perf_counter()
+    config, theta, built, ref, steps = setup(config_path)
+    from benchmarks.numpy_ref import limit_blas_threads
+
+    limit_blas_threads(1)  # as in ``npgmv bench`` (jaxlib's CPU LAPACK kernels use SciPy's)
+    (c_con, p_con), (c_unc, p_unc) = built["npgmv_constrained"], built["npgmv"]
+    du_max = float(np.max(np.asarray(c_con.constraints.du_max)))
+    # the unbatched steps first: the constrained one also drives the recorded closed loops
+    unbatched = {}
+    init_args = (c_con.init(p_con), jnp.zeros(2), ref[: c_con.preview_length])
+    for key, ctrl, params in (("constrained", c_con, p_con), ("unconstrained", c_unc, p_unc)):
+        note(f"compile unbatched {key}")
+        unbatched[key] = _compile(ctrl.step, params, *init_args)
+    note("record states")
+    pool, pool_its, rec_s = record_states(config, theta, c_con, p_con, ref, steps,
+                                          unbatched["constrained"][0])
+    P = int(pool_its.shape[0])
+    active = pool_its > 0  # the QP was needed (recorded along the loops)
+    if not active.any() or active.all():
+        raise RuntimeError(f"pool: expected both active and inactive problems, got "
+                           f"{int(active.sum())} of {P} active")
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(P)
+    i_active = int(perm[np.argmax(active[perm])])
+    i_inactive = int(perm[np.argmax(~active[perm])])
+    pool_stats = {"qp_needed": int(active.sum()), "qp_needed_share": float(active.mean()),
+                  "qp_iterations_mean_active": float(pool_its[active].mean()),
+                  "qp_iterations_max": int(pool_its.max())}
+
+    def vstep(ctrl):
+        return jax.vmap(ctrl.step, in_axes=(None, 0, 0, 0))
+
+    rows, cases, meta = [], {}, {}
+    for B in batches:
+        if B > P:
+            raise ValueError(f"batches: expected <= pool size {P}, got {B}")
+        idx = [i_active] if B == 1 else perm[:B]
+        args = _take(pool, idx)
+        for name, ctrl, params in (("constrained", c_con, p_con), ("unconstrained", c_unc, p_unc)):
+            note(f"compile B={B} {name}")
+            comp, t_c = _compile(vstep(ctrl), params, *args)
+            out = jax.block_until_ready(comp(params, *args))
+            cases[(B, name)] = (comp, (params, *args))
+            meta[(B, name)] = (t_c, out)
+        (uc, _, dc), (uu, _, _) = meta[(B, "constrained")][1], meta[(B, "unconstrained")][1]
+        st = _problem_stats(uc, uu, dc, args[0].u_prev, du_max)
+        _check(st, f"batch {B}", du_max)
+        rows.append({"batch": B, "vmapped": True, "problems": st,
+                     "compile_s": {n: meta[(B, n)][0] for n in ("constrained", "unconstrained")}})
+
+    # unbatched latency: constrained on an active / an inactive state, unconstrained
+    lat_cases = {}
+    for label, key, params, i in (("constrained, limit active", "constrained", p_con, i_active),
+                                  ("constrained, no limit active", "constrained", p_con,
+                                   i_inactive),
+                                  ("unconstrained", "unconstrained", p_unc, i_active)):
+        args = _take(pool, i)
+        comp, t_c = unbatched[key]
+        _, _, d = jax.block_until_ready(comp(params, *args))
+        lat_cases[label] = (comp, (params, *args), t_c, int(d.qp_iterations), int(d.qp_status))
+
+    note("time")
+    timed = _timed_side_by_side(cases, plan["repeats"])
+    for r in rows:
+        B = r["batch"]
+        for n in ("constrained", "unconstrained"):
+            med, best = timed[(B, n)]
+            r[n] = {"median_s": med, "min_s": best, "steps_per_s": B / med,
+                    "steps_per_s_best": B / best}
+        r["ratio_unconstrained_over_constrained"] = (r["unconstrained"]["steps_per_s"]
+                                                     / r["constrained"]["steps_per_s"])
+    lat_timed = _timed_side_by_side({k: v[:2] for k, v in lat_cases.items()},
+                                    plan["latency_calls"], min_s=0.0)
+    latency = [{"case": k, "median_us": lat_timed[k][0] * 1e6, "min_us": lat_timed[k][1] * 1e6,
+                "compile_s": v[2], "qp_iterations": v[3], "qp_status": v[4]}
+               for k, v in lat_cases.items()]
+    return {
+        "quick": bool(quick), "plan": dict(plan), "config": str(config_path),
+        "controllers": {"horizon": c_con.horizon, "delay": c_con.delay, "profile":
+                        [list(p) for p in c_con.profile], "moves": int(c_con.nv),
+                        "inputs": int(c_con.model.m),
+                        "rate_limit": du_max, "qp_options": dict(
+                            config.controllers["npgmv_constrained"].qp)},
+        "dtype": "float64",
+        "pool": {"seeds": SEEDS, "steps": steps, "size": P, "record_s": rec_s, **pool_stats},
+        "batched": rows, "unbatched": latency,
+        "machine": {"platform": platform.platform(), "backend": jax.default_backend(),
+                    "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+                    "jax": jax.__version__, "loadavg": list(os.getloadavg())},
+        "total_s": time.perf_counter() - t_start,
+    }
+
+
+def _f(x, nd=0):
+    return f"{x:,.{nd}f}"
+
+
+def render_markdown(res: dict, level: int = 1) -> str:
+    h = "#" * level
+    c, pool = res["controllers"], res["pool"]
+    probs = [r["problems"] for r in res["batched"]]
+    md = [f"{h} Constrained vs unconstrained NPGMV control step, batched (float64)", "",
+          f"Robot-arm controllers of `{Path(res['config']).name}`: N = {c['horizon']}, k = "
+          f"{c['delay']}, profile {c['profile']} ({c['moves']} moves x {c['inputs']} joints), "
+          f"torque rate limit "
+          f"±{c['rate_limit']:g} N m per sample in the QP (iters {c['qp_options'].get('iters')}, "
+          f"tol {c['qp_options'].get('tol')}). Inputs: states of {pool['seeds']} nominal closed "
+          f"loops x {pool['steps']} steps ({pool['size']} problems); the QP was needed on "
+          f"{pool['qp_needed']} ({100 * pool['qp_needed_share']:.1f}%) of them (mean "
+          f"{pool['qp_iterations_mean_active']:.1f}, max {pool['qp_iterations_max']} "
+          f"interior-point iterations). Median of {res['plan']['repeats']} repeats, "
+          f"all cases timed in turn; `{res['machine']['backend']}`, "
+          f"{res['machine']['cpu_count']} CPUs, load {res['machine']['loadavg'][0]:.1f}.", "",
+          "| batch | constrained steps/s | unconstrained steps/s | unconstrained / constrained "
+          "| QP needed | unconstrained first move > limit | QP iters mean / max | QP status "
+          "| compile s (con / unc) |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["batched"]:
+        p = r["problems"]
+        stat = ", ".join(f"{k}: {v}" for k, v in p["qp_status_counts"].items())
+        md.append(f"| {r['batch']} | {_f(r['constrained']['steps_per_s'])} | "
+                  f"{_f(r['unconstrained']['steps_per_s'])} | "
+                  f"{r['ratio_unconstrained_over_constrained']:.1f} | {p['qp_needed']} / "
+                  f"{p['problems']} ({100 * p['qp_needed_share']:.0f}%) | "
+                  f"{p['unconstrained_first_move_breaks_limit']} | "
+                  f"{p['qp_iterations_mean_active']:.1f} / {p['qp_iterations_max']} | {stat} | "
+                  f"{r['compile_s']['constrained']:.1f} / {r['compile_s']['unconstrained']:.1f} |")
+    md += ["", "`jax.jit(jax.vmap(ctrl.step))` over different (state, observation, reference "
+           "window) triples; batch 1 is a problem where the limit binds. Under `vmap` the "
+           "`lax.cond` that skips the QP becomes a select (both branches run) and the QP's "
+           "`while_loop` runs until the slowest lane converges, so every lane pays for the QP; "
+           "the QP iterations are those of the lanes that needed it. QP status 0 = solved (or not "
+           "needed). `QP needed`: the special-form solution broke a rate row somewhere in the "
+           "plan; `first move > limit`: the unconstrained controller's applied move would.", "",
+           f"Checks (every batch): constrained == unconstrained to {EQ_TOL:g} N m where no "
+           f"limit is active (max |Δu| {max(p['max_abs_u_diff_inactive'] for p in probs):.1e}; "
+           f"where one is: up to {max(p['max_abs_u_diff_active'] for p in probs):.1f} N m), the "
+           f"QP run wherever the unconstrained first move breaks the limit, max hard violation "
+           f"{max(p['max_hard_violation'] for p in probs):.1e}, max constrained rate "
+           f"{max(p['max_rate_constrained'] for p in probs):.6f} N m per sample.", "",
+           "| unbatched `jax.jit(ctrl.step)` | median µs | min µs | QP iterations | compile s |",
+           "|---|---|---|---|---|"]
+    for r in res["unbatched"]:
+        md.append(f"| {r['case']} | {_f(r['median_us'])} | {_f(r['min_us'])} | "
+                  f"{r['qp_iterations']} | {r['compile_s']:.1f} |")
+    md.append("")
+    return "\n".join(md)
+
+
+def main(out=None, quick: bool = False, echo: bool = True) -> dict:
+    """Run the benchmark; write ``bench_constrained.json`` and ``bench_constrained.md``."""
+    out = Path(out or "bench_out")
+    out.mkdir(parents=True, exist_ok=True)
+    res = run(quick=quick)
+    md = render_markdown(res)
+    (out / "bench_constrained.json").write_text(json.dumps(res, indent=2, default=float))
+    (out / "bench_constrained.md").write_text(md)
+    if echo:
+        print(md)
+    return res
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=None, help="output folder (default bench_out/)")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats")
+    a = ap.parse_args()
+    main(a.out, a.quick)
