@@ -117,7 +117,8 @@ def record_states(config, theta, ctrl, params, ref, steps, step_c, seeds=SEEDS):
 
     def observe(x, t, k_v):
         zm = plant.output(x, sim.theta) + sim.v_std * jax.random.normal(
-            jax.random.fold_in(k_v, t), (plant.ny,), dt)
+            jax.random.fold_in(k_v, t), (plant.ny,), dt
+        )
         return zm, preview_window(ref, t, Lp)
 
     @jax.jit
@@ -132,19 +133,25 @@ def record_states(config, theta, ctrl, params, ref, steps, step_c, seeds=SEEDS):
             u_plant, dbuf = c["dbuf"][0], jnp.concatenate([c["dbuf"][1:], u[None]])
         else:
             u_plant, dbuf = u, c["dbuf"]
-        x = plant_step(plant, sim.theta, c["x"], u_plant, c["w"] + sim.w_const, scn.Ts,
-                       scn.substeps)
+        x = plant_step(
+            plant, sim.theta, c["x"], u_plant, c["w"] + sim.w_const, scn.Ts, scn.substeps
+        )
         a = sim.w_pole
         w = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * jax.random.normal(
-            jax.random.fold_in(k_w, t), (plant.nw,), dt)
+            jax.random.fold_in(k_w, t), (plant.nw,), dt
+        )
         return dict(x=x, w=w, u=u, dbuf=dbuf), cs, observe(x, t + 1, k_v)
 
     t0 = time.perf_counter()
     rec, its = [], []
     for key in jax.random.split(jax.random.PRNGKey(config.seed), seeds):
         _, k_v, k_0 = jax.random.split(key, 3)
-        c = dict(x=sim.x_init, w=sim.w_std * jax.random.normal(k_0, (plant.nw,), dt),
-                 u=jnp.zeros(m, dt), dbuf=jnp.zeros((D, m), dt))
+        c = dict(
+            x=sim.x_init,
+            w=sim.w_std * jax.random.normal(k_0, (plant.nw,), dt),
+            u=jnp.zeros(m, dt),
+            dbuf=jnp.zeros((D, m), dt),
+        )
         cs = ctrl.init(params)
         zm, rp = jax.jit(observe)(sim.x_init, 0, k_v)
         for t in range(steps):
@@ -195,7 +202,8 @@ def _problem_stats(u_con, u_unc, diag, u_prev, du_max) -> dict:
     a_its = its[active]
     vals, counts = np.unique(status, return_counts=True)
     return {
-        "problems": int(its.size), "qp_needed": int(active.sum()),
+        "problems": int(its.size),
+        "qp_needed": int(active.sum()),
         "qp_needed_share": float(active.mean()),
         "unconstrained_first_move_breaks_limit": int(unc_breaks.sum()),
         # the QP must run wherever the unconstrained first move breaks the limit (it may also
@@ -206,8 +214,9 @@ def _problem_stats(u_con, u_unc, diag, u_prev, du_max) -> dict:
         "qp_status_counts": {str(int(v)): int(c) for v, c in zip(vals, counts, strict=True)},
         "max_hard_violation": float(viol.max()),
         "max_abs_u_diff_inactive": inactive_diff,
-        "max_abs_u_diff_active": (float(np.max(np.abs(u_con - u_unc)[active]))
-                                  if np.any(active) else 0.0),
+        "max_abs_u_diff_active": (
+            float(np.max(np.abs(u_con - u_unc)[active])) if np.any(active) else 0.0
+        ),
         "max_rate_constrained": float(np.max(np.abs(u_con - u_prev))),
     }
 
@@ -215,8 +224,10 @@ def _problem_stats(u_con, u_unc, diag, u_prev, du_max) -> dict:
 def _check(stats: dict, where: str, du_max: float):
     errs = []
     if stats["max_abs_u_diff_inactive"] > EQ_TOL:
-        errs.append(f"constrained != unconstrained where no limit is active: max |du| "
-                    f"{stats['max_abs_u_diff_inactive']:.2e} > {EQ_TOL}")
+        errs.append(
+            f"constrained != unconstrained where no limit is active: max |du| "
+            f"{stats['max_abs_u_diff_inactive']:.2e} > {EQ_TOL}"
+        )
     if not stats["qp_needed_where_first_move_breaks"]:
         errs.append("the QP was skipped on a problem whose unconstrained move breaks the limit")
     if set(stats["qp_status_counts"]) - {"0"}:
@@ -248,20 +259,26 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         note(f"compile unbatched {key}")
         unbatched[key] = _compile(ctrl.step, params, *init_args)
     note("record states")
-    pool, pool_its, rec_s = record_states(config, theta, c_con, p_con, ref, steps,
-                                          unbatched["constrained"][0])
+    pool, pool_its, rec_s = record_states(
+        config, theta, c_con, p_con, ref, steps, unbatched["constrained"][0]
+    )
     P = int(pool_its.shape[0])
     active = pool_its > 0  # the QP was needed (recorded along the loops)
     if not active.any() or active.all():
-        raise RuntimeError(f"pool: expected both active and inactive problems, got "
-                           f"{int(active.sum())} of {P} active")
+        raise RuntimeError(
+            f"pool: expected both active and inactive problems, got "
+            f"{int(active.sum())} of {P} active"
+        )
     rng = np.random.default_rng(0)
     perm = rng.permutation(P)
     i_active = int(perm[np.argmax(active[perm])])
     i_inactive = int(perm[np.argmax(~active[perm])])
-    pool_stats = {"qp_needed": int(active.sum()), "qp_needed_share": float(active.mean()),
-                  "qp_iterations_mean_active": float(pool_its[active].mean()),
-                  "qp_iterations_max": int(pool_its.max())}
+    pool_stats = {
+        "qp_needed": int(active.sum()),
+        "qp_needed_share": float(active.mean()),
+        "qp_iterations_mean_active": float(pool_its[active].mean()),
+        "qp_iterations_max": int(pool_its.max()),
+    }
 
     def vstep(ctrl):
         return jax.vmap(ctrl.step, in_axes=(None, 0, 0, 0))
@@ -281,15 +298,22 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         (uc, _, dc), (uu, _, _) = meta[(B, "constrained")][1], meta[(B, "unconstrained")][1]
         st = _problem_stats(uc, uu, dc, args[0].u_prev, du_max)
         _check(st, f"batch {B}", du_max)
-        rows.append({"batch": B, "vmapped": True, "problems": st,
-                     "compile_s": {n: meta[(B, n)][0] for n in ("constrained", "unconstrained")}})
+        rows.append(
+            {
+                "batch": B,
+                "vmapped": True,
+                "problems": st,
+                "compile_s": {n: meta[(B, n)][0] for n in ("constrained", "unconstrained")},
+            }
+        )
 
     # unbatched latency: constrained on an active / an inactive state, unconstrained
     lat_cases = {}
-    for label, key, params, i in (("constrained, limit active", "constrained", p_con, i_active),
-                                  ("constrained, no limit active", "constrained", p_con,
-                                   i_inactive),
-                                  ("unconstrained", "unconstrained", p_unc, i_active)):
+    for label, key, params, i in (
+        ("constrained, limit active", "constrained", p_con, i_active),
+        ("constrained, no limit active", "constrained", p_con, i_inactive),
+        ("unconstrained", "unconstrained", p_unc, i_active),
+    ):
         args = _take(pool, i)
         comp, t_c = unbatched[key]
         _, _, d = jax.block_until_ready(comp(params, *args))
@@ -301,28 +325,54 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         B = r["batch"]
         for n in ("constrained", "unconstrained"):
             med, best = timed[(B, n)]
-            r[n] = {"median_s": med, "min_s": best, "steps_per_s": B / med,
-                    "steps_per_s_best": B / best}
-        r["ratio_unconstrained_over_constrained"] = (r["unconstrained"]["steps_per_s"]
-                                                     / r["constrained"]["steps_per_s"])
-    lat_timed = _timed_side_by_side({k: v[:2] for k, v in lat_cases.items()},
-                                    plan["latency_calls"], min_s=0.0)
-    latency = [{"case": k, "median_us": lat_timed[k][0] * 1e6, "min_us": lat_timed[k][1] * 1e6,
-                "compile_s": v[2], "qp_iterations": v[3], "qp_status": v[4]}
-               for k, v in lat_cases.items()]
+            r[n] = {
+                "median_s": med,
+                "min_s": best,
+                "steps_per_s": B / med,
+                "steps_per_s_best": B / best,
+            }
+        r["ratio_unconstrained_over_constrained"] = (
+            r["unconstrained"]["steps_per_s"] / r["constrained"]["steps_per_s"]
+        )
+    lat_timed = _timed_side_by_side(
+        {k: v[:2] for k, v in lat_cases.items()}, plan["latency_calls"], min_s=0.0
+    )
+    latency = [
+        {
+            "case": k,
+            "median_us": lat_timed[k][0] * 1e6,
+            "min_us": lat_timed[k][1] * 1e6,
+            "compile_s": v[2],
+            "qp_iterations": v[3],
+            "qp_status": v[4],
+        }
+        for k, v in lat_cases.items()
+    ]
     return {
-        "quick": bool(quick), "plan": dict(plan), "config": str(config_path),
-        "controllers": {"horizon": c_con.horizon, "delay": c_con.delay, "profile":
-                        [list(p) for p in c_con.profile], "moves": int(c_con.nv),
-                        "inputs": int(c_con.model.m),
-                        "rate_limit": du_max, "qp_options": dict(
-                            config.controllers["npgmv_constrained"].qp)},
+        "quick": bool(quick),
+        "plan": dict(plan),
+        "config": str(config_path),
+        "controllers": {
+            "horizon": c_con.horizon,
+            "delay": c_con.delay,
+            "profile": [list(p) for p in c_con.profile],
+            "moves": int(c_con.nv),
+            "inputs": int(c_con.model.m),
+            "rate_limit": du_max,
+            "qp_options": dict(config.controllers["npgmv_constrained"].qp),
+        },
         "dtype": "float64",
         "pool": {"seeds": SEEDS, "steps": steps, "size": P, "record_s": rec_s, **pool_stats},
-        "batched": rows, "unbatched": latency,
-        "machine": {"platform": platform.platform(), "backend": jax.default_backend(),
-                    "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
-                    "jax": jax.__version__, "loadavg": list(os.getloadavg())},
+        "batched": rows,
+        "unbatched": latency,
+        "machine": {
+            "platform": platform.platform(),
+            "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()],
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "loadavg": list(os.getloadavg()),
+        },
         "total_s": time.perf_counter() - t_start,
     }
 
@@ -335,50 +385,63 @@ def render_markdown(res: dict, level: int = 1) -> str:
     h = "#" * level
     c, pool = res["controllers"], res["pool"]
     probs = [r["problems"] for r in res["batched"]]
-    md = [f"{h} Constrained vs unconstrained NPGMV control step, batched (float64)", "",
-          f"Robot-arm controllers of `{Path(res['config']).name}`: N = {c['horizon']}, k = "
-          f"{c['delay']}, profile {c['profile']} ({c['moves']} moves x {c['inputs']} joints), "
-          f"torque rate limit "
-          f"±{c['rate_limit']:g} N m per sample in the QP (iters {c['qp_options'].get('iters')}, "
-          f"tol {c['qp_options'].get('tol')}). Inputs: states of {pool['seeds']} nominal closed "
-          f"loops x {pool['steps']} steps ({pool['size']} problems); the QP was needed on "
-          f"{pool['qp_needed']} ({100 * pool['qp_needed_share']:.1f}%) of them (mean "
-          f"{pool['qp_iterations_mean_active']:.1f}, max {pool['qp_iterations_max']} "
-          f"interior-point iterations). Median of {res['plan']['repeats']} repeats, "
-          f"all cases timed in turn; `{res['machine']['backend']}`, "
-          f"{res['machine']['cpu_count']} CPUs, load {res['machine']['loadavg'][0]:.1f}.", "",
-          "| batch | constrained steps/s | unconstrained steps/s | unconstrained / constrained "
-          "| QP needed | unconstrained first move > limit | QP iters mean / max | QP status "
-          "| compile s (con / unc) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+    md = [
+        f"{h} Constrained vs unconstrained NPGMV control step, batched (float64)",
+        "",
+        f"Robot-arm controllers of `{Path(res['config']).name}`: N = {c['horizon']}, k = "
+        f"{c['delay']}, profile {c['profile']} ({c['moves']} moves x {c['inputs']} joints), "
+        f"torque rate limit "
+        f"±{c['rate_limit']:g} N m per sample in the QP (iters {c['qp_options'].get('iters')}, "
+        f"tol {c['qp_options'].get('tol')}). Inputs: states of {pool['seeds']} nominal closed "
+        f"loops x {pool['steps']} steps ({pool['size']} problems); the QP was needed on "
+        f"{pool['qp_needed']} ({100 * pool['qp_needed_share']:.1f}%) of them (mean "
+        f"{pool['qp_iterations_mean_active']:.1f}, max {pool['qp_iterations_max']} "
+        f"interior-point iterations). Median of {res['plan']['repeats']} repeats, "
+        f"all cases timed in turn; `{res['machine']['backend']}`, "
+        f"{res['machine']['cpu_count']} CPUs, load {res['machine']['loadavg'][0]:.1f}.",
+        "",
+        "| batch | constrained steps/s | unconstrained steps/s | unconstrained / constrained "
+        "| QP needed | unconstrained first move > limit | QP iters mean / max | QP status "
+        "| compile s (con / unc) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["batched"]:
         p = r["problems"]
         stat = ", ".join(f"{k}: {v}" for k, v in p["qp_status_counts"].items())
-        md.append(f"| {r['batch']} | {_f(r['constrained']['steps_per_s'])} | "
-                  f"{_f(r['unconstrained']['steps_per_s'])} | "
-                  f"{r['ratio_unconstrained_over_constrained']:.1f} | {p['qp_needed']} / "
-                  f"{p['problems']} ({100 * p['qp_needed_share']:.0f}%) | "
-                  f"{p['unconstrained_first_move_breaks_limit']} | "
-                  f"{p['qp_iterations_mean_active']:.1f} / {p['qp_iterations_max']} | {stat} | "
-                  f"{r['compile_s']['constrained']:.1f} / {r['compile_s']['unconstrained']:.1f} |")
-    md += ["", "`jax.jit(jax.vmap(ctrl.step))` over different (state, observation, reference "
-           "window) triples; batch 1 is a problem where the limit binds. Under `vmap` the "
-           "`lax.cond` that skips the QP becomes a select (both branches run) and the QP's "
-           "`while_loop` runs until the slowest lane converges, so every lane pays for the QP; "
-           "the QP iterations are those of the lanes that needed it. QP status 0 = solved (or not "
-           "needed). `QP needed`: the special-form solution broke a rate row somewhere in the "
-           "plan; `first move > limit`: the unconstrained controller's applied move would.", "",
-           f"Checks (every batch): constrained == unconstrained to {EQ_TOL:g} N m where no "
-           f"limit is active (max |Δu| {max(p['max_abs_u_diff_inactive'] for p in probs):.1e}; "
-           f"where one is: up to {max(p['max_abs_u_diff_active'] for p in probs):.1f} N m), the "
-           f"QP run wherever the unconstrained first move breaks the limit, max hard violation "
-           f"{max(p['max_hard_violation'] for p in probs):.1e}, max constrained rate "
-           f"{max(p['max_rate_constrained'] for p in probs):.6f} N m per sample.", "",
-           "| unbatched `jax.jit(ctrl.step)` | median µs | min µs | QP iterations | compile s |",
-           "|---|---|---|---|---|"]
+        md.append(
+            f"| {r['batch']} | {_f(r['constrained']['steps_per_s'])} | "
+            f"{_f(r['unconstrained']['steps_per_s'])} | "
+            f"{r['ratio_unconstrained_over_constrained']:.1f} | {p['qp_needed']} / "
+            f"{p['problems']} ({100 * p['qp_needed_share']:.0f}%) | "
+            f"{p['unconstrained_first_move_breaks_limit']} | "
+            f"{p['qp_iterations_mean_active']:.1f} / {p['qp_iterations_max']} | {stat} | "
+            f"{r['compile_s']['constrained']:.1f} / {r['compile_s']['unconstrained']:.1f} |"
+        )
+    md += [
+        "",
+        "`jax.jit(jax.vmap(ctrl.step))` over different (state, observation, reference "
+        "window) triples; batch 1 is a problem where the limit binds. Under `vmap` the "
+        "`lax.cond` that skips the QP becomes a select (both branches run) and the QP's "
+        "`while_loop` runs until the slowest lane converges, so every lane pays for the QP; "
+        "the QP iterations are those of the lanes that needed it. QP status 0 = solved (or not "
+        "needed). `QP needed`: the special-form solution broke a rate row somewhere in the "
+        "plan; `first move > limit`: the unconstrained controller's applied move would.",
+        "",
+        f"Checks (every batch): constrained == unconstrained to {EQ_TOL:g} N m where no "
+        f"limit is active (max |Δu| {max(p['max_abs_u_diff_inactive'] for p in probs):.1e}; "
+        f"where one is: up to {max(p['max_abs_u_diff_active'] for p in probs):.1f} N m), the "
+        f"QP run wherever the unconstrained first move breaks the limit, max hard violation "
+        f"{max(p['max_hard_violation'] for p in probs):.1e}, max constrained rate "
+        f"{max(p['max_rate_constrained'] for p in probs):.6f} N m per sample.",
+        "",
+        "| unbatched `jax.jit(ctrl.step)` | median µs | min µs | QP iterations | compile s |",
+        "|---|---|---|---|---|",
+    ]
     for r in res["unbatched"]:
-        md.append(f"| {r['case']} | {_f(r['median_us'])} | {_f(r['min_us'])} | "
-                  f"{r['qp_iterations']} | {r['compile_s']:.1f} |")
+        md.append(
+            f"| {r['case']} | {_f(r['median_us'])} | {_f(r['min_us'])} | "
+            f"{r['qp_iterations']} | {r['compile_s']:.1f} |"
+        )
     md.append("")
     return "\n".join(md)
 

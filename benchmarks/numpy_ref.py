@@ -48,12 +48,21 @@ def limit_blas_threads(n: int = 1) -> list[str]:
     try:
         with open("/proc/self/maps") as f:
             paths = (line.split()[-1] for line in f if len(line.split()) >= 6)
-            libs = sorted({p for p in paths if "openblas" in p.rsplit("/", 1)[-1].lower()
-                           and ".so" in p.rsplit("/", 1)[-1]})
+            libs = sorted(
+                {
+                    p
+                    for p in paths
+                    if "openblas" in p.rsplit("/", 1)[-1].lower() and ".so" in p.rsplit("/", 1)[-1]
+                }
+            )
     except OSError:
         return done
-    names = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-             "openblas_set_num_threads64_", "openblas_set_num_threads")
+    names = (
+        "scipy_openblas_set_num_threads64_",
+        "scipy_openblas_set_num_threads",
+        "openblas_set_num_threads64_",
+        "openblas_set_num_threads",
+    )
     for path in libs:
         try:
             lib = ctypes.CDLL(path)
@@ -75,8 +84,13 @@ def limit_blas_threads(n: int = 1) -> list[str]:
 
 def arm_coefficients(th: dict):
     """``(a1, a2, a3, a4)`` from the physical parameters (a dict of floats)."""
-    a1 = th["I1"] + th["m1"] * th["lc1"] ** 2 + th["Ie"] + th["me"] * th["lce"] ** 2 \
+    a1 = (
+        th["I1"]
+        + th["m1"] * th["lc1"] ** 2
+        + th["Ie"]
+        + th["me"] * th["lce"] ** 2
         + th["me"] * th["l1"] ** 2
+    )
     a2 = th["Ie"] + th["me"] * th["lce"] ** 2
     a3 = th["me"] * th["l1"] * th["lce"] * np.cos(th["de"])
     a4 = th["me"] * th["l1"] * th["lce"] * np.sin(th["de"])
@@ -190,12 +204,12 @@ class NumpyNPGMV:
         A0, B0 = arm_zoh(x[:n0], self.theta, self.Ts, self.coef)
         A = np.zeros((n, n))
         A[:n0, :n0] = A0
-        A[:n0, n0 + nd:] = B0
-        A[n0:n0 + nd, n0:n0 + nd] = self.Ad
-        A[n0 + nd:, n0 + nd:] = np.eye(m)
+        A[:n0, n0 + nd :] = B0
+        A[n0 : n0 + nd, n0 : n0 + nd] = self.Ad
+        A[n0 + nd :, n0 + nd :] = np.eye(m)
         B = np.zeros((n, m))
         B[:n0] = B0
-        B[n0 + nd:] = np.eye(m)
+        B[n0 + nd :] = np.eye(m)
         nw = self.Dd.shape[1]
         Df = np.zeros((self.nf, m + nw))
         Df[:n0, :m] = B0 * self.q_std[None, :]
@@ -208,8 +222,13 @@ class NumpyNPGMV:
         if x0_hat is not None:
             xhat[: self.nf] = x0_hat
         P = np.eye(self.nf) if P0 is None else np.array(P0, float)
-        return dict(xhat=xhat, P=P, buf=np.zeros((self.k, self.m)), u_prev=np.zeros(self.m),
-                    plan=np.zeros((self.N1, self.m)))
+        return dict(
+            xhat=xhat,
+            P=P,
+            buf=np.zeros((self.k, self.m)),
+            u_prev=np.zeros(self.m),
+            plan=np.zeros((self.N1, self.m)),
+        )
 
     def step(self, s: dict, zm, r_prev):
         """One control step. ``r_prev``: (k+N+1, 2) ``r(t .. t+k+N)``. Returns ``(u, state)``."""
@@ -244,11 +263,11 @@ class NumpyNPGMV:
             A, B, _ = self.aug(xb)
             Dt[i] = self.Ep @ r_h[i] + self.Cpa @ xf
             cols = (i + 1) * m  # only the first i+1 column blocks are non-zero
-            YP[2 * i:2 * i + 2, :cols] = self.Cpa @ X[:, :cols]
+            YP[2 * i : 2 * i + 2, :cols] = self.Cpa @ X[:, :cols]
             xb = A @ xb + B @ plan[i]
             xf = A @ xf
             X[:, :cols] = A @ X[:, :cols]
-            X[:, i * m:cols] += B
+            X[:, i * m : cols] += B
         # 4. special-form solve (LU)
         Mmat = YP.T @ YP + self.M_const
         b = YP.T @ Dt.reshape(-1)
@@ -268,9 +287,21 @@ class NumpyNPGMV:
 # ---------------------------------------------------------------------------------------------
 
 
-def rollout(ctrl: NumpyNPGMV, theta_true: dict, x_init, ref, steps: int, Ts: float,
-            substeps: int, v_std=0.0, v_noise=None, w_std=0.0, w_pole=0.0, xi_noise=None,
-            w0=None):
+def rollout(
+    ctrl: NumpyNPGMV,
+    theta_true: dict,
+    x_init,
+    ref,
+    steps: int,
+    Ts: float,
+    substeps: int,
+    v_std=0.0,
+    v_noise=None,
+    w_std=0.0,
+    w_pole=0.0,
+    xi_noise=None,
+    w0=None,
+):
     """Closed loop of the true arm (RK4) and ``ctrl`` over ``steps`` samples.
 
     Args:
@@ -305,8 +336,9 @@ def rollout(ctrl: NumpyNPGMV, theta_true: dict, x_init, ref, steps: int, Ts: flo
     return dict(y=ys, u=us, x=xs, metrics=metrics)
 
 
-def rollout_batch(ctrl: NumpyNPGMV, thetas: list, x_init, ref, steps: int, Ts: float,
-                  substeps: int) -> list:
+def rollout_batch(
+    ctrl: NumpyNPGMV, thetas: list, x_init, ref, steps: int, Ts: float, substeps: int
+) -> list:
     """Monte-Carlo loop over samples (plain Python): one controller (its model fixed), one true
     plant per entry of ``thetas``; returns the list of per-sample :func:`rollout` results."""
     return [rollout(ctrl, th, x_init, ref, steps, Ts, substeps) for th in thetas]
@@ -318,6 +350,18 @@ def from_scenario(sc, theta: dict) -> NumpyNPGMV:
     from .scenario import disturbance_np
 
     Ad, Dd, Cd, Cdm = disturbance_np(sc)
-    return NumpyNPGMV(theta=theta, Ts=sc.Ts, N=sc.N, k=sc.k, Ep=np.eye(2), F0=sc.f0 * np.eye(2),
-                      lam=np.full((sc.N + 1, 2), sc.lam), Rf=sc.rf * np.eye(2),
-                      q_std=np.full(2, sc.q_std), Ad=Ad, Dd=Dd, Cd=Cd, Cdm=Cdm)
+    return NumpyNPGMV(
+        theta=theta,
+        Ts=sc.Ts,
+        N=sc.N,
+        k=sc.k,
+        Ep=np.eye(2),
+        F0=sc.f0 * np.eye(2),
+        lam=np.full((sc.N + 1, 2), sc.lam),
+        Rf=sc.rf * np.eye(2),
+        q_std=np.full(2, sc.q_std),
+        Ad=Ad,
+        Dd=Dd,
+        Cd=Cd,
+        Cdm=Cdm,
+    )

@@ -63,20 +63,46 @@ from npgmv_jax.simulate import plant_step
 # ---------------------------------------------------------------------------------------------
 
 FULL = dict(
-    steps=1000, batches=(1, 64, 1024, 8192), latency_calls=1000, eq_steps=50,
-    impl_steps=1000, impl_samples=2, impl_repeats=1, scale_N=(10, 20, 30, 50),
-    scale_nd=(0, 2, 4, 8), scale_batch=1024, scale_steps=200, profile_batch=1024,
-    mem_samples=8192, mem_steps=1000,
-    peak_n=2048, repeats=2, throughput_configs=((10, "float64"), (30, "float64"),
-                                                (10, "float32"), (30, "float32")),
-    latency_N=(10, 30), compare_N=(10, 30),
+    steps=1000,
+    batches=(1, 64, 1024, 8192),
+    latency_calls=1000,
+    eq_steps=50,
+    impl_steps=1000,
+    impl_samples=2,
+    impl_repeats=1,
+    scale_N=(10, 20, 30, 50),
+    scale_nd=(0, 2, 4, 8),
+    scale_batch=1024,
+    scale_steps=200,
+    profile_batch=1024,
+    mem_samples=8192,
+    mem_steps=1000,
+    peak_n=2048,
+    repeats=2,
+    throughput_configs=((10, "float64"), (30, "float64"), (10, "float32"), (30, "float32")),
+    latency_N=(10, 30),
+    compare_N=(10, 30),
 )
 QUICK = dict(
-    steps=50, batches=(1, 64, 256), latency_calls=200, eq_steps=50, impl_steps=50,
-    impl_samples=1, impl_repeats=3, scale_N=(10, 30, 50), scale_nd=(0, 8), scale_batch=64,
-    scale_steps=50, profile_batch=256, mem_samples=8192, mem_steps=5, peak_n=1024, repeats=1,
+    steps=50,
+    batches=(1, 64, 256),
+    latency_calls=200,
+    eq_steps=50,
+    impl_steps=50,
+    impl_samples=1,
+    impl_repeats=3,
+    scale_N=(10, 30, 50),
+    scale_nd=(0, 8),
+    scale_batch=64,
+    scale_steps=50,
+    profile_batch=256,
+    mem_samples=8192,
+    mem_steps=5,
+    peak_n=1024,
+    repeats=1,
     throughput_configs=((10, "float64"), (30, "float64"), (30, "float32")),
-    latency_N=(30,), compare_N=(10,),  # quick: fewer compiles (room for the constrained step)
+    latency_N=(30,),
+    compare_N=(10,),  # quick: fewer compiles (room for the constrained step)
 )
 QUICK_BATCHES_F32 = (64,)  # quick mode: float32 throughput at one batch only
 DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
@@ -191,7 +217,9 @@ def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, pade_products
     essential["normal_equations"] = nV**2 * N1 * r + 4 * nV**2
     total = sum(terms.values())
     return {
-        "terms": terms, "total": total, "essential_total": sum(essential.values()),
+        "terms": terms,
+        "total": total,
+        "essential_total": sum(essential.values()),
         "executed_under_vmap": total + n_eval * (expm_vmap - expm),
         "sizes": {"n": n, "nf": nf, "N1": N1, "nV": nV, "model_evals": n_eval},
     }
@@ -219,9 +247,13 @@ N1 = N + 1, nV = N1 m, z = 6):
 
 def machine_info() -> dict:
     return {
-        "platform": platform.platform(), "python": platform.python_version(),
-        "jax": jax.__version__, "numpy": np.__version__, "backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "cpu_count": os.cpu_count(),
         "loadavg_start": list(os.getloadavg()),
     }
 
@@ -234,8 +266,12 @@ def peak_matmul(n: int) -> dict:
         f = jax.jit(lambda x: x @ x)
         jax.block_until_ready(f(a))
         wall, cpu, _ = _timed(f, a, repeats=3)
-        out[name] = {"n": n, "seconds": wall, "gflops": 2 * n**3 / wall / 1e9,
-                     "gflops_per_cpu_second": 2 * n**3 / cpu / 1e9}
+        out[name] = {
+            "n": n,
+            "seconds": wall,
+            "gflops": 2 * n**3 / wall / 1e9,
+            "gflops_per_cpu_second": 2 * n**3 / cpu / 1e9,
+        }
     return out
 
 
@@ -249,15 +285,18 @@ def _loop_step_fn(loop: ClosedLoop):
         dt = sim.x_init.dtype
         x = c["x"]
         zm = plant.output(x, sim.theta) + sim.v_std * jax.random.normal(
-            jax.random.fold_in(k_v, t), (plant.ny,), dt)
+            jax.random.fold_in(k_v, t), (plant.ny,), dt
+        )
         u_cmd, cs, _ = ctrl.step(cparams, c["cs"], zm, preview_window(ref, t, ctrl.preview_length))
         u_lim = jnp.clip(u_cmd, c["u_prev"] - sim.du_max, c["u_prev"] + sim.du_max)
         u_lim = jnp.clip(u_lim, sim.u_min, sim.u_max)
-        x_next = plant_step(plant, sim.theta, x, u_lim, c["w"] + sim.w_const, loop.Ts,
-                            loop.substeps)
+        x_next = plant_step(
+            plant, sim.theta, x, u_lim, c["w"] + sim.w_const, loop.Ts, loop.substeps
+        )
         a = sim.w_pole
         w = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * jax.random.normal(
-            jax.random.fold_in(k_w, t), (plant.nw,), dt)
+            jax.random.fold_in(k_w, t), (plant.nw,), dt
+        )
         return dict(x=x_next, cs=cs, w=w, u_prev=u_lim), u_lim, x[:2]
 
     return step
@@ -268,8 +307,9 @@ def _python_loop(loop, cparams, sim, ref, key, steps, step_c):
     dt = sim.x_init.dtype
     nw = loop.plant.nw
     w0 = sim.w_std * jax.random.normal(jax.random.fold_in(key, 7), (nw,), dt)
-    c = dict(x=sim.x_init, cs=loop.controller.init(cparams), w=w0,
-             u_prev=jnp.zeros(loop.plant.m, dt))
+    c = dict(
+        x=sim.x_init, cs=loop.controller.init(cparams), w=w0, u_prev=jnp.zeros(loop.plant.m, dt)
+    )
     us, ys = [], []
     for t in range(steps):
         c, u, y = step_c(cparams, sim, ref, key, c, jnp.asarray(t, jnp.int32))
@@ -293,8 +333,11 @@ def latency_section(plan, bar) -> list[dict]:
             comp, t_low, t_comp = _compile(ctrl.step, *args0)
             jax.block_until_ready(comp(*args0))
             zeros_w = jnp.zeros(loop.plant.nw, dt)
-            plant_c = jax.jit(lambda th, x, u, lp=loop, w=zeros_w: plant_step(
-                lp.plant, th, x, u, w, lp.Ts, lp.substeps))
+            plant_c = jax.jit(
+                lambda th, x, u, lp=loop, w=zeros_w: plant_step(
+                    lp.plant, th, x, u, w, lp.Ts, lp.substeps
+                )
+            )
             lat = []
             for t in range(sc.steps):
                 rp = jnp.asarray(ref_np[np.minimum(t + np.arange(sc.L), len(ref_np) - 1)])
@@ -314,13 +357,22 @@ def latency_section(plan, bar) -> list[dict]:
                 t0 = time.perf_counter()
                 jax.block_until_ready(ident(cparams, cs, zm, rp))
                 floor.append(time.perf_counter() - t0)
-            rows.append({"N": N, "dtype": dname, "trace_lower_s": t_low, "compile_s": t_comp,
-                         "latency_median_us": float(np.median(lat)),
-                         "latency_p90_us": float(np.percentile(lat, 90)),
-                         "latency_min_us": float(np.min(lat)), "calls": len(lat),
-                         "dispatch_floor_median_us": float(np.median(floor) * 1e6),
-                         "final_abs_error": float(np.max(np.abs(np.asarray(x[:2]) - ref_np[
-                             sc.steps - 1])))})
+            rows.append(
+                {
+                    "N": N,
+                    "dtype": dname,
+                    "trace_lower_s": t_low,
+                    "compile_s": t_comp,
+                    "latency_median_us": float(np.median(lat)),
+                    "latency_p90_us": float(np.percentile(lat, 90)),
+                    "latency_min_us": float(np.min(lat)),
+                    "calls": len(lat),
+                    "dispatch_floor_median_us": float(np.median(floor) * 1e6),
+                    "final_abs_error": float(
+                        np.max(np.abs(np.asarray(x[:2]) - ref_np[sc.steps - 1]))
+                    ),
+                }
+            )
             bar.update(1)
     return rows
 
@@ -343,8 +395,9 @@ def compare_section(plan, bar) -> list[dict]:
         u_b, y_b = _python_loop(loop, cparams, sim, ref, key, sc.steps, step_c)
         # (a) NumPy
         ctrl_np = nr.from_scenario(sc, theta_np())
-        out_a = nr.rollout(ctrl_np, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts,
-                           sc.substeps)
+        out_a = nr.rollout(
+            ctrl_np, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts, sc.substeps
+        )
         u_a, y_a = out_a["u"], out_a["y"]
         u_scale = max(1.0, float(np.max(np.abs(u_c))))
         diffs = {
@@ -353,9 +406,12 @@ def compare_section(plan, bar) -> list[dict]:
             "u_numpy_vs_scan": float(np.max(np.abs(u_a - u_c))),
             "u_pyloop_vs_scan": float(np.max(np.abs(u_b - u_c))),
         }
-        ok = (diffs["y_numpy_vs_scan"] <= 1e-8 and diffs["y_pyloop_vs_scan"] <= 1e-8
-              and diffs["u_numpy_vs_scan"] <= 1e-8 * u_scale
-              and diffs["u_pyloop_vs_scan"] <= 1e-8 * u_scale)
+        ok = (
+            diffs["y_numpy_vs_scan"] <= 1e-8
+            and diffs["y_pyloop_vs_scan"] <= 1e-8
+            and diffs["u_numpy_vs_scan"] <= 1e-8 * u_scale
+            and diffs["u_pyloop_vs_scan"] <= 1e-8 * u_scale
+        )
         if not ok:
             raise RuntimeError(f"implementations disagree (N={N}): {diffs}")
         # timing on the same work: impl_samples x impl_steps (the scan's compile excluded)
@@ -367,8 +423,7 @@ def compare_section(plan, bar) -> list[dict]:
         if ns == 1:
             th_list = [sim_t.theta]
         else:
-            th_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], sim_t.theta)
-                       for i in range(ns)]
+            th_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], sim_t.theta) for i in range(ns)]
         th_np = [theta_np(th) for th in th_list]
         np_wall, np_cpu, py_wall, py_cpu = np.inf, np.inf, np.inf, np.inf
         for _ in range(plan["impl_repeats"]):  # best of a few: less sensitive to other load
@@ -382,13 +437,24 @@ def compare_section(plan, bar) -> list[dict]:
             py_wall = min(py_wall, time.perf_counter() - t)
             py_cpu = min(py_cpu, time.process_time() - c)
         work = ns * S
-        rows.append({
-            "N": N, "dtype": "float64", "check_steps": sc.steps, "max_abs_diff": diffs,
-            "u_scale": u_scale, "equal_1e-8": ok, "samples": ns, "steps": S,
-            "numpy_sps": work / np_wall, "pyloop_sps": work / py_wall, "scan_sps": work / sc_wall,
-            "numpy_sps_cpu": work / np_cpu, "pyloop_sps_cpu": work / py_cpu,
-            "scan_sps_cpu": work / sc_cpu,
-        })
+        rows.append(
+            {
+                "N": N,
+                "dtype": "float64",
+                "check_steps": sc.steps,
+                "max_abs_diff": diffs,
+                "u_scale": u_scale,
+                "equal_1e-8": ok,
+                "samples": ns,
+                "steps": S,
+                "numpy_sps": work / np_wall,
+                "pyloop_sps": work / py_wall,
+                "scan_sps": work / sc_wall,
+                "numpy_sps_cpu": work / np_cpu,
+                "pyloop_sps_cpu": work / py_cpu,
+                "scan_sps_cpu": work / sc_cpu,
+            }
+        )
         bar.update(1)
     return rows
 
@@ -400,10 +466,21 @@ def throughput_section(plan, bar, quick) -> list[dict]:
         for B in batches:
             comp, args, t_c = rollout_compiled(N, dname, B, plan["steps"])
             wall, cpu, res = _timed(comp, *args, repeats=plan["repeats"])
-            rows.append({"N": N, "dtype": dname, "batch": B, "steps": plan["steps"],
-                         "vmapped": B > 1, "compile_s": t_c, "wall_s": wall, "cpu_s": cpu,
-                         "sps": B * plan["steps"] / wall, "sps_cpu": B * plan["steps"] / cpu,
-                         "diverged": int(np.sum(np.asarray(res.metrics.diverged)))})
+            rows.append(
+                {
+                    "N": N,
+                    "dtype": dname,
+                    "batch": B,
+                    "steps": plan["steps"],
+                    "vmapped": B > 1,
+                    "compile_s": t_c,
+                    "wall_s": wall,
+                    "cpu_s": cpu,
+                    "sps": B * plan["steps"] / wall,
+                    "sps_cpu": B * plan["steps"] / cpu,
+                    "diverged": int(np.sum(np.asarray(res.metrics.diverged))),
+                }
+            )
             bar.update(1)
     return rows
 
@@ -434,25 +511,42 @@ def profile_section(plan, bar) -> list[dict]:
     n_eval = N + 1 + sc.k + 1
     xs_eval = xa[:, None, :] + jnp.asarray(0.05 * rng.standard_normal((B, n_eval, sz.n)))
     rp = ref[: sc.L]
-    sig = Signals(rp[sc.k:], jnp.zeros((N + 1, 0)), jnp.zeros((N + 1, 2)),
-                  jnp.zeros((N + 1, 2)), jnp.zeros((N + 1, 4)))
+    sig = Signals(
+        rp[sc.k :],
+        jnp.zeros((N + 1, 0)),
+        jnp.zeros((N + 1, 2)),
+        jnp.zeros((N + 1, 2)),
+        jnp.zeros((N + 1, 4)),
+    )
     T = jnp.asarray(ctrl.T_u)
 
     def p_of(th):
         return cparams._replace(theta=th)
 
     pieces = {}
-    pieces["full control step"] = (lambda th, cs, x: jax.vmap(
-        lambda th, cs, x: ctrl.step(p_of(th), cs, x[:2], rp)[0])(th, cs, x), (thetas, csB, X))
-    pieces[f"model evaluations (ZOH expm), {n_eval} per step"] = (lambda th, xs: jax.vmap(
-        lambda th, xs: jax.vmap(lambda x: eval_aug(model, p_of(th), sz, 1, x, jnp.zeros(2),
-                                                   jnp.zeros(0)).A)(xs))(th, xs),
-        (thetas, xs_eval))
+    pieces["full control step"] = (
+        lambda th, cs, x: jax.vmap(lambda th, cs, x: ctrl.step(p_of(th), cs, x[:2], rp)[0])(
+            th, cs, x
+        ),
+        (thetas, csB, X),
+    )
+    pieces[f"model evaluations (ZOH expm), {n_eval} per step"] = (
+        lambda th, xs: jax.vmap(
+            lambda th, xs: jax.vmap(
+                lambda x: eval_aug(model, p_of(th), sz, 1, x, jnp.zeros(2), jnp.zeros(0)).A
+            )(xs)
+        )(th, xs),
+        (thetas, xs_eval),
+    )
     pieces["horizon prediction (Dt, Y_P; incl. N+1 model evals)"] = (
-        lambda th, x, pl: jax.vmap(lambda th, x, pl: predict_horizon(
-            model, p_of(th), sz, 1, x, pl, sig).YP)(th, x, pl), (thetas, xa, plan_du))
-    pred = jax.jit(jax.vmap(lambda th, x, pl: predict_horizon(
-        model, p_of(th), sz, 1, x, pl, sig)))(thetas, xa, plan_du)
+        lambda th, x, pl: jax.vmap(
+            lambda th, x, pl: predict_horizon(model, p_of(th), sz, 1, x, pl, sig).YP
+        )(th, x, pl),
+        (thetas, xa, plan_du),
+    )
+    pred = jax.jit(jax.vmap(lambda th, x, pl: predict_horizon(model, p_of(th), sz, 1, x, pl, sig)))(
+        thetas, xa, plan_du
+    )
     TF = _markov_toeplitz(cparams.Fc, N + 1, 2)
     lam2 = cparams.lam.reshape(-1) ** 2
 
@@ -461,36 +555,55 @@ def profile_section(plan, bar) -> list[dict]:
         return YT.T @ YT + T.T @ TF @ T + jnp.diag(lam2), YT.T @ Dt.reshape(-1)
 
     pieces["normal equations as built (Y_P T_u, Gram, T_u' TF T_u)"] = (
-        lambda YP, Dt: jax.vmap(normal_eq)(YP, Dt), (pred.YP, pred.Dt))
+        lambda YP, Dt: jax.vmap(normal_eq)(YP, Dt),
+        (pred.YP, pred.Dt),
+    )
     pieces["normal equations, Gram only"] = (
         lambda YP, Dt: jax.vmap(lambda Y, d: (Y.T @ Y, Y.T @ d.reshape(-1)))(YP, Dt),
-        (pred.YP, pred.Dt))
+        (pred.YP, pred.Dt),
+    )
     Mb = jax.jit(jax.vmap(normal_eq))(pred.YP, pred.Dt)
     pieces["LU solve (jnp.linalg.solve)"] = (lambda M, b: jax.vmap(jnp.linalg.solve)(M, b), Mb)
     pieces["Cholesky solve (same matrix)"] = (
-        lambda M, b: jax.vmap(lambda M, b: cho_solve(cho_factor(M), b))(M, b), Mb)
+        lambda M, b: jax.vmap(lambda M, b: cho_solve(cho_factor(M), b))(M, b),
+        Mb,
+    )
 
     from npgmv_jax import estimator as est_mod
 
     def kalman(th, cs, x):
         def one(th, cs, x):
             aug = eval_aug(model, p_of(th), sz, 1, cs.est.xhat, jnp.zeros(2), jnp.zeros(0))
-            x_tt, P_tt, _ = est_mod.correct("kalman", aug, cs.est, x[:2], jnp.zeros(2),
-                                            jnp.zeros(2), cparams.Rf, sz.n0 + sz.nd)
+            x_tt, P_tt, _ = est_mod.correct(
+                "kalman", aug, cs.est, x[:2], jnp.zeros(2), jnp.zeros(2), cparams.Rf, sz.n0 + sz.nd
+            )
             return est_mod.time_update(aug, x_tt, P_tt, jnp.zeros(2), jnp.zeros(sz.n))
+
         return jax.vmap(one)(th, cs, x)
 
     pieces["Kalman correct + time update (incl. 1 model eval)"] = (kalman, (thetas, csB, X))
-    pieces["RK4 true plant (2 substeps)"] = (lambda th, x: jax.vmap(
-        lambda th, x: plant_step(loop.plant, th, x, jnp.ones(2), jnp.zeros(2), sc.Ts,
-                                 sc.substeps))(th, x), (thetas, X))
+    pieces["RK4 true plant (2 substeps)"] = (
+        lambda th, x: jax.vmap(
+            lambda th, x: plant_step(
+                loop.plant, th, x, jnp.ones(2), jnp.zeros(2), sc.Ts, sc.substeps
+            )
+        )(th, x),
+        (thetas, X),
+    )
     rows = []
     for name, (fn, args) in pieces.items():
         comp, _, t_comp = _compile(fn, *args)
         jax.block_until_ready(comp(*args))
         wall, cpu, _ = _timed(comp, *args, repeats=3)
-        rows.append({"component": name, "batch": B, "us_per_sample": wall / B * 1e6,
-                     "us_per_sample_cpu": cpu / B * 1e6, "compile_s": t_comp})
+        rows.append(
+            {
+                "component": name,
+                "batch": B,
+                "us_per_sample": wall / B * 1e6,
+                "us_per_sample_cpu": cpu / B * 1e6,
+                "compile_s": t_comp,
+            }
+        )
         bar.update(1)
     full = rows[0]["us_per_sample_cpu"]
     for r in rows:
@@ -503,15 +616,25 @@ def scaling_section(plan, bar) -> dict:
     B, S = plan["scale_batch"], plan["scale_steps"]
     out = {"vs_N": [], "vs_state": []}
     cases = [("vs_N", N, 0) for N in plan["scale_N"]] + [
-        ("vs_state", 10, nd) for nd in plan["scale_nd"]]
+        ("vs_state", 10, nd) for nd in plan["scale_nd"]
+    ]
     for kind, N, nd in cases:
         comp, args, t_c = rollout_compiled(N, "float64", B, S, nd)
         wall, cpu, _ = _timed(comp, *args, repeats=plan["repeats"])
         fl = flop_count(N, nd, Scenario.k, Scenario.substeps)
-        out[kind].append({"N": N, "nd": nd, "n": fl["sizes"]["n"], "batch": B, "steps": S,
-                          "us_per_sample_step": wall / (B * S) * 1e6,
-                          "us_per_sample_step_cpu": cpu / (B * S) * 1e6,
-                          "flops": fl["total"], "compile_s": t_c})
+        out[kind].append(
+            {
+                "N": N,
+                "nd": nd,
+                "n": fl["sizes"]["n"],
+                "batch": B,
+                "steps": S,
+                "us_per_sample_step": wall / (B * S) * 1e6,
+                "us_per_sample_step_cpu": cpu / (B * S) * 1e6,
+                "flops": fl["total"],
+                "compile_s": t_c,
+            }
+        )
         bar.update(1)
     return out
 
@@ -521,6 +644,7 @@ MEMORY_PROBE = "--memory-probe"
 
 def _memory_probe(N: int, B: int, steps: int) -> dict:
     """Runs in a fresh process: peak RSS of a B-sample metrics-only rollout."""
+
     def rss():
         """Peak resident set of this process image (VmHWM). ``ru_maxrss`` is not used: Linux
         carries the parent's high-water mark across fork + exec into it."""
@@ -542,8 +666,11 @@ def _memory_probe(N: int, B: int, steps: int) -> dict:
     key = jax.random.PRNGKey(0)
     jax.block_until_ready(simB)
     r_setup = rss()
-    comp = jax.jit(jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))).lower(
-        simB, cparams, ref, key).compile()
+    comp = (
+        jax.jit(jax.vmap(lm.rollout, in_axes=_rollout_axes(sim)))
+        .lower(simB, cparams, ref, key)
+        .compile()
+    )
     r_comp = rss()
     t = time.perf_counter()
     res = jax.block_until_ready(comp(simB, cparams, ref, key))
@@ -551,19 +678,38 @@ def _memory_probe(N: int, B: int, steps: int) -> dict:
     r_run = rss()
     ma = comp.memory_analysis()
     xla = {}
-    for f in ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
-              "generated_code_size_in_bytes"):
+    for f in (
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "temp_size_in_bytes",
+        "generated_code_size_in_bytes",
+    ):
         xla[f] = int(getattr(ma, f, -1)) if ma is not None else -1
-    return {"N": N, "batch": B, "steps": steps, "peak_rss_bytes": r_run,
-            "rss_after_import_bytes": r_imp,
-            "rss_after_setup_bytes": r_setup, "rss_after_compile_bytes": r_comp,
-            "run_increment_bytes": r_run - r_comp, "xla": xla, "run_wall_s": wall,
-            "diverged": int(np.sum(np.asarray(res.metrics.diverged)))}
+    return {
+        "N": N,
+        "batch": B,
+        "steps": steps,
+        "peak_rss_bytes": r_run,
+        "rss_after_import_bytes": r_imp,
+        "rss_after_setup_bytes": r_setup,
+        "rss_after_compile_bytes": r_comp,
+        "run_increment_bytes": r_run - r_comp,
+        "xla": xla,
+        "run_wall_s": wall,
+        "diverged": int(np.sum(np.asarray(res.metrics.diverged))),
+    }
 
 
 def memory_section(plan) -> dict:
-    cmd = [sys.executable, "-m", "benchmarks.run", MEMORY_PROBE, "10", str(plan["mem_samples"]),
-           str(plan["mem_steps"])]
+    cmd = [
+        sys.executable,
+        "-m",
+        "benchmarks.run",
+        MEMORY_PROBE,
+        "10",
+        str(plan["mem_samples"]),
+        str(plan["mem_steps"]),
+    ]
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ)
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
@@ -571,7 +717,7 @@ def memory_section(plan) -> dict:
     if proc.returncode != 0:
         return {"error": proc.stderr[-2000:]}
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("MEMORY ")][-1]
-    return json.loads(line[len("MEMORY "):])
+    return json.loads(line[len("MEMORY ") :])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,48 +742,112 @@ def _table(headers, rows) -> str:
 def render_markdown(res: dict) -> str:
     md = [f"# npgmv bench ({'quick' if res['quick'] else 'full'})", ""]
     m = res["machine"]
-    md.append(f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['backend']}, jax "
-              f"{m['jax']}, load average at start {m['loadavg_start'][0]:.1f} / at end "
-              f"{res['loadavg_end'][0]:.1f}. Total run {res['total_s']:.0f} s. Throughput is "
-              "sample-steps/s (one controller step + one RK4 plant sample); `cpu` columns use "
-              "process CPU time (less sensitive to other load).")
+    md.append(
+        f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['backend']}, jax "
+        f"{m['jax']}, load average at start {m['loadavg_start'][0]:.1f} / at end "
+        f"{res['loadavg_end'][0]:.1f}. Total run {res['total_s']:.0f} s. Throughput is "
+        "sample-steps/s (one controller step + one RK4 plant sample); `cpu` columns use "
+        "process CPU time (less sensitive to other load)."
+    )
     pk = res["peak"]
-    md += ["", "## Peak (jitted matmul)", "", _table(
-        ["dtype", "n", "GFLOP/s (wall)", "GFLOP/s (per CPU-s)"],
-        [[d, v["n"], _fmt(v["gflops"], 1), _fmt(v["gflops_per_cpu_second"], 1)]
-         for d, v in pk.items()])]
-    md += ["", "## Single jitted control step (`jax.jit(ctrl.step)`)", "", _table(
-        ["N", "dtype", "trace+lower s", "compile s", "latency median µs", "p90 µs", "min µs",
-         "dispatch floor µs"],
-        [[r["N"], r["dtype"], _fmt(r["trace_lower_s"], 2), _fmt(r["compile_s"], 2),
-          _fmt(r["latency_median_us"], 0), _fmt(r["latency_p90_us"], 0),
-          _fmt(r["latency_min_us"], 0), _fmt(r["dispatch_floor_median_us"], 0)]
-         for r in res["latency"]])]
-    md += ["", "Latency is timed inside a closed loop driven from Python (the compiled step, then "
-           "a jitted RK4 plant sample); the dispatch floor is a jitted no-op with the same "
-           "argument and result pytrees."]
+    md += [
+        "",
+        "## Peak (jitted matmul)",
+        "",
+        _table(
+            ["dtype", "n", "GFLOP/s (wall)", "GFLOP/s (per CPU-s)"],
+            [
+                [d, v["n"], _fmt(v["gflops"], 1), _fmt(v["gflops_per_cpu_second"], 1)]
+                for d, v in pk.items()
+            ],
+        ),
+    ]
+    md += [
+        "",
+        "## Single jitted control step (`jax.jit(ctrl.step)`)",
+        "",
+        _table(
+            [
+                "N",
+                "dtype",
+                "trace+lower s",
+                "compile s",
+                "latency median µs",
+                "p90 µs",
+                "min µs",
+                "dispatch floor µs",
+            ],
+            [
+                [
+                    r["N"],
+                    r["dtype"],
+                    _fmt(r["trace_lower_s"], 2),
+                    _fmt(r["compile_s"], 2),
+                    _fmt(r["latency_median_us"], 0),
+                    _fmt(r["latency_p90_us"], 0),
+                    _fmt(r["latency_min_us"], 0),
+                    _fmt(r["dispatch_floor_median_us"], 0),
+                ]
+                for r in res["latency"]
+            ],
+        ),
+    ]
+    md += [
+        "",
+        "Latency is timed inside a closed loop driven from Python (the compiled step, then "
+        "a jitted RK4 plant sample); the dispatch floor is a jitted no-op with the same "
+        "argument and result pytrees.",
+    ]
     rows = []
     for r in res["compare"]:
         d = r["max_abs_diff"]
         thr = [t for t in res["throughput"] if t["N"] == r["N"] and t["dtype"] == "float64"]
         best = max(thr, key=lambda t: t["sps"]) if thr else None
-        rows.append([r["N"], f"{r['samples']}x{r['steps']}", _fmt(r["numpy_sps"], 0),
-                     _fmt(r["pyloop_sps"], 0), _fmt(r["scan_sps"], 0),
-                     _fmt(r["scan_sps"] / r["numpy_sps"], 1),
-                     _fmt(r["scan_sps"] / r["pyloop_sps"], 1),
-                     _fmt(r["pyloop_sps"] / r["numpy_sps"], 1),
-                     (f"{_fmt(best['sps'] / r['numpy_sps'], 1)} (batch {best['batch']})"
-                      if best else "-"),
-                     f"{max(d['y_numpy_vs_scan'], d['y_pyloop_vs_scan']):.1e} / "
-                     f"{max(d['u_numpy_vs_scan'], d['u_pyloop_vs_scan']):.1e}"])
-    md += ["", "## Three implementations, same work (float64)", "",
-           "(a) NumPy (`benchmarks/numpy_ref.py`), (b) jitted single-sample step from a Python "
-           "loop, (c) `lax.scan` rollout (vmap over the samples). Outputs checked equal before "
-           "timing (max |Δy| / max |Δu| over the check run; u up to ~200 N m). NumPy and (b) "
-           "loop over samples, so their throughput does not depend on the batch: `best vmap / a` "
-           "is the best batched throughput of the next table over NumPy's.", "",
-           _table(["N", "samples x steps", "(a) NumPy sps", "(b) py-loop sps", "(c) scan sps",
-                   "c/a", "c/b", "b/a", "best vmap / a", "max |Δy| / |Δu|"], rows)]
+        rows.append(
+            [
+                r["N"],
+                f"{r['samples']}x{r['steps']}",
+                _fmt(r["numpy_sps"], 0),
+                _fmt(r["pyloop_sps"], 0),
+                _fmt(r["scan_sps"], 0),
+                _fmt(r["scan_sps"] / r["numpy_sps"], 1),
+                _fmt(r["scan_sps"] / r["pyloop_sps"], 1),
+                _fmt(r["pyloop_sps"] / r["numpy_sps"], 1),
+                (
+                    f"{_fmt(best['sps'] / r['numpy_sps'], 1)} (batch {best['batch']})"
+                    if best
+                    else "-"
+                ),
+                f"{max(d['y_numpy_vs_scan'], d['y_pyloop_vs_scan']):.1e} / "
+                f"{max(d['u_numpy_vs_scan'], d['u_pyloop_vs_scan']):.1e}",
+            ]
+        )
+    md += [
+        "",
+        "## Three implementations, same work (float64)",
+        "",
+        "(a) NumPy (`benchmarks/numpy_ref.py`), (b) jitted single-sample step from a Python "
+        "loop, (c) `lax.scan` rollout (vmap over the samples). Outputs checked equal before "
+        "timing (max |Δy| / max |Δu| over the check run; u up to ~200 N m). NumPy and (b) "
+        "loop over samples, so their throughput does not depend on the batch: `best vmap / a` "
+        "is the best batched throughput of the next table over NumPy's.",
+        "",
+        _table(
+            [
+                "N",
+                "samples x steps",
+                "(a) NumPy sps",
+                "(b) py-loop sps",
+                "(c) scan sps",
+                "c/a",
+                "c/b",
+                "b/a",
+                "best vmap / a",
+                "max |Δy| / |Δu|",
+            ],
+            rows,
+        ),
+    ]
     rows = []
     best = {}
     for r in res["throughput"]:
@@ -645,60 +855,162 @@ def render_markdown(res: dict) -> str:
         gf = fl["total"] * r["sps"] / 1e9
         gf_e = fl["essential_total"] * r["sps"] / 1e9
         frac = gf / res["peak"][r["dtype"]]["gflops"]
-        rows.append([r["N"], r["dtype"], r["batch"], r["steps"], _fmt(r["compile_s"], 1),
-                     _fmt(r["sps"], 0), _fmt(r["sps_cpu"], 0), _fmt(gf, 2),
-                     f"{100 * frac:.2f}%", _fmt(gf_e, 2)])
+        rows.append(
+            [
+                r["N"],
+                r["dtype"],
+                r["batch"],
+                r["steps"],
+                _fmt(r["compile_s"], 1),
+                _fmt(r["sps"], 0),
+                _fmt(r["sps_cpu"], 0),
+                _fmt(gf, 2),
+                f"{100 * frac:.2f}%",
+                _fmt(gf_e, 2),
+            ]
+        )
         key = (r["N"], r["dtype"])
         best[key] = max(best.get(key, 0.0), r["sps"])
-    md += ["", "## Closed-loop throughput (vmap of the rollout, metrics only)", "", _table(
-        ["N", "dtype", "batch", "steps", "compile s", "sample-steps/s", "sps (CPU time)",
-         "GFLOP/s", "of peak", "essential GFLOP/s"], rows)]
-    md += ["", "Batch 1 is the plain jitted rollout (no vmap). GFLOP/s = analytic flops of the "
-           "algorithm as the engine runs it x throughput; `essential` counts only the work a "
-           "structure-aware implementation needs (see the flop table); peak = the jitted "
-           "matmul above."]
+    md += [
+        "",
+        "## Closed-loop throughput (vmap of the rollout, metrics only)",
+        "",
+        _table(
+            [
+                "N",
+                "dtype",
+                "batch",
+                "steps",
+                "compile s",
+                "sample-steps/s",
+                "sps (CPU time)",
+                "GFLOP/s",
+                "of peak",
+                "essential GFLOP/s",
+            ],
+            rows,
+        ),
+    ]
+    md += [
+        "",
+        "Batch 1 is the plain jitted rollout (no vmap). GFLOP/s = analytic flops of the "
+        "algorithm as the engine runs it x throughput; `essential` counts only the work a "
+        "structure-aware implementation needs (see the flop table); peak = the jitted "
+        "matmul above.",
+    ]
     fl_rows = []
     for N, fl in res["flops"].items():
         t = fl["terms"]
-        fl_rows.append([N] + [_fmt(float(t[k]), 0) for k in t] + [
-            _fmt(float(fl["total"]), 0), _fmt(float(fl["essential_total"]), 0),
-            _fmt(float(fl["executed_under_vmap"]), 0)])
-    md += ["", "## Analytic flops per sample-step (see `benchmarks.run.flop_count`)", "",
-           _table(["N"] + list(next(iter(res["flops"].values()))["terms"]) + [
-               "total", "essential", "executed under vmap"], fl_rows)]
+        fl_rows.append(
+            [N]
+            + [_fmt(float(t[k]), 0) for k in t]
+            + [
+                _fmt(float(fl["total"]), 0),
+                _fmt(float(fl["essential_total"]), 0),
+                _fmt(float(fl["executed_under_vmap"]), 0),
+            ]
+        )
+    md += [
+        "",
+        "## Analytic flops per sample-step (see `benchmarks.run.flop_count`)",
+        "",
+        _table(
+            ["N"]
+            + list(next(iter(res["flops"].values()))["terms"])
+            + ["total", "essential", "executed under vmap"],
+            fl_rows,
+        ),
+    ]
     md += ["", FLOP_NOTES]
     if "constrained" in res:
         md += ["", bc.render_markdown(res["constrained"], level=2)]
-    md += ["", f"## Profile of one control step under vmap (float64, N = 30, batch "
-           f"{res['profile'][0]['batch']})", "", _table(
-               ["component", "µs/sample (wall)", "µs/sample (CPU)", "share of step (CPU)"],
-               [[r["component"], _fmt(r["us_per_sample"], 1), _fmt(r["us_per_sample_cpu"], 1),
-                 f"{100 * r['share_of_step_cpu']:.0f}%"] for r in res["profile"]])]
+    md += [
+        "",
+        f"## Profile of one control step under vmap (float64, N = 30, batch "
+        f"{res['profile'][0]['batch']})",
+        "",
+        _table(
+            ["component", "µs/sample (wall)", "µs/sample (CPU)", "share of step (CPU)"],
+            [
+                [
+                    r["component"],
+                    _fmt(r["us_per_sample"], 1),
+                    _fmt(r["us_per_sample_cpu"], 1),
+                    f"{100 * r['share_of_step_cpu']:.0f}%",
+                ]
+                for r in res["profile"]
+            ],
+        ),
+    ]
     sc = res["scaling"]
-    md += ["", "## Scaling (float64, µs per sample-step)", "", _table(
-        ["case", "N", "nd", "n (augmented)", "batch x steps", "µs (wall)", "µs (CPU)",
-         "analytic flops", "compile s"],
-        [[k, r["N"], r["nd"], r["n"], f"{r['batch']}x{r['steps']}",
-          _fmt(r["us_per_sample_step"], 1), _fmt(r["us_per_sample_step_cpu"], 1),
-          _fmt(float(r["flops"]), 0), _fmt(r["compile_s"], 1)]
-         for k in ("vs_N", "vs_state") for r in sc[k]])]
+    md += [
+        "",
+        "## Scaling (float64, µs per sample-step)",
+        "",
+        _table(
+            [
+                "case",
+                "N",
+                "nd",
+                "n (augmented)",
+                "batch x steps",
+                "µs (wall)",
+                "µs (CPU)",
+                "analytic flops",
+                "compile s",
+            ],
+            [
+                [
+                    k,
+                    r["N"],
+                    r["nd"],
+                    r["n"],
+                    f"{r['batch']}x{r['steps']}",
+                    _fmt(r["us_per_sample_step"], 1),
+                    _fmt(r["us_per_sample_step_cpu"], 1),
+                    _fmt(float(r["flops"]), 0),
+                    _fmt(r["compile_s"], 1),
+                ]
+                for k in ("vs_N", "vs_state")
+                for r in sc[k]
+            ],
+        ),
+    ]
     mem = res["memory"]
     if "error" in mem:
         md += ["", "## Memory", "", f"memory probe failed: {mem['error'][-300:]}"]
     else:
         x = mem["xla"]
-        md += ["", f"## Memory ({mem['batch']}-sample metrics-only run, N = {mem['N']}, "
-               f"{mem['steps']} steps, subprocess)", "", _table(
-                   ["peak RSS MiB", "after import MiB", "after setup MiB", "after compile MiB",
-                    "run increment MiB", "XLA temp MiB", "XLA args+out MiB", "run s"],
-                   [[_fmt(mem["peak_rss_bytes"] / 2**20, 0),
-                     _fmt(mem["rss_after_import_bytes"] / 2**20, 0),
-                     _fmt(mem["rss_after_setup_bytes"] / 2**20, 0),
-                     _fmt(mem["rss_after_compile_bytes"] / 2**20, 0),
-                     _fmt(mem["run_increment_bytes"] / 2**20, 1),
-                     _fmt(x["temp_size_in_bytes"] / 2**20, 1),
-                     _fmt((x["argument_size_in_bytes"] + x["output_size_in_bytes"]) / 2**20, 2),
-                     _fmt(mem["run_wall_s"], 1)]])]
+        md += [
+            "",
+            f"## Memory ({mem['batch']}-sample metrics-only run, N = {mem['N']}, "
+            f"{mem['steps']} steps, subprocess)",
+            "",
+            _table(
+                [
+                    "peak RSS MiB",
+                    "after import MiB",
+                    "after setup MiB",
+                    "after compile MiB",
+                    "run increment MiB",
+                    "XLA temp MiB",
+                    "XLA args+out MiB",
+                    "run s",
+                ],
+                [
+                    [
+                        _fmt(mem["peak_rss_bytes"] / 2**20, 0),
+                        _fmt(mem["rss_after_import_bytes"] / 2**20, 0),
+                        _fmt(mem["rss_after_setup_bytes"] / 2**20, 0),
+                        _fmt(mem["rss_after_compile_bytes"] / 2**20, 0),
+                        _fmt(mem["run_increment_bytes"] / 2**20, 1),
+                        _fmt(x["temp_size_in_bytes"] / 2**20, 1),
+                        _fmt((x["argument_size_in_bytes"] + x["output_size_in_bytes"]) / 2**20, 2),
+                        _fmt(mem["run_wall_s"], 1),
+                    ]
+                ],
+            ),
+        ]
     md.append("")
     return "\n".join(md)
 
@@ -711,8 +1023,10 @@ def plot_scaling(res: dict, path: Path) -> None:
 
     fig, axs = plt.subplots(1, 3, figsize=(13, 3.8))
     sc = res["scaling"]
-    for ax, kind, xk, xl in ((axs[0], "vs_N", "N", "horizon N"),
-                             (axs[1], "vs_state", "n", "augmented state size n")):
+    for ax, kind, xk, xl in (
+        (axs[0], "vs_N", "N", "horizon N"),
+        (axs[1], "vs_state", "n", "augmented state size n"),
+    ):
         rows = sc[kind]
         x = [r[xk] for r in rows]
         ax.plot(x, [r["us_per_sample_step"] for r in rows], "o-", label="wall")
@@ -725,10 +1039,9 @@ def plot_scaling(res: dict, path: Path) -> None:
         ax2.set_ylabel("analytic kflop / sample-step")
         ax.legend(loc="upper left", fontsize=8)
     ax = axs[2]
-    for (N, dname) in sorted({(r["N"], r["dtype"]) for r in res["throughput"]}):
+    for N, dname in sorted({(r["N"], r["dtype"]) for r in res["throughput"]}):
         rows = [r for r in res["throughput"] if r["N"] == N and r["dtype"] == dname]
-        ax.plot([r["batch"] for r in rows], [r["sps"] for r in rows], "o-",
-                label=f"N={N} {dname}")
+        ax.plot([r["batch"] for r in rows], [r["sps"] for r in rows], "o-", label=f"N={N} {dname}")
     for r in res["compare"]:
         ax.axhline(r["numpy_sps"], ls=":", color="gray")
         ax.text(1, r["numpy_sps"], f" NumPy N={r['N']}", fontsize=7, va="bottom")
@@ -751,13 +1064,26 @@ def main(out=None, quick: bool = False) -> dict:
     plan = QUICK if quick else FULL
     t_start = time.perf_counter()
     nr.limit_blas_threads(1)
-    res = {"quick": bool(quick), "plan": {k: list(v) if isinstance(v, tuple) else v
-                                          for k, v in plan.items()},
-           "machine": machine_info()}
-    n_thr = sum(len(QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
-                for _, d in plan["throughput_configs"])
-    total = (1 + 2 * len(plan["latency_N"]) + len(plan["compare_N"]) + n_thr + 9
-             + len(plan["scale_N"]) + len(plan["scale_nd"]) + 1 + 1)
+    res = {
+        "quick": bool(quick),
+        "plan": {k: list(v) if isinstance(v, tuple) else v for k, v in plan.items()},
+        "machine": machine_info(),
+    }
+    n_thr = sum(
+        len(QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
+        for _, d in plan["throughput_configs"]
+    )
+    total = (
+        1
+        + 2 * len(plan["latency_N"])
+        + len(plan["compare_N"])
+        + n_thr
+        + 9
+        + len(plan["scale_N"])
+        + len(plan["scale_nd"])
+        + 1
+        + 1
+    )
     with tqdm(total=total, desc="npgmv bench", file=sys.stderr, dynamic_ncols=True) as bar:
         bar.set_postfix_str("peak")
         res["peak"] = peak_matmul(plan["peak_n"])
@@ -778,15 +1104,18 @@ def main(out=None, quick: bool = False) -> dict:
         bar.set_postfix_str("memory")
         res["memory"] = memory_section(plan)
         bar.update(1)
-    res["flops"] = {str(N): flop_count(N) for N in sorted(
-        {r["N"] for r in res["throughput"]} | set(plan["scale_N"]))}
+    res["flops"] = {
+        str(N): flop_count(N)
+        for N in sorted({r["N"] for r in res["throughput"]} | set(plan["scale_N"]))
+    }
     res["total_s"] = time.perf_counter() - t_start
     res["loadavg_end"] = list(os.getloadavg())
     md = render_markdown(res)
     (out / "bench.json").write_text(json.dumps(res, indent=2, default=float))
     (out / "bench.md").write_text(md)
-    (out / "bench_constrained.json").write_text(json.dumps(res["constrained"], indent=2,
-                                                           default=float))
+    (out / "bench_constrained.json").write_text(
+        json.dumps(res["constrained"], indent=2, default=float)
+    )
     (out / "bench_constrained.md").write_text(bc.render_markdown(res["constrained"]))
     plot_scaling(res, out / "scaling.png")
     print(md)

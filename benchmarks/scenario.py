@@ -92,18 +92,33 @@ def theta_np(theta=None) -> dict:
 def jax_setup(sc: Scenario, dtype=jnp.float64):
     """``(loop, ctrl, cparams, sim, ref)`` of the JAX closed loop for ``sc`` in ``dtype``."""
     model = arm_model(sc.Ts, "zoh")
-    ctrl = make_npgmv(model, horizon=sc.N, delay=sc.k, beta=1, scheduling="previous",
-                      estimator="kalman")
+    ctrl = make_npgmv(
+        model, horizon=sc.N, delay=sc.k, beta=1, scheduling="previous", estimator="kalman"
+    )
     plant = arm_plant()
     dist = Disturbance(*(jnp.asarray(M, dtype) for M in disturbance_np(sc)))
     cparams = ctrl.make_params(
-        arm_nominal(dtype), Pc=error_weighting_static(np.eye(2), dtype),
-        Fc=control_weighting_static(sc.f0, m=2, dtype=dtype), lam=sc.lam, dist=dist,
-        Rf=sc.rf, q_std=sc.q_std, dtype=dtype)
-    sim = sim_params(plant, arm_nominal(dtype), X_INIT, w_std=sc.w_std, w_pole=sc.w_pole,
-                     v_std=sc.v_std, dtype=dtype)
-    loop = ClosedLoop(plant=plant, controller=ctrl, Ts=sc.Ts, steps=sc.steps,
-                      substeps=sc.substeps, record="full")
+        arm_nominal(dtype),
+        Pc=error_weighting_static(np.eye(2), dtype),
+        Fc=control_weighting_static(sc.f0, m=2, dtype=dtype),
+        lam=sc.lam,
+        dist=dist,
+        Rf=sc.rf,
+        q_std=sc.q_std,
+        dtype=dtype,
+    )
+    sim = sim_params(
+        plant,
+        arm_nominal(dtype),
+        X_INIT,
+        w_std=sc.w_std,
+        w_pole=sc.w_pole,
+        v_std=sc.v_std,
+        dtype=dtype,
+    )
+    loop = ClosedLoop(
+        plant=plant, controller=ctrl, Ts=sc.Ts, steps=sc.steps, substeps=sc.substeps, record="full"
+    )
     ref = jnp.asarray(reference(sc), dtype)
     return loop, ctrl, cparams, sim, ref
 
@@ -132,9 +147,17 @@ def noise_sequences(sc: Scenario, key, steps: int, dtype=jnp.float64):
     ``closed_loop.rollout``'s ``fold_in(key, t)`` draws.
     """
     k_w, k_v = jax.random.split(key)
-    v = np.stack([np.asarray(jax.random.normal(jax.random.fold_in(k_v, t), (2,), dtype))
-                  for t in range(steps)])
-    xi = np.stack([np.asarray(jax.random.normal(jax.random.fold_in(k_w, t), (2,), dtype))
-                   for t in range(steps)])
+    v = np.stack(
+        [
+            np.asarray(jax.random.normal(jax.random.fold_in(k_v, t), (2,), dtype))
+            for t in range(steps)
+        ]
+    )
+    xi = np.stack(
+        [
+            np.asarray(jax.random.normal(jax.random.fold_in(k_w, t), (2,), dtype))
+            for t in range(steps)
+        ]
+    )
     w0 = sc.w_std * np.asarray(jax.random.normal(jax.random.fold_in(key, 7), (2,), dtype))
     return v, xi, w0

@@ -41,7 +41,7 @@ step = jax.jit(ctrl.step)
 x, u_hist = np.zeros(2), [np.zeros(1)] * 2
 r_preview = jnp.ones((ctrl.preview_length, 1))  # r(t .. t+k+N): a unit step
 rng = np.random.default_rng(0)
-for t in range(80):
+for _ in range(80):
     zm = x[:1] + 1e-2 * rng.standard_normal(1)
     u, state, diag = step(params, state, zm, r_preview)
     u_hist.append(np.asarray(u))

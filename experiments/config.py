@@ -614,7 +614,9 @@ class Actuator(_Model):
     loop with these limits (``pd_rate_limited``) to check that it then loses stability.
     """
 
-    rate_limit: OptChanPos = Field(None, description="max |tau(t) - tau(t-1)| per joint [N m per sample]; null = none")
+    rate_limit: OptChanPos = Field(
+        None, description="max |tau(t) - tau(t-1)| per joint [N m per sample]; null = none"
+    )
     amplitude_limit: OptChanPos = Field(None, description="max |tau| per joint [N m]; null = none")
     apply_to: tuple[Key, ...] = Field(
         ("npgmv", "npgmv_constrained"), description="controller keys whose plant input is limited"
@@ -641,10 +643,13 @@ class Scenario(_Model):
     samples: PosInt = Field(1, description="Monte-Carlo samples; 1 = the nominal arm only")
     divergence: Divergence = Field(default_factory=Divergence, description="divergence bounds")
     io_delay: NonNegInt = Field(
-        1, description="computational delay of the true loop [samples]: tau computed at t acts from t + io_delay"
+        1,
+        description="computational delay of the true loop [samples]: tau computed at t acts from t + io_delay",
     )
     actuator: Actuator = Field(default_factory=Actuator, description="actuator limits at the plant")
-    mc_chunk: PosInt = Field(64, description="Monte-Carlo samples per batched call (progress, memory)")
+    mc_chunk: PosInt = Field(
+        64, description="Monte-Carlo samples per batched call (progress, memory)"
+    )
 
     @model_validator(mode="after")
     def _check(self):

@@ -96,8 +96,13 @@ def _error_weighting(weights, Ts):
             nums.append(list(e.num))
             dens.append(list(e.den))
         else:
-            n, d = pid_tf(e.kp if np.ndim(e.kp) == 0 else e.kp[0], e.ki if np.ndim(e.ki) == 0
-                          else e.ki[0], e.kd if np.ndim(e.kd) == 0 else e.kd[0], Ts, e.td)
+            n, d = pid_tf(
+                e.kp if np.ndim(e.kp) == 0 else e.kp[0],
+                e.ki if np.ndim(e.ki) == 0 else e.ki[0],
+                e.kd if np.ndim(e.kd) == 0 else e.kd[0],
+                Ts,
+                e.td,
+            )
             nums.append(n)
             dens.append(d)
     return nums, dens, entries
@@ -111,8 +116,10 @@ def _pid_entries_per_joint(weights):
     if len(entries) == 1:
         e = entries[0]
         return _chan(e.kp), _chan(e.ki), _chan(e.kd), _chan(e.td)
-    return tuple(np.array([float(np.ravel([getattr(e, f)])[0]) for e in entries])
-                 for f in ("kp", "ki", "kd", "td"))
+    return tuple(
+        np.array([float(np.ravel([getattr(e, f)])[0]) for e in entries])
+        for f in ("kp", "ki", "kd", "td")
+    )
 
 
 def _control_weighting(control, m=M):
@@ -166,18 +173,29 @@ def build_npgmv(ccfg, scn, theta_nom):
     if auto_f0:
         gains = _pid_entries_per_joint(w)
         if gains is None:
-            raise ValueError("weights.control.F0: 'auto' needs a PID error weighting "
-                             "(weights.error: {kp, ki, kd, td})")
+            raise ValueError(
+                "weights.control.F0: 'auto' needs a PID error weighting "
+                "(weights.error: {kp, ki, kd, td})"
+            )
         E0 = nominal_through_term(model, theta_nom)
-        form = None if w.pid_form == "auto" else ("absolute" if w.pid_form == "position"
-                                                   else "velocity")
+        form = (
+            None
+            if w.pid_form == "auto"
+            else ("absolute" if w.pid_form == "position" else "velocity")
+        )
         if ccfg.beta == 0:
             form = None
-        pw = pid_weights(pid_gains(*gains, m=M), Ts=Ts, E0=E0, beta=ccfg.beta, form=form,
-                         horizon=ccfg.horizon, nv=nv)
+        pw = pid_weights(
+            pid_gains(*gains, m=M),
+            Ts=Ts,
+            E0=E0,
+            beta=ccfg.beta,
+            form=form,
+            horizon=ccfg.horizon,
+            nv=nv,
+        )
         Pc = pw.Pc
-        Fc = ControlWeighting(*(x * w.control.scale if i >= 2 else x
-                                for i, x in enumerate(pw.Fc)))
+        Fc = ControlWeighting(*(x * w.control.scale if i >= 2 else x for i, x in enumerate(pw.Fc)))
         info["F0"] = np.asarray(Fc.F0).tolist()
     else:
         nums, dens, _ = _error_weighting(w, Ts)
@@ -185,22 +203,44 @@ def build_npgmv(ccfg, scn, theta_nom):
         Fc = _control_weighting(w.control)
     constraints = None
     lim = ccfg.limits
-    limits_deg = dict(u_min=lim.u_min, u_max=lim.u_max, du_min=lim.du_min, du_max=lim.du_max,
-                      y_min=lim.y_min, y_max=lim.y_max)
+    limits_deg = dict(
+        u_min=lim.u_min,
+        u_max=lim.u_max,
+        du_min=lim.du_min,
+        du_max=lim.du_max,
+        y_min=lim.y_min,
+        y_max=lim.y_max,
+    )
     if any(np.any(np.isfinite(np.asarray(v, float))) for v in limits_deg.values()):
         from npgmv_jax.constraints import make_limits
 
         constraints = make_limits(
-            u_min=_chan(lim.u_min), u_max=_chan(lim.u_max), du_min=_chan(lim.du_min),
-            du_max=_chan(lim.du_max), y_min=np.radians(_chan(lim.y_min)),
-            y_max=np.radians(_chan(lim.y_max)), slack_l2=lim.soft_penalty, m=M, r=M)
+            u_min=_chan(lim.u_min),
+            u_max=_chan(lim.u_max),
+            du_min=_chan(lim.du_min),
+            du_max=_chan(lim.du_max),
+            y_min=np.radians(_chan(lim.y_min)),
+            y_max=np.radians(_chan(lim.y_max)),
+            slack_l2=lim.soft_penalty,
+            m=M,
+            r=M,
+        )
     sched = ccfg.scheduling
     if not isinstance(sched, str):
         sched = ("iterate", sched.iterate)
-    ctrl = make_npgmv(model, horizon=ccfg.horizon, delay=delay, beta=ccfg.beta, profile=profile,
-                      scheduling=sched, estimator=ccfg.estimator, solver=ccfg.solver,
-                      newton_iters=ccfg.newton_iters, constraints=constraints,
-                      qp_options={"iters": ccfg.qp.iters, "tol": ccfg.qp.tol})
+    ctrl = make_npgmv(
+        model,
+        horizon=ccfg.horizon,
+        delay=delay,
+        beta=ccfg.beta,
+        profile=profile,
+        scheduling=sched,
+        estimator=ccfg.estimator,
+        solver=ccfg.solver,
+        newton_iters=ccfg.newton_iters,
+        constraints=constraints,
+        qp_options={"iters": ccfg.qp.iters, "tol": ccfg.qp.tol},
+    )
     q_std = ccfg.noise.process_std
     q_std = _chan(scn.torque_disturbance.std if q_std is None else q_std)
     q_std = np.maximum(q_std, 1e-3)  # a strictly positive process noise keeps P well posed
@@ -214,9 +254,14 @@ def build_npgmv(ccfg, scn, theta_nom):
 def build_pd(ccfg, scn, rate_limit=None, amplitude_limit=None):
     rl = ccfg.rate_limit if rate_limit is None else rate_limit
     al = ccfg.amplitude_limit if amplitude_limit is None else amplitude_limit
-    pd = make_pid(scn.Ts, M, du_max=None if rl is None else _chan(rl),
-                  u_min=None if al is None else -_chan(al), u_max=None if al is None else _chan(al),
-                  derivative_on=ccfg.derivative)
+    pd = make_pid(
+        scn.Ts,
+        M,
+        du_max=None if rl is None else _chan(rl),
+        u_min=None if al is None else -_chan(al),
+        u_max=None if al is None else _chan(al),
+        derivative_on=ccfg.derivative,
+    )
     return pd, pd.make_params(kp=_chan(ccfg.kp), kd=_chan(ccfg.kd), tf=ccfg.derivative_filter)
 
 
@@ -250,10 +295,18 @@ def _uncertainty_spec(plant_cfg, nominal: ArmParams):
 
 def _loop_for(ctrl, scn, steps, record, inform):
     qb = scn.divergence.max_abs_q_rad
-    return ClosedLoop(arm_plant(), ctrl, scn.Ts, steps, substeps=scn.substeps,
-                      io_delay=scn.io_delay, x_bound=(qb, qb, 1e4, 1e4),
-                      u_bound=scn.divergence.max_abs_tau, record=record,
-                      inform_controller=inform)
+    return ClosedLoop(
+        arm_plant(),
+        ctrl,
+        scn.Ts,
+        steps,
+        substeps=scn.substeps,
+        io_delay=scn.io_delay,
+        x_bound=(qb, qb, 1e4, 1e4),
+        u_bound=scn.divergence.max_abs_tau,
+        record=record,
+        inform_controller=inform,
+    )
 
 
 def _sim_for(scn, theta, limited: bool):
@@ -261,10 +314,17 @@ def _sim_for(scn, theta, limited: bool):
     rl = np.inf if (act.rate_limit is None or not limited) else _chan(act.rate_limit)
     al = np.inf if (act.amplitude_limit is None or not limited) else _chan(act.amplitude_limit)
     q0 = np.radians(_chan(scn.q0_deg))
-    return sim_params(arm_plant(), theta, x_init=np.concatenate([q0, np.zeros(M)]),
-                      w_std=_chan(scn.torque_disturbance.std), w_pole=scn.torque_disturbance.pole,
-                      v_std=np.radians(_chan(scn.measurement_noise_deg)), u_min=-al, u_max=al,
-                      du_max=rl)
+    return sim_params(
+        arm_plant(),
+        theta,
+        x_init=np.concatenate([q0, np.zeros(M)]),
+        w_std=_chan(scn.torque_disturbance.std),
+        w_pole=scn.torque_disturbance.pole,
+        v_std=np.radians(_chan(scn.measurement_noise_deg)),
+        u_min=-al,
+        u_max=al,
+        du_max=rl,
+    )
 
 
 def _stats(metrics) -> dict:
@@ -286,23 +346,27 @@ def _summary(stats: dict, mc: bool) -> dict:
     for key in ("rms_error", "std_torque", "max_rate"):
         vals = stats[key].reshape(ok.size, -1)
         good = vals[ok]
-        out[key] = (np.mean(good, axis=0).tolist() if good.size else [float("nan")] * M)
+        out[key] = np.mean(good, axis=0).tolist() if good.size else [float("nan")] * M
         if mc:
             pct = {}
             for j in range(vals.shape[1]):
                 g = good[:, j] if good.size else np.array([np.nan])
                 pct[f"joint{j + 1}"] = {
-                    "mean": float(np.mean(g)), "std": float(np.std(g)),
-                    "p5": float(np.percentile(g, 5)), "p50": float(np.percentile(g, 50)),
-                    "p95": float(np.percentile(g, 95))}
+                    "mean": float(np.mean(g)),
+                    "std": float(np.std(g)),
+                    "p5": float(np.percentile(g, 5)),
+                    "p50": float(np.percentile(g, 50)),
+                    "p95": float(np.percentile(g, 95)),
+                }
             out[f"{key}_percentiles"] = pct
     out["max_violation"] = float(np.max(stats["max_violation"]))
     out["qp_failures"] = int(np.sum(stats["qp_failures"]))
     return out
 
 
-def run_study(config, out_dir, samples: int | None = None, seed: int | None = None,
-              progress: bool = True) -> dict:
+def run_study(
+    config, out_dir, samples: int | None = None, seed: int | None = None, progress: bool = True
+) -> dict:
     """Run the robot-arm study; write ``metrics.json``, ``table.csv``, ``table.md`` and figures
     to ``out_dir``. Returns the metrics dictionary. ``samples``/``seed`` default to the config's.
     """
@@ -344,15 +408,24 @@ def run_study(config, out_dir, samples: int | None = None, seed: int | None = No
         from tuning.uncertainty import noise_keys, sample_params
 
         spec, nom_true = _uncertainty_spec(config.plant, theta_nom)
-        thetas = sample_params(nom_true, spec, k_theta, S) if spec else jax.tree_util.tree_map(
-            lambda a: jnp.broadcast_to(a, (S,) + jnp.shape(a)), nom_true)
+        thetas = (
+            sample_params(nom_true, spec, k_theta, S)
+            if spec
+            else jax.tree_util.tree_map(
+                lambda a: jnp.broadcast_to(a, (S,) + jnp.shape(a)), nom_true
+            )
+        )
         keys = noise_keys(k_noise, S)
     results: dict[str, dict] = {}
     trajectories: dict[str, Any] = {}
     compile_times: dict[str, float] = {}
     names = list(built)
-    bar = tqdm(total=len(names) * (1 + (math.ceil(S / scn.mc_chunk) if mc else 0)),
-               desc="robot-arm study", disable=not progress, unit="batch")
+    bar = tqdm(
+        total=len(names) * (1 + (math.ceil(S / scn.mc_chunk) if mc else 0)),
+        desc="robot-arm study",
+        disable=not progress,
+        unit="batch",
+    )
     for name in names:
         ctrl, cparams = built[name]
         is_lim = name in limited
@@ -365,8 +438,11 @@ def run_study(config, out_dir, samples: int | None = None, seed: int | None = No
         compile_times[name] = time.perf_counter() - t0
         bar.update(1)
         traj = res.trajectory
-        trajectories[name] = {"q": np.asarray(traj.y), "tau": np.asarray(traj.u),
-                              "r": np.asarray(traj.r)}
+        trajectories[name] = {
+            "q": np.asarray(traj.y),
+            "tau": np.asarray(traj.u),
+            "r": np.asarray(traj.r),
+        }
         nominal_stats = _stats(jax.tree_util.tree_map(lambda a: a[None], res.metrics))
         if not mc:
             results[name] = _summary(nominal_stats, False)
@@ -375,16 +451,17 @@ def run_study(config, out_dir, samples: int | None = None, seed: int | None = No
         base = _sim_for(scn, theta_nom, is_lim)
         sim_b = base._replace(theta=thetas)
         axes = jax.tree_util.tree_map(lambda _: None, base)._replace(
-            theta=jax.tree_util.tree_map(lambda _: 0, base.theta))
+            theta=jax.tree_util.tree_map(lambda _: 0, base.theta)
+        )
         f = jax.jit(jax.vmap(loop_m.rollout, in_axes=(axes, None, None, 0)))
         chunks = []
         C = scn.mc_chunk
         for s0 in range(0, S, C):
             idx = np.arange(s0, s0 + C) % S  # pad the last chunk (one compiled shape)
-            sim_c = sim_b._replace(theta=jax.tree_util.tree_map(lambda a: a[idx], thetas))
+            sim_c = sim_b._replace(theta=jax.tree_util.tree_map(lambda a, i=idx: a[i], thetas))
             m = f(sim_c, cparams, ref, keys[idx]).metrics
             n_real = min(C, S - s0)
-            chunks.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_real], m))
+            chunks.append(jax.tree_util.tree_map(lambda a, n=n_real: np.asarray(a)[:n], m))
             bar.update(1)
         metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *chunks)
         st = _stats(metrics)
@@ -409,22 +486,30 @@ def _findings(results: dict) -> dict:
         a, b = results["npgmv"]["rms_error"][0], results["pd"]["rms_error"][0]
         out["npgmv_beats_pd_q1"] = {
             "statement": "NPGMV tracks q1 with a lower RMS error than PD",
-            "held": bool(a < b), "evidence": f"RMS q1 {a:.3f} vs {b:.3f} deg"}
+            "held": bool(a < b),
+            "evidence": f"RMS q1 {a:.3f} vs {b:.3f} deg",
+        }
     if "pd_rate_limited" in results:
         fr = results["pd_rate_limited"]["diverged_fraction"]
         out["pd_unstable_with_rate_limits"] = {
             "statement": "the PD loop loses stability with the predictive controllers' rate limits",
-            "held": bool(fr > 0.5), "evidence": f"diverged fraction {fr:.2f}"}
+            "held": bool(fr > 0.5),
+            "evidence": f"diverged fraction {fr:.2f}",
+        }
     if "npgmv" in results and "npgmv_constrained" in results:
         su = float(np.sum(results["npgmv"]["std_torque"]))
         sc = float(np.sum(results["npgmv_constrained"]["std_torque"]))
         out["constrained_cuts_torque_spread"] = {
             "statement": "constrained NPGMV cuts the torque spread of unconstrained NPGMV",
-            "held": bool(sc < su), "evidence": f"sum of torque std {sc:.2f} vs {su:.2f} N m"}
+            "held": bool(sc < su),
+            "evidence": f"sum of torque std {sc:.2f} vs {su:.2f} N m",
+        }
         fr = results["npgmv_constrained"]["diverged_fraction"]
         out["constrained_stable"] = {
             "statement": "constrained NPGMV stays stable with the rate limits",
-            "held": bool(fr == 0.0), "evidence": f"diverged fraction {fr:.2f}"}
+            "held": bool(fr == 0.0),
+            "evidence": f"diverged fraction {fr:.2f}",
+        }
     return out
 
 
@@ -432,37 +517,62 @@ def _report(config, results, findings, info, compile_times, wall, S, seed, steps
     rows = []
     for name, res in results.items():
         paper = PAPER_TABLE.get(name, (None,) * 4)
-        rows.append({
-            "controller": name,
-            "rms_error_q1_deg": res["rms_error"][0], "rms_error_q2_deg": res["rms_error"][1],
-            "std_tau1_Nm": res["std_torque"][0], "std_tau2_Nm": res["std_torque"][1],
-            "diverged_fraction": res["diverged_fraction"],
-            "paper_rms_q1": paper[0], "paper_rms_q2": paper[1],
-            "paper_std_tau1": paper[2], "paper_std_tau2": paper[3]})
+        rows.append(
+            {
+                "controller": name,
+                "rms_error_q1_deg": res["rms_error"][0],
+                "rms_error_q2_deg": res["rms_error"][1],
+                "std_tau1_Nm": res["std_torque"][0],
+                "std_tau2_Nm": res["std_torque"][1],
+                "diverged_fraction": res["diverged_fraction"],
+                "paper_rms_q1": paper[0],
+                "paper_rms_q2": paper[1],
+                "paper_std_tau1": paper[2],
+                "paper_std_tau2": paper[3],
+            }
+        )
     md = io.markdown_table(rows, floatfmt=".2f")
-    metrics = {name: {k: v for k, v in res.items() if not k.startswith("_")}
-               for name, res in results.items()}
-    return {"study": config.name, "samples": S, "seed": seed, "steps": steps,
-            "controllers": metrics, "findings": findings, "derived": info,
-            "compile_and_first_run_s": compile_times, "wall_time_s": wall,
-            "paper_table": {k: dict(zip(("rms_q1", "rms_q2", "std_tau1", "std_tau2"), v,
-                                        strict=True)) for k, v in PAPER_TABLE.items()},
-            "table_rows": rows, "table_markdown": md}
+    metrics = {
+        name: {k: v for k, v in res.items() if not k.startswith("_")}
+        for name, res in results.items()
+    }
+    return {
+        "study": config.name,
+        "samples": S,
+        "seed": seed,
+        "steps": steps,
+        "controllers": metrics,
+        "findings": findings,
+        "derived": info,
+        "compile_and_first_run_s": compile_times,
+        "wall_time_s": wall,
+        "paper_table": {
+            k: dict(zip(("rms_q1", "rms_q2", "std_tau1", "std_tau2"), v, strict=True))
+            for k, v in PAPER_TABLE.items()
+        },
+        "table_rows": rows,
+        "table_markdown": md,
+    }
 
 
 def _write_outputs(out: Path, config, report, results, trajectories, ref, scn, mc):
-    io.write_json(out / "metrics.json", {k: v for k, v in report.items()
-                                         if k not in ("table_rows", "table_markdown")})
+    io.write_json(
+        out / "metrics.json",
+        {k: v for k, v in report.items() if k not in ("table_rows", "table_markdown")},
+    )
     io.write_csv(out / "table.csv", report["table_rows"])
     findings_md = "\n".join(
         f"- {f['statement']}: **{'held' if f['held'] else 'not held'}** ({f['evidence']})"
-        for f in report["findings"].values())
-    io.write_text(out / "table.md",
-                  f"# {config.name}: Table 1 (ours beside the paper's)\n\n"
-                  f"Samples: {report['samples']}, seed {report['seed']}. RMS error in degrees, "
-                  f"torque standard deviation in N m. The paper's scenario is not published; "
-                  f"ours is documented in config.yaml.\n\n{report['table_markdown']}\n\n"
-                  f"## Findings\n\n{findings_md}\n")
+        for f in report["findings"].values()
+    )
+    io.write_text(
+        out / "table.md",
+        f"# {config.name}: Table 1 (ours beside the paper's)\n\n"
+        f"Samples: {report['samples']}, seed {report['seed']}. RMS error in degrees, "
+        f"torque standard deviation in N m. The paper's scenario is not published; "
+        f"ours is documented in config.yaml.\n\n{report['table_markdown']}\n\n"
+        f"## Findings\n\n{findings_md}\n",
+    )
     if config.output.trajectories:
         flat = {f"{n}_{k}": v for n, d in trajectories.items() for k, v in d.items()}
         import io as _pyio
@@ -477,21 +587,35 @@ def _write_outputs(out: Path, config, report, results, trajectories, ref, scn, m
     t = np.arange(len(ref)) * scn.Ts
     fmt = list(config.output.formats)
     shown = [n for n in ("pd", "npgmv", "npgmv_constrained") if n in trajectories]
-    plots.plot_tracking(t, np.degrees(ref), {n: np.degrees(trajectories[n]["q"]) for n in shown},
-                        {n: trajectories[n]["tau"] for n in shown}, out / "tracking.png",
-                        title="Joint angles and torques (cf. paper Fig. 6)", formats=fmt,
-                        dpi=config.output.dpi)
+    plots.plot_tracking(
+        t,
+        np.degrees(ref),
+        {n: np.degrees(trajectories[n]["q"]) for n in shown},
+        {n: trajectories[n]["tau"] for n in shown},
+        out / "tracking.png",
+        title="Joint angles and torques (cf. paper Fig. 6)",
+        formats=fmt,
+        dpi=config.output.dpi,
+    )
     zoom = [n for n in ("npgmv", "npgmv_constrained") if n in trajectories]
     if zoom:
-        plots.plot_zoom(t, {n: trajectories[n]["tau"] for n in zoom}, None, out / "zoom.png",
-                        formats=fmt, dpi=config.output.dpi)
+        plots.plot_zoom(
+            t,
+            {n: trajectories[n]["tau"] for n in zoom},
+            None,
+            out / "zoom.png",
+            formats=fmt,
+            dpi=config.output.dpi,
+        )
     if mc:
         stats = {}
         for n, res in results.items():
             s = res["_samples"]
             ok = ~s["diverged"]
-            stats[n] = {"RMS error q1 [deg]": s["rms_error"][ok, 0],
-                        "RMS error q2 [deg]": s["rms_error"][ok, 1],
-                        "std tau1 [N m]": s["std_torque"][ok, 0],
-                        "std tau2 [N m]": s["std_torque"][ok, 1]}
+            stats[n] = {
+                "RMS error q1 [deg]": s["rms_error"][ok, 0],
+                "RMS error q2 [deg]": s["rms_error"][ok, 1],
+                "std tau1 [N m]": s["std_torque"][ok, 0],
+                "std tau2 [N m]": s["std_torque"][ok, 1],
+            }
         plots.plot_mc_boxplots(stats, out / "boxplots.png", formats=fmt, dpi=config.output.dpi)

@@ -89,8 +89,9 @@ class PIDController:
         return u, PIDState(integ, sig, dfilt, u, state.t + 1), PIDDiagnostics(e, v)
 
 
-def make_pid(Ts: float, m: int, *, u_min=None, u_max=None, du_max=None,
-             derivative_on: str = "error") -> PIDController:
+def make_pid(
+    Ts: float, m: int, *, u_min=None, u_max=None, du_max=None, derivative_on: str = "error"
+) -> PIDController:
     """A diagonal discrete PID/PD baseline (see module docstring).
 
     ``derivative_on``: ``"error"`` differentiates ``e = r - y``; ``"measurement"`` only ``-y``.

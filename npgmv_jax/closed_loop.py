@@ -40,8 +40,20 @@ class SimParams(NamedTuple):
     du_max: Any  # (m,) actuator rate limit per sample (inf: none)
 
 
-def sim_params(plant, theta, x_init=None, *, w_std=0.0, w_pole=0.0, w_const=0.0, v_std=0.0,
-               u_min=-np.inf, u_max=np.inf, du_max=np.inf, dtype=None) -> SimParams:
+def sim_params(
+    plant,
+    theta,
+    x_init=None,
+    *,
+    w_std=0.0,
+    w_pole=0.0,
+    w_const=0.0,
+    v_std=0.0,
+    u_min=-np.inf,
+    u_max=np.inf,
+    du_max=np.inf,
+    dtype=None,
+) -> SimParams:
     """Validated :class:`SimParams` with broadcasting of scalars (raises ``ValueError``)."""
     dt = dtype or jnp.zeros(()).dtype
     nw = plant.nw
@@ -59,15 +71,20 @@ def sim_params(plant, theta, x_init=None, *, w_std=0.0, w_pole=0.0, w_const=0.0,
     x_init = np.zeros(plant.nx) if x_init is None else x_init
     p = SimParams(
         theta=jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), theta),
-        x_init=vec("x_init", x_init, plant.nx), w_std=vec("w_std", w_std, nw, lo=0.0),
-        w_pole=vec("w_pole", w_pole, nw, lo=0.0, hi=1.0), w_const=vec("w_const", w_const, nw),
+        x_init=vec("x_init", x_init, plant.nx),
+        w_std=vec("w_std", w_std, nw, lo=0.0),
+        w_pole=vec("w_pole", w_pole, nw, lo=0.0, hi=1.0),
+        w_const=vec("w_const", w_const, nw),
         v_std=vec("v_std", v_std, plant.ny, lo=0.0),
         u_min=vec("u_min", u_min, plant.m, finite=False),
         u_max=vec("u_max", u_max, plant.m, finite=False),
-        du_max=vec("du_max", du_max, plant.m, lo=0.0, finite=False))
+        du_max=vec("du_max", du_max, plant.m, lo=0.0, finite=False),
+    )
     if np.any(np.asarray(p.u_min) > np.asarray(p.u_max)):
-        raise ValueError(f"sim.u_min: expected <= u_max, got {np.asarray(p.u_min).tolist()} > "
-                         f"{np.asarray(p.u_max).tolist()}")
+        raise ValueError(
+            f"sim.u_min: expected <= u_max, got {np.asarray(p.u_min).tolist()} > "
+            f"{np.asarray(p.u_max).tolist()}"
+        )
     return p
 
 
@@ -129,11 +146,15 @@ class ClosedLoop:
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
                 raise ValueError(f"closed_loop.{name}: expected int >= {lo}, got {val!r}")
         if self.record not in ("metrics", "full"):
-            raise ValueError(f"closed_loop.record: expected 'metrics' or 'full', got {self.record!r}")
+            raise ValueError(
+                f"closed_loop.record: expected 'metrics' or 'full', got {self.record!r}"
+            )
         if not self.Ts > 0:
             raise ValueError(f"closed_loop.Ts: expected float > 0, got {self.Ts!r}")
         if self.warmup >= self.steps:
-            raise ValueError(f"closed_loop.warmup: expected < steps = {self.steps}, got {self.warmup}")
+            raise ValueError(
+                f"closed_loop.warmup: expected < steps = {self.steps}, got {self.warmup}"
+            )
 
     def rollout(self, sim: SimParams, ctrl_params, reference, key, ctrl_init_kwargs=None):
         """Simulate ``steps`` samples.
@@ -161,15 +182,32 @@ class ClosedLoop:
         def noise(k, t, n):
             return jax.random.normal(jax.random.fold_in(k, t), (n,), dt)
 
-        w0 = sim.w_std * jax.random.normal(jax.random.fold_in(key, 7), (nw,), dt) if nw else jnp.zeros(0, dt)
+        w0 = (
+            sim.w_std * jax.random.normal(jax.random.fold_in(key, 7), (nw,), dt)
+            if nw
+            else jnp.zeros(0, dt)
+        )
         zeros_m = jnp.zeros(m, dt)
         carry0 = dict(
-            x=sim.x_init, cs=cstate0, w=w0, u_prev=zeros_m,
-            dbuf=jnp.zeros((self.io_delay, m), dt), div=jnp.zeros((), bool),
+            x=sim.x_init,
+            cs=cstate0,
+            w=w0,
+            u_prev=zeros_m,
+            dbuf=jnp.zeros((self.io_delay, m), dt),
+            div=jnp.zeros((), bool),
             div_at=-jnp.ones((), jnp.int32),
-            se=jnp.zeros(ny, dt), su=zeros_m, su2=zeros_m, mr=zeros_m, mcr=zeros_m,
-            clip=jnp.zeros((), dt), mres=jnp.zeros((), dt), qpf=jnp.zeros((), jnp.int32),
-            mviol=jnp.zeros((), dt), cmd_prev=zeros_m, cnt=jnp.zeros((), dt))
+            se=jnp.zeros(ny, dt),
+            su=zeros_m,
+            su2=zeros_m,
+            mr=zeros_m,
+            mcr=zeros_m,
+            clip=jnp.zeros((), dt),
+            mres=jnp.zeros((), dt),
+            qpf=jnp.zeros((), jnp.int32),
+            mviol=jnp.zeros((), dt),
+            cmd_prev=zeros_m,
+            cnt=jnp.zeros((), dt),
+        )
 
         def body(c, t):
             x = c["x"]
@@ -190,12 +228,19 @@ class ClosedLoop:
             w_in = c["w"] + sim.w_const
             x_next = plant_step(plant, sim.theta, x, u_plant, w_in, self.Ts, self.substeps)
             a = sim.w_pole
-            w_next = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * noise(k_w, t, nw) if nw else c["w"]
-            bad = (~jnp.all(jnp.isfinite(x_next))) | jnp.any(jnp.abs(x_next) > jnp.asarray(self.x_bound, dt)) | (
-                ~jnp.all(jnp.isfinite(u_cmd))) | (jnp.max(jnp.abs(u_cmd)) > self.u_bound)
+            w_next = (
+                a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * noise(k_w, t, nw) if nw else c["w"]
+            )
+            bad = (
+                (~jnp.all(jnp.isfinite(x_next)))
+                | jnp.any(jnp.abs(x_next) > jnp.asarray(self.x_bound, dt))
+                | (~jnp.all(jnp.isfinite(u_cmd)))
+                | (jnp.max(jnp.abs(u_cmd)) > self.u_bound)
+            )
             div = c["div"] | bad
             keep = lambda new, old: jax.tree_util.tree_map(
-                lambda a_, b_: jnp.where(div, b_, a_), new, old)
+                lambda a_, b_: jnp.where(div, b_, a_), new, old
+            )
             counted = (t >= self.warmup) & ~div
             wgt = counted.astype(dt)
             e = reference[jnp.clip(t, 0, reference.shape[0] - 1)] - y
@@ -205,35 +250,59 @@ class ClosedLoop:
             qps = getattr(diag, "qp_status", None)
             viol = jnp.asarray(getattr(diag, "max_violation", 0.0), dt)
             nc = dict(
-                x=keep(x_next, x), cs=keep(cs, c["cs"]), w=keep(w_next, c["w"]),
-                u_prev=keep(u_lim, c["u_prev"]), dbuf=keep(dbuf, c["dbuf"]), div=div,
+                x=keep(x_next, x),
+                cs=keep(cs, c["cs"]),
+                w=keep(w_next, c["w"]),
+                u_prev=keep(u_lim, c["u_prev"]),
+                dbuf=keep(dbuf, c["dbuf"]),
+                div=div,
                 div_at=jnp.where(bad & ~c["div"], t, c["div_at"]),
-                se=c["se"] + wgt * e**2, su=c["su"] + wgt * u_lim, su2=c["su2"] + wgt * u_lim**2,
+                se=c["se"] + wgt * e**2,
+                su=c["su"] + wgt * u_lim,
+                su2=c["su2"] + wgt * u_lim**2,
                 mr=jnp.where(counted & (t > 0), jnp.maximum(c["mr"], rate), c["mr"]),
                 mcr=jnp.where(counted & (t > 0), jnp.maximum(c["mcr"], cmd_rate), c["mcr"]),
                 clip=c["clip"] + wgt * jnp.any(u_lim != u_cmd).astype(dt),
-                mres=jnp.where(counted, jnp.maximum(c["mres"], jnp.nan_to_num(res, nan=jnp.inf)),
-                               c["mres"]),
-                qpf=c["qpf"] + (counted & (qps != 0)).astype(jnp.int32) if qps is not None
+                mres=jnp.where(
+                    counted, jnp.maximum(c["mres"], jnp.nan_to_num(res, nan=jnp.inf)), c["mres"]
+                ),
+                qpf=c["qpf"] + (counted & (qps != 0)).astype(jnp.int32)
+                if qps is not None
                 else c["qpf"],
                 mviol=jnp.where(counted, jnp.maximum(c["mviol"], viol), c["mviol"]),
-                cmd_prev=u_cmd, cnt=c["cnt"] + wgt)
+                cmd_prev=u_cmd,
+                cnt=c["cnt"] + wgt,
+            )
             out = None
             if self.record == "full":
-                out = Trajectory(x, y, reference[jnp.clip(t, 0, reference.shape[0] - 1)], u_lim,
-                                 u_cmd, zm, res,
-                                 jnp.zeros((), jnp.int32) if qps is None else qps)
+                out = Trajectory(
+                    x,
+                    y,
+                    reference[jnp.clip(t, 0, reference.shape[0] - 1)],
+                    u_lim,
+                    u_cmd,
+                    zm,
+                    res,
+                    jnp.zeros((), jnp.int32) if qps is None else qps,
+                )
             return nc, out
 
         c, traj = jax.lax.scan(body, carry0, jnp.arange(self.steps, dtype=jnp.int32))
         n = jnp.maximum(c["cnt"], 1.0)
         mean_u = c["su"] / n
         metrics = Metrics(
-            rms_error=_safe_sqrt(c["se"] / n), u_mean=mean_u,
-            u_std=_safe_sqrt(c["su2"] / n - mean_u**2), max_rate=c["mr"],
-            max_cmd_rate=c["mcr"], clip_fraction=c["clip"] / n, diverged=c["div"],
-            diverged_at=c["div_at"], max_residual=c["mres"], qp_failures=c["qpf"],
-            max_violation=c["mviol"])
+            rms_error=_safe_sqrt(c["se"] / n),
+            u_mean=mean_u,
+            u_std=_safe_sqrt(c["su2"] / n - mean_u**2),
+            max_rate=c["mr"],
+            max_cmd_rate=c["mcr"],
+            clip_fraction=c["clip"] / n,
+            diverged=c["div"],
+            diverged_at=c["div_at"],
+            max_residual=c["mres"],
+            qp_failures=c["qpf"],
+            max_violation=c["mviol"],
+        )
         return RolloutResult(metrics, traj)
 
 

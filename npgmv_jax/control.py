@@ -39,6 +39,7 @@ import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 
 from . import estimator as est_mod
+from .constraints import constraint_rows, solve_constrained
 from .model import (
     ControlWeighting,
     Disturbance,
@@ -58,7 +59,6 @@ from .predictor import (
     predict_k_steps,
     sizes_of,
 )
-from .constraints import constraint_rows, solve_constrained
 from .profiles import connection_matrix, first_sample_selector, validate_profile
 
 SCHEDULING = ("frozen", "previous", "iterate")
@@ -148,14 +148,20 @@ def _parse_scheduling(scheduling):
     if isinstance(scheduling, str):
         if scheduling not in ("frozen", "previous"):
             raise ValueError(
-                f"scheduling: expected 'frozen', 'previous' or ('iterate', n), got {scheduling!r}")
+                f"scheduling: expected 'frozen', 'previous' or ('iterate', n), got {scheduling!r}"
+            )
         return scheduling, 0
     if isinstance(scheduling, dict) and set(scheduling) == {"iterate"}:
         scheduling = ("iterate", scheduling["iterate"])
-    if isinstance(scheduling, (tuple, list)) and len(scheduling) == 2 and scheduling[0] == "iterate":
+    if (
+        isinstance(scheduling, (tuple, list))
+        and len(scheduling) == 2
+        and scheduling[0] == "iterate"
+    ):
         return "iterate", _check_int("scheduling.iterate", scheduling[1], 1)
     raise ValueError(
-        f"scheduling: expected 'frozen', 'previous' or ('iterate', n), got {scheduling!r}")
+        f"scheduling: expected 'frozen', 'previous' or ('iterate', n), got {scheduling!r}"
+    )
 
 
 def _markov_toeplitz(Fc: ControlWeighting, N1: int, m: int):
@@ -252,7 +258,6 @@ def make_npgmv(
     N1 = N + 1
     T_identity = T_np.shape[0] == T_np.shape[1] and bool(np.all(T_np == np.eye(T_np.shape[0])))
     nv = sum(r for _, r in prof)
-    nV = nv * m
     qp_options = dict(qp_options or {})
     bad_opts = set(qp_options) - {"iters", "tol"}
     if bad_opts:
@@ -261,11 +266,15 @@ def make_npgmv(
         from .constraints import Limits, has_output_limits, limit_blocks
 
         if not isinstance(constraints, Limits):
-            raise ValueError(f"constraints: expected npgmv_jax.constraints.Limits (make_limits), "
-                             f"got {type(constraints).__name__}")
+            raise ValueError(
+                f"constraints: expected npgmv_jax.constraints.Limits (make_limits), "
+                f"got {type(constraints).__name__}"
+            )
         if constraints.u_min.shape != (m,) or constraints.y_min.shape not in ((0,), (model.r,)):
-            raise ValueError(f"constraints: expected limits for m = {m} inputs and r = {model.r} "
-                             f"outputs, got u {constraints.u_min.shape}, y {constraints.y_min.shape}")
+            raise ValueError(
+                f"constraints: expected limits for m = {m} inputs and r = {model.r} "
+                f"outputs, got u {constraints.u_min.shape}, y {constraints.y_min.shape}"
+            )
         cons_blocks = limit_blocks(constraints)
         cons_soft = has_output_limits(constraints)
         cons_limits = constraints
@@ -273,8 +282,9 @@ def make_npgmv(
             constraints = None  # all limits infinite: the unconstrained step exactly
 
     # ------------------------------------------------------------------ params construction
-    def make_params(theta, *, Pc=None, Fc=None, lam=0.0, dist=None, Rf=None, q_std=None,
-                    dtype=None) -> NPGMVParams:
+    def make_params(
+        theta, *, Pc=None, Fc=None, lam=0.0, dist=None, Rf=None, q_std=None, dtype=None
+    ) -> NPGMVParams:
         """Validated :class:`NPGMVParams` (concrete arrays; raises ``ValueError`` naming fields).
 
         Args:
@@ -301,18 +311,21 @@ def make_npgmv(
         elif lam.shape == (nv,):
             lam = jnp.repeat(lam[:, None], m, axis=1)
         if lam.shape != (nv, m):
-            raise ValueError(f"lam: expected a scalar, ({nv},) or ({nv}, {m}), got shape {lam.shape}")
+            raise ValueError(
+                f"lam: expected a scalar, ({nv},) or ({nv}, {m}), got shape {lam.shape}"
+            )
         Rf = 1e-4 if Rf is None else Rf
         Rf = cast(Rf)
         if Rf.ndim < 2:
             if Rf.shape not in ((), (model.rm,)):
-                raise ValueError(f"Rf: expected a scalar, ({model.rm},) variances or "
-                                 f"({model.rm}, {model.rm}), got shape {Rf.shape}")
+                raise ValueError(
+                    f"Rf: expected a scalar, ({model.rm},) variances or "
+                    f"({model.rm}, {model.rm}), got shape {Rf.shape}"
+                )
             Rf = jnp.diag(jnp.broadcast_to(Rf, (model.rm,)))
         q_std = jnp.ones((model.nw0,), dt) if q_std is None else cast(q_std)
         if q_std.shape not in ((), (model.nw0,)):
-            raise ValueError(f"q_std: expected a scalar or ({model.nw0},), got shape "
-                             f"{q_std.shape}")
+            raise ValueError(f"q_std: expected a scalar or ({model.nw0},), got shape {q_std.shape}")
         q_std = jnp.broadcast_to(q_std, (model.nw0,))
         p = NPGMVParams(jax.tree_util.tree_map(cast, theta), Pc, Fc, lam, dist, Rf, q_std)
         validate_params(p)
@@ -323,15 +336,24 @@ def make_npgmv(
         npp = Ap.shape[0] if np.ndim(Ap) == 2 else -1
         re = Ep.shape[0] if np.ndim(Ep) == 2 else -1
         expect = {
-            "Pc.Ap": (npp, npp), "Pc.Bp": (npp, model.r), "Pc.Cp": (re, npp),
+            "Pc.Ap": (npp, npp),
+            "Pc.Bp": (npp, model.r),
+            "Pc.Cp": (re, npp),
             "Pc.Ep": (re, model.r),
         }
         nfc = p.Fc.Af.shape[0]
         expect.update({"Fc.Af": (nfc, nfc), "Fc.Bf": (nfc, m), "Fc.Cf": (m, nfc), "Fc.F0": (m, m)})
         nd = p.dist.Ad.shape[0] if np.ndim(p.dist.Ad) == 2 else -1
         nw = p.dist.Dd.shape[1] if np.ndim(p.dist.Dd) == 2 else "nw"
-        expect.update({"dist.Ad": (nd, nd), "dist.Dd": (nd, nw), "dist.Cd": (model.r, nd),
-                       "dist.Cdm": (model.rm, nd), "Rf": (model.rm, model.rm)})
+        expect.update(
+            {
+                "dist.Ad": (nd, nd),
+                "dist.Dd": (nd, nw),
+                "dist.Cd": (model.r, nd),
+                "dist.Cdm": (model.rm, nd),
+                "Rf": (model.rm, model.rm),
+            }
+        )
         leaves = {"Pc." + f: v for f, v in p.Pc._asdict().items()}
         leaves.update({"Fc." + f: v for f, v in p.Fc._asdict().items()})
         leaves.update({"dist." + f: v for f, v in p.dist._asdict().items()})
@@ -339,7 +361,8 @@ def make_npgmv(
         for name, shape in expect.items():
             if tuple(np.shape(leaves[name])) != tuple(shape):
                 raise ValueError(
-                    f"{name}: expected shape {tuple(shape)}, got {tuple(np.shape(leaves[name]))}")
+                    f"{name}: expected shape {tuple(shape)}, got {tuple(np.shape(leaves[name]))}"
+                )
         for name, val in leaves.items():
             arr = np.asarray(val)
             if not np.all(np.isfinite(arr)):
@@ -348,17 +371,24 @@ def make_npgmv(
         if estimator != "state":
             if not np.allclose(Rf, Rf.T) or np.min(np.linalg.eigvalsh(0.5 * (Rf + Rf.T))) <= 0:
                 raise ValueError(
-                    f"Rf: expected a symmetric positive-definite covariance, got {Rf.tolist()!r}")
-        if solver == "gpc" and np.any(np.asarray(p.Fc.F0) != 0) or (
-                solver == "gpc" and nfc > 0):
+                    f"Rf: expected a symmetric positive-definite covariance, got {Rf.tolist()!r}"
+                )
+        if solver == "gpc" and np.any(np.asarray(p.Fc.F0) != 0) or (solver == "gpc" and nfc > 0):
             raise ValueError("Fc: solver 'gpc' needs Fc = 0 (use 'special' for NPGMV)")
         # model sizes / measurement through term at a nominal point
         fdt = p.Rf.dtype
-        mats = model.matrices(jnp.zeros(model.n0, fdt), jnp.zeros(m, fdt),
-                              jnp.zeros(model.n_p, fdt), p.theta)
-        msz = {"A0": (model.n0, model.n0), "B0": (model.n0, m), "C0": (model.r, model.n0),
-               "E0": (model.r, m), "C0m": (model.rm, model.n0), "E0m": (model.rm, m),
-               "D0": (model.n0, model.nw0)}
+        mats = model.matrices(
+            jnp.zeros(model.n0, fdt), jnp.zeros(m, fdt), jnp.zeros(model.n_p, fdt), p.theta
+        )
+        msz = {
+            "A0": (model.n0, model.n0),
+            "B0": (model.n0, m),
+            "C0": (model.r, model.n0),
+            "E0": (model.r, m),
+            "C0m": (model.rm, model.n0),
+            "E0m": (model.rm, m),
+            "D0": (model.n0, model.nw0),
+        }
         for name, shape in msz.items():
             got = tuple(np.shape(getattr(mats, name)))
             if got != shape:
@@ -366,7 +396,8 @@ def make_npgmv(
         if k == 0 and estimator != "state" and np.any(np.asarray(mats.E0m) != 0):
             raise ValueError(
                 "delay: k = 0 with a measurement through term E0m != 0 creates an algebraic loop; "
-                "expected k >= 1 or E0m = 0")
+                "expected k >= 1 or E0m = 0"
+            )
 
     # ------------------------------------------------------------------ init
     def init(params: NPGMVParams, x0_hat=None, P0=None, u_prev=None, u0_prev=None) -> NPGMVState:
@@ -394,11 +425,17 @@ def make_npgmv(
         buf = jnp.zeros((k, m), dt) if beta else jnp.broadcast_to(u0_prev, (k, m))
         plan = jnp.zeros((N1, m), dt) if beta else jnp.broadcast_to(u0_prev, (N1, m))
         return NPGMVState(
-            est=est_mod.EstimatorState(xhat, P), buf=jnp.asarray(buf), u_prev=u_prev,
-            u0_prev=u0_prev, s_w=W1.init(params.theta),
+            est=est_mod.EstimatorState(xhat, P),
+            buf=jnp.asarray(buf),
+            u_prev=u_prev,
+            u0_prev=u0_prev,
+            s_w=W1.init(params.theta),
             xf=jnp.zeros(params.Fc.Af.shape[0], dt),
-            V=jnp.asarray(S_np, dt) @ plan.reshape(-1), du0_plan=jnp.asarray(plan),
-            B_last=jnp.zeros((sz.n, m), dt), t=jnp.zeros((), jnp.int32))
+            V=jnp.asarray(S_np, dt) @ plan.reshape(-1),
+            du0_plan=jnp.asarray(plan),
+            B_last=jnp.zeros((sz.n, m), dt),
+            t=jnp.zeros((), jnp.int32),
+        )
 
     # ------------------------------------------------------------------ W1 over the horizon
     def w1_horizon(theta, s_w, u_prev, u0_prev, dU):
@@ -429,8 +466,9 @@ def make_npgmv(
                 dU = (T @ V).reshape(N1, m)
                 dU0 = w1_horizon(params.theta, state.s_w, state.u_prev, state.u0_prev, dU)
                 e = dt_vec + pred.YP @ dU0.reshape(-1)
-                return (YT.T @ e + lam2 * (Sm @ dU0.reshape(-1))
-                        + T.T @ (f_free + TF @ dU.reshape(-1)))
+                return (
+                    YT.T @ e + lam2 * (Sm @ dU0.reshape(-1)) + T.T @ (f_free + TF @ dU.reshape(-1))
+                )
 
             def newton(V, _):
                 # damped Newton: backtrack a = 1, 1/2, ... until ||Φ|| decreases (Armijo-like)
@@ -462,12 +500,26 @@ def make_npgmv(
             M = YT.T @ YT + (TF if T_identity else T.T @ TF @ T) + jnp.diag(lam2)
         if constraints is not None:
             hard, soft = constraint_rows(
-                cons_limits, T_np, beta, state.u_prev, m,
-                pred.y_free if cons_soft else None, pred.Gy if cons_soft else None,
-                blocks=cons_blocks)
+                cons_limits,
+                T_np,
+                beta,
+                state.u_prev,
+                m,
+                pred.y_free if cons_soft else None,
+                pred.Gy if cons_soft else None,
+                blocks=cons_blocks,
+            )
             V, ci = solve_constrained(
-                M, b, hard.G, hard.lo, hard.hi, (V_warm, None), soft=soft,
-                objective="cost" if solver == "gpc" else "signal", **qp_options)
+                M,
+                b,
+                hard.G,
+                hard.lo,
+                hard.hi,
+                (V_warm, None),
+                soft=soft,
+                objective="cost" if solver == "gpc" else "signal",
+                **qp_options,
+            )
             qp_info = (ci.status, ci.iterations, ci.max_violation, ci.soft_violation)
         elif solver == "gpc":
             V = -cho_solve(cho_factor(M), b)
@@ -504,8 +556,9 @@ def make_npgmv(
             du0_d = jnp.zeros(m, dt) if beta else state.u0_prev
         # 1. measurement update
         aug_c = eval_aug(model, params, sz, beta, state.est.xhat, du0_d, sig.p[0])
-        x_tt, P_tt, innov = est_mod.correct(estimator, aug_c, state.est, observation, sig.dm[0],
-                                            du0_d, params.Rf, sz.n0 + sz.nd)
+        x_tt, P_tt, innov = est_mod.correct(
+            estimator, aug_c, state.est, observation, sig.dm[0], du0_d, params.Rf, sz.n0 + sz.nd
+        )
         # 2. k-step prediction (its first matrices are shared with the filter's time update)
         aug_t = eval_aug(model, params, sz, beta, x_tt, du0_d, sig.p[0]) if k else None
         x_tk = predict_k_steps(model, params, sz, beta, x_tt, state.buf, sig, aug_t)
@@ -564,29 +617,68 @@ def make_npgmv(
             buf = state.buf
             est = state.est._replace(xhat=state.est.xhat + state.B_last @ delta)
         xf = state.xf + params.Fc.Bf @ delta
-        return state._replace(est=est, buf=buf, u_prev=state.u_prev + delta,
-                              u0_prev=state.u0_prev + delta, xf=xf,
-                              du0_plan=state.du0_plan.at[0].add(delta))
+        return state._replace(
+            est=est,
+            buf=buf,
+            u_prev=state.u_prev + delta,
+            u0_prev=state.u0_prev + delta,
+            xf=xf,
+            du0_plan=state.du0_plan.at[0].add(delta),
+        )
 
-    return Controller(init=init, step=step, make_params=make_params,
-                      correct_applied=correct_applied, model=model, horizon=N,
-                      delay=k, beta=int(beta), nv=nv, profile=prof, scheduling=sched,
-                      iterations=n_iter, estimator=estimator, solver=solver, T_u=T_np, S=S_np,
-                      input_subsystem=W1, constraints=constraints)
+    return Controller(
+        init=init,
+        step=step,
+        make_params=make_params,
+        correct_applied=correct_applied,
+        model=model,
+        horizon=N,
+        delay=k,
+        beta=int(beta),
+        nv=nv,
+        profile=prof,
+        scheduling=sched,
+        iterations=n_iter,
+        estimator=estimator,
+        solver=solver,
+        T_u=T_np,
+        S=S_np,
+        input_subsystem=W1,
+        constraints=constraints,
+    )
 
 
-def make_gpc(model: StateDependentModel, *, horizon: int, delay: int = 0, beta: int = 1,
-             profile=None, scheduling="previous", estimator: str = "kalman",
-             constraints=None, qp_options=None) -> Controller:
+def make_gpc(
+    model: StateDependentModel,
+    *,
+    horizon: int,
+    delay: int = 0,
+    beta: int = 1,
+    profile=None,
+    scheduling="previous",
+    estimator: str = "kalman",
+    constraints=None,
+    qp_options=None,
+) -> Controller:
     """GPC for state-dependent systems (Theorem 1, eq (53)): NPGMV with ``W1 = I``, ``Fc = 0``,
     solved by Cholesky of the symmetric positive-definite ``T'Y'YT + Λ²``."""
-    return make_npgmv(model, horizon=horizon, delay=delay, beta=beta, profile=profile,
-                      scheduling=scheduling, estimator=estimator, solver="gpc",
-                      constraints=constraints, qp_options=qp_options)
+    return make_npgmv(
+        model,
+        horizon=horizon,
+        delay=delay,
+        beta=beta,
+        profile=profile,
+        scheduling=scheduling,
+        estimator=estimator,
+        solver="gpc",
+        constraints=constraints,
+        qp_options=qp_options,
+    )
 
 
 def _offsets(aug, sz: Sizes, sig: Signals, i: int):
     from .model import aug_offsets
+
     return aug_offsets(aug, sz.n0, sz.nd, sz.ni, sig.r[i], sig.d[i], sig.d0[i])
 
 
@@ -597,8 +689,9 @@ def _fill_signals(signals, r_preview, L, model, dt) -> Signals:
             return jnp.zeros((L, dim), dt)
         return jnp.asarray(val, dt).reshape(L, dim)
 
-    return Signals(r_preview, get("p", model.n_p), get("d", model.r), get("dm", model.rm),
-                   get("d0", model.n0))
+    return Signals(
+        r_preview, get("p", model.n_p), get("d", model.r), get("dm", model.rm), get("d0", model.n0)
+    )
 
 
 def preview_window(seq, t, length):
@@ -611,5 +704,12 @@ def preview_window(seq, t, length):
     return seq[idx]
 
 
-__all__ = ["Controller", "Diagnostics", "NPGMVParams", "NPGMVState", "make_gpc", "make_npgmv",
-           "preview_window"]
+__all__ = [
+    "Controller",
+    "Diagnostics",
+    "NPGMVParams",
+    "NPGMVState",
+    "make_gpc",
+    "make_npgmv",
+    "preview_window",
+]

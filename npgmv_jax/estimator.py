@@ -39,8 +39,16 @@ def filtered_size(kind: str, n0: int, nd: int, n: int) -> int:
     return {"kalman": n0 + nd, "kalman_full": n, "state": 0}[kind]
 
 
-def correct(kind: str, aug: AugMatrices, est: EstimatorState, observation, dm_t, du0_delayed,
-            Rf, n_meas_state: int):
+def correct(
+    kind: str,
+    aug: AugMatrices,
+    est: EstimatorState,
+    observation,
+    dm_t,
+    du0_delayed,
+    Rf,
+    n_meas_state: int,
+):
     """Measurement update (Joseph form). Returns ``(xhat(t|t) (n,), P(t|t), innovation)``.
 
     Args:

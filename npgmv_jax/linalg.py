@@ -31,7 +31,7 @@ def expm_fixed(A, max_squarings: int = 6):
     norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2), axis=-1)
     s = jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / 0.25))
     s = jnp.clip(s, 0, max_squarings)
-    X = A / (2.0 ** s)[..., None, None]
+    X = A / (2.0**s)[..., None, None]
     X2 = X @ X
     X3 = X2 @ X
     X4 = X2 @ X2

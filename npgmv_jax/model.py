@@ -114,8 +114,9 @@ class InputSubsystem:
 
 def identity_input() -> InputSubsystem:
     """``W1 = I``."""
-    return InputSubsystem(init=lambda theta: (), apply=lambda theta, s, u: (u, s), name="I",
-                          is_identity=True)
+    return InputSubsystem(
+        init=lambda theta: (), apply=lambda theta, s, u: (u, s), name="I", is_identity=True
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -139,7 +140,9 @@ def tf_to_ss(num, den):
     if den.size == 0 or den[0] == 0.0:
         raise ValueError(f"den: expected a leading coefficient != 0, got {den.tolist()!r}")
     if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
-        raise ValueError(f"num/den: expected finite coefficients, got {num.tolist()}/{den.tolist()}")
+        raise ValueError(
+            f"num/den: expected finite coefficients, got {num.tolist()}/{den.tolist()}"
+        )
     num, den = num / den[0], den / den[0]
     q = max(num.size, den.size) - 1
     b = np.zeros(q + 1)
@@ -204,8 +207,9 @@ def error_weighting_static(Ep, dtype=None) -> ErrorWeighting:
     """Static error weighting ``ep = Ep e`` (no state). ``Ep``: (re, r)."""
     Ep = jnp.atleast_2d(jnp.asarray(Ep, dtype))
     re, r = Ep.shape
-    return ErrorWeighting(jnp.zeros((0, 0), dtype), jnp.zeros((0, r), dtype),
-                          jnp.zeros((re, 0), dtype), Ep)
+    return ErrorWeighting(
+        jnp.zeros((0, 0), dtype), jnp.zeros((0, r), dtype), jnp.zeros((re, 0), dtype), Ep
+    )
 
 
 def pid_tf(kp: float, ki: float, kd: float, Ts: float, tf: float = 0.0):
@@ -222,8 +226,7 @@ def pid_tf(kp: float, ki: float, kd: float, Ts: float, tf: float = 0.0):
     # K = [kp (1-z)(c) + ki Ts c + kd (1-z)^2] / [(1-z) c],  c = (Ts + tf) - tf z  (z := z^-1)
     c = np.array([Ts + tf, -tf])
     one_m = np.array([1.0, -1.0])
-    num = (kp * np.polymul(one_m, c) + np.pad(ki * Ts * c, (0, 1))
-           + kd * np.polymul(one_m, one_m))
+    num = kp * np.polymul(one_m, c) + np.pad(ki * Ts * c, (0, 1)) + kd * np.polymul(one_m, one_m)
     den = np.polymul(one_m, c)
     return num.tolist(), den.tolist()
 
@@ -242,14 +245,19 @@ def control_weighting_static(F0, m: int | None = None, dtype=None) -> ControlWei
             raise ValueError("m: needed when F0 is a scalar or a vector")
         F0 = jnp.diag(jnp.broadcast_to(F0, (m,)))
     m = F0.shape[0]
-    return ControlWeighting(jnp.zeros((0, 0), dtype), jnp.zeros((0, m), dtype),
-                            jnp.zeros((m, 0), dtype), F0)
+    return ControlWeighting(
+        jnp.zeros((0, 0), dtype), jnp.zeros((0, m), dtype), jnp.zeros((m, 0), dtype), F0
+    )
 
 
 def no_disturbance(r: int, rm: int, dtype=None) -> Disturbance:
     """An empty disturbance model (nd = 0)."""
-    return Disturbance(jnp.zeros((0, 0), dtype), jnp.zeros((0, 0), dtype),
-                       jnp.zeros((r, 0), dtype), jnp.zeros((rm, 0), dtype))
+    return Disturbance(
+        jnp.zeros((0, 0), dtype),
+        jnp.zeros((0, 0), dtype),
+        jnp.zeros((r, 0), dtype),
+        jnp.zeros((rm, 0), dtype),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -277,8 +285,9 @@ def _z(dtype, *shape):
     return jnp.zeros(shape, dtype)
 
 
-def augment(mats: SDMatrices, dist: Disturbance, Pc: ErrorWeighting, beta: int,
-            D0_scale=None) -> AugMatrices:
+def augment(
+    mats: SDMatrices, dist: Disturbance, Pc: ErrorWeighting, beta: int, D0_scale=None
+) -> AugMatrices:
     """Build the augmented matrices of spec §1 from the pieces.
 
     Args:
@@ -310,11 +319,14 @@ def augment(mats: SDMatrices, dist: Disturbance, Pc: ErrorWeighting, beta: int,
         rows.append(cat([_z(dt, m, n0 + nd + npp), jnp.eye(m, dtype=dt)], axis=1))
     A = cat(rows, axis=0)
     B = cat([B0, _z(dt, nd, m), -Bp @ E0] + ([jnp.eye(m, dtype=dt)] if ni else []), axis=0)
-    D = cat([
-        cat([D0, _z(dt, n0, nw)], axis=1),
-        cat([_z(dt, nd, nw0), Dd], axis=1),
-        _z(dt, npp + ni, nw0 + nw),
-    ], axis=0)
+    D = cat(
+        [
+            cat([D0, _z(dt, n0, nw)], axis=1),
+            cat([_z(dt, nd, nw0), Dd], axis=1),
+            _z(dt, npp + ni, nw0 + nw),
+        ],
+        axis=0,
+    )
     xi_cols = (lambda M: M) if ni else (lambda M: _z(dt, M.shape[0], 0))
     C = cat([C0, Cd, _z(dt, r, npp), xi_cols(E0)], axis=1)
     Cm = cat([C0m, Cdm, _z(dt, C0m.shape[0], npp), xi_cols(E0m)], axis=1)

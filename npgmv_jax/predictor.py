@@ -62,7 +62,7 @@ def eval_aug(model: StateDependentModel, params, sz: Sizes, beta: int, x, du0, p
     ``u0(t-k) = beta * xi + Δu0(t-k)``.
     """
     x0 = x[: sz.n0]
-    u0 = x[sz.n - sz.ni:] + du0 if beta else du0
+    u0 = x[sz.n - sz.ni :] + du0 if beta else du0
     mats = model.matrices(x0, u0, p_t, params.theta)
     return augment(mats, params.dist, params.Pc, beta, params.q_std)
 
@@ -114,8 +114,9 @@ class Prediction(NamedTuple):
     x_bar: Any  # (N+1, n)          scheduling trajectory x(t+k+i)
 
 
-def predict_horizon(model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: Signals,
-                    frozen_u0_du=None) -> Prediction:
+def predict_horizon(
+    model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: Signals, frozen_u0_du=None
+) -> Prediction:
     """Free response and ``Y_P`` over the horizon ``t+k .. t+k+N``.
 
     Args:
@@ -151,5 +152,6 @@ def predict_horizon(model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: S
     _, (Dt, YP, y_free, Gy, xbar) = jax.lax.scan(
         body, (x_tk, x_tk, X0), (eye, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
     )
-    return Prediction(Dt, YP.reshape(N1 * sz.re, N1 * m), y_free, Gy.reshape(N1 * sz.r, N1 * m),
-                      xbar)
+    return Prediction(
+        Dt, YP.reshape(N1 * sz.re, N1 * m), y_free, Gy.reshape(N1 * sz.r, N1 * m), xbar
+    )

@@ -39,9 +39,13 @@ from jax.sharding import PartitionSpec as P
 SAMPLE_AXIS = "samples"
 
 
-def initialize_distributed(coordinator: str, num_processes: int, process_id: int,
-                           local_device_ids: Sequence[int] | None = None,
-                           cpu_collectives: str | None = "gloo") -> None:
+def initialize_distributed(
+    coordinator: str,
+    num_processes: int,
+    process_id: int,
+    local_device_ids: Sequence[int] | None = None,
+    cpu_collectives: str | None = "gloo",
+) -> None:
     """Join a multi-process (multi-host) JAX run: ``jax.distributed.initialize``.
 
     Call it once per process, before any other JAX computation.
@@ -56,17 +60,26 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
     """
     if not isinstance(coordinator, str) or ":" not in coordinator:
         raise ValueError(f"coordinator: expected 'host:port', got {coordinator!r}")
-    if isinstance(num_processes, bool) or not isinstance(num_processes, (int, np.integer)) \
-            or num_processes < 1:
+    if (
+        isinstance(num_processes, bool)
+        or not isinstance(num_processes, (int, np.integer))
+        or num_processes < 1
+    ):
         raise ValueError(f"num_processes: expected int >= 1, got {num_processes!r}")
-    if isinstance(process_id, bool) or not isinstance(process_id, (int, np.integer)) \
-            or not 0 <= process_id < num_processes:
-        raise ValueError(
-            f"process_id: expected int in [0, {num_processes}), got {process_id!r}")
+    if (
+        isinstance(process_id, bool)
+        or not isinstance(process_id, (int, np.integer))
+        or not 0 <= process_id < num_processes
+    ):
+        raise ValueError(f"process_id: expected int in [0, {num_processes}), got {process_id!r}")
     if cpu_collectives is not None:
         jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=int(num_processes),
-                               process_id=int(process_id), local_device_ids=local_device_ids)
+    jax.distributed.initialize(
+        coordinator_address=coordinator,
+        num_processes=int(num_processes),
+        process_id=int(process_id),
+        local_device_ids=local_device_ids,
+    )
 
 
 def sample_mesh(devices: Sequence[Any] | None = None, axis_name: str = SAMPLE_AXIS) -> Mesh:
@@ -88,30 +101,43 @@ def _leaf_axes(in_axes, args):
     if not isinstance(in_axes, (tuple, list)):
         in_axes = (in_axes,) * len(args)
     if len(in_axes) != len(args):
-        raise ValueError(f"in_axes: expected {len(args)} entries (one per argument), "
-                         f"got {len(in_axes)}")
+        raise ValueError(
+            f"in_axes: expected {len(args)} entries (one per argument), got {len(in_axes)}"
+        )
 
     def check(ax):
         if ax not in (0, None) or isinstance(ax, bool):
-            raise ValueError(f"in_axes: only 0 (sample axis first) or None are supported, "
-                             f"got {ax!r}")
+            raise ValueError(
+                f"in_axes: only 0 (sample axis first) or None are supported, got {ax!r}"
+            )
         return ax
 
     def bcast(ax, sub):
         check(ax)
         return jax.tree_util.tree_map(lambda _: ax, sub)
 
-    return tuple(jax.tree_util.tree_map(bcast, ax, a, is_leaf=lambda x: x is None)
-                 for ax, a in zip(in_axes, args, strict=True))
+    return tuple(
+        jax.tree_util.tree_map(bcast, ax, a, is_leaf=lambda x: x is None)
+        for ax, a in zip(in_axes, args, strict=True)
+    )
 
 
 def _batch_size(axes, args) -> int:
-    sizes = {np.shape(leaf)[0] for ax_t, a in zip(axes, args, strict=True)
-             for ax, leaf in zip(jax.tree_util.tree_leaves(ax_t, is_leaf=lambda x: x is None),
-                                 jax.tree_util.tree_leaves(a), strict=True) if ax == 0}
+    sizes = {
+        np.shape(leaf)[0]
+        for ax_t, a in zip(axes, args, strict=True)
+        for ax, leaf in zip(
+            jax.tree_util.tree_leaves(ax_t, is_leaf=lambda x: x is None),
+            jax.tree_util.tree_leaves(a),
+            strict=True,
+        )
+        if ax == 0
+    }
     if len(sizes) != 1:
-        raise ValueError(f"in_axes: expected the batched leaves to share one sample count, "
-                         f"got sizes {sorted(sizes)}")
+        raise ValueError(
+            f"in_axes: expected the batched leaves to share one sample count, "
+            f"got sizes {sorted(sizes)}"
+        )
     return sizes.pop()
 
 
@@ -176,8 +202,14 @@ def gather_samples(tree, n: int | None = None):
     return out
 
 
-def sharded_batched(rollout: Callable, in_axes, mesh: Mesh | None = None, *,
-                    gather: bool = True, axis_name: str = SAMPLE_AXIS) -> Callable:
+def sharded_batched(
+    rollout: Callable,
+    in_axes,
+    mesh: Mesh | None = None,
+    *,
+    gather: bool = True,
+    axis_name: str = SAMPLE_AXIS,
+) -> Callable:
     """``jax.vmap(rollout, in_axes)`` with the sample axis sharded over ``mesh``.
 
     The sharded counterpart of :func:`npgmv_jax.closed_loop.batched` (same arguments, same
@@ -207,8 +239,7 @@ def sharded_batched(rollout: Callable, in_axes, mesh: Mesh | None = None, *,
         key = jax.tree_util.tree_structure(shardings)
         fn = cache.get(key)
         if fn is None:
-            fn = cache[key] = jax.jit(vmapped, in_shardings=shardings,
-                                      out_shardings=out_sharding)
+            fn = cache[key] = jax.jit(vmapped, in_shardings=shardings, out_shardings=out_sharding)
         out = fn(*placed)
         if gather:
             return gather_samples(out, n)
@@ -220,9 +251,21 @@ def sharded_batched(rollout: Callable, in_axes, mesh: Mesh | None = None, *,
 def device_count_summary(mesh: Mesh) -> dict:
     """``{"devices": ..., "processes": ..., "local_devices": ...}`` of a mesh (for reports)."""
     devs = list(mesh.devices.flat)
-    return {"devices": len(devs), "processes": len({d.process_index for d in devs}),
-            "local_devices": sum(d.process_index == jax.process_index() for d in devs)}
+    return {
+        "devices": len(devs),
+        "processes": len({d.process_index for d in devs}),
+        "local_devices": sum(d.process_index == jax.process_index() for d in devs),
+    }
 
 
-__all__ = ["SAMPLE_AXIS", "device_count_summary", "gather_samples", "initialize_distributed",
-           "pad_samples", "padded_size", "sample_mesh", "shard_samples", "sharded_batched"]
+__all__ = [
+    "SAMPLE_AXIS",
+    "device_count_summary",
+    "gather_samples",
+    "initialize_distributed",
+    "pad_samples",
+    "padded_size",
+    "sample_mesh",
+    "shard_samples",
+    "sharded_batched",
+]

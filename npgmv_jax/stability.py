@@ -121,8 +121,10 @@ def _lti_plant(mats: SDMatrices, delay: int, controller, ctrl_params, observe):
     kind = _estimator_kind(controller)
     uses_zm = observe is not None or kind != "state"
     if delay == 0 and uses_zm and np.any(np.asarray(mats.E0m) != 0):
-        raise ValueError("plant: delay 0 with a measurement through term E0m != 0 and an "
-                         "output-feedback controller is an algebraic loop; expected delay >= 1")
+        raise ValueError(
+            "plant: delay 0 with a measurement through term E0m != 0 and an "
+            "output-feedback controller is an algebraic loop; expected delay >= 1"
+        )
     nd = ctrl_params.dist.Ad.shape[0] if kind == "state" else 0
 
     def split(xv):
@@ -218,7 +220,8 @@ def _coordinates(controller, template):
     def rebuild(c, P):
         it = iter(c)
         return jax.tree_util.tree_unflatten(
-            treedef, [next(it) if f else x for x, f in zip(fixed, inexact, strict=True)])
+            treedef, [next(it) if f else x for x, f in zip(fixed, inexact, strict=True)]
+        )
 
     return coords, rebuild, lambda s: None
 
@@ -228,10 +231,24 @@ def _coordinates(controller, template):
 # ----------------------------------------------------------------------------------------------
 
 
-def linearise_loop(controller, ctrl_params, plant, plant_theta=None, *, Ts=None,
-                   substeps: int = 1, plant_delay: int | None = None, observe=None, measure=None,
-                   x_plant=None, reference=None, ctrl_state=None, init_kwargs=None, P=None,
-                   riccati_iters: int = 300) -> FrozenLoop:
+def linearise_loop(
+    controller,
+    ctrl_params,
+    plant,
+    plant_theta=None,
+    *,
+    Ts=None,
+    substeps: int = 1,
+    plant_delay: int | None = None,
+    observe=None,
+    measure=None,
+    x_plant=None,
+    reference=None,
+    ctrl_state=None,
+    init_kwargs=None,
+    P=None,
+    riccati_iters: int = 300,
+) -> FrozenLoop:
     """Linearise one closed-loop step (``jax.jacfwd``) at a point; see the module docstring.
 
     Args:
@@ -272,13 +289,16 @@ def linearise_loop(controller, ctrl_params, plant, plant_theta=None, *, Ts=None,
         pdata = plant
     elif isinstance(plant, (ContinuousPlant, DiscretePlant)):
         kp = 0 if plant_delay is None else int(plant_delay)
-        x_init, meas, obs_fn, pstep = _general_plant(plant, x_plant, Ts, substeps, kp, observe,
-                                                     measure)
+        x_init, meas, obs_fn, pstep = _general_plant(
+            plant, x_plant, Ts, substeps, kp, observe, measure
+        )
         r_dim = plant.ny
         pdata = plant_theta
     else:
-        raise ValueError(f"plant: expected SDMatrices, ContinuousPlant or DiscretePlant, got "
-                         f"{type(plant).__name__}")
+        raise ValueError(
+            f"plant: expected SDMatrices, ContinuousPlant or DiscretePlant, got "
+            f"{type(plant).__name__}"
+        )
     if kp < 0:
         raise ValueError(f"plant_delay: expected an int >= 0, got {plant_delay!r}")
     if hasattr(controller, "model"):
@@ -291,8 +311,11 @@ def linearise_loop(controller, ctrl_params, plant, plant_theta=None, *, Ts=None,
 
     def core(ctrl_params, pdata, x_init, ref, ctrl_state, P_given):
         r_prev = jnp.broadcast_to(ref, (L, r_dim))
-        cs0 = (controller.init(ctrl_params, **(init_kwargs or {})) if ctrl_state is None
-               else ctrl_state)
+        cs0 = (
+            controller.init(ctrl_params, **(init_kwargs or {}))
+            if ctrl_state is None
+            else ctrl_state
+        )
         coords, rebuild, get_P = _coordinates(controller, cs0)
         P0 = get_P(cs0)
         zm0 = meas(pdata, x_init)
@@ -301,9 +324,9 @@ def linearise_loop(controller, ctrl_params, plant, plant_theta=None, *, Ts=None,
             if P_given is not None:
                 P0 = jnp.asarray(P_given, P0.dtype)
             else:
+
                 def ric(Pi, _):
-                    _, s2, _ = controller.step(ctrl_params, rebuild(coords(cs0), Pi), obs0,
-                                               r_prev)
+                    _, s2, _ = controller.step(ctrl_params, rebuild(coords(cs0), Pi), obs0, r_prev)
                     return s2.est.P, None
 
                 P0, _ = jax.lax.scan(ric, P0, None, length=iters)
@@ -331,9 +354,18 @@ def linearise_closed_loop(cl, ctrl_params, theta, **kw) -> FrozenLoop:
     """:func:`linearise_loop` for a :class:`~npgmv_jax.closed_loop.ClosedLoop` (its plant,
     controller, ``Ts``, ``substeps``, ``io_delay``, ``observe`` and ``measure``) with true-plant
     parameters ``theta``."""
-    return linearise_loop(cl.controller, ctrl_params, cl.plant, theta, Ts=cl.Ts,
-                          substeps=cl.substeps, plant_delay=cl.io_delay, observe=cl.observe,
-                          measure=cl.measure, **kw)
+    return linearise_loop(
+        cl.controller,
+        ctrl_params,
+        cl.plant,
+        theta,
+        Ts=cl.Ts,
+        substeps=cl.substeps,
+        plant_delay=cl.io_delay,
+        observe=cl.observe,
+        measure=cl.measure,
+        **kw,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -402,8 +434,12 @@ def _channel(loop: FrozenLoop, channel: str):
     if channel not in CHANNELS:
         raise ValueError(f"channel: expected one of {CHANNELS}, got {channel!r}")
     B, D = (loop.B_eps, loop.D_eps) if channel == "output" else (loop.B_din, loop.D_din)
-    return (np.asarray(loop.A, float), np.asarray(B, float), np.asarray(loop.C_u, float),
-            np.asarray(D, float))
+    return (
+        np.asarray(loop.A, float),
+        np.asarray(B, float),
+        np.asarray(loop.C_u, float),
+        np.asarray(D, float),
+    )
 
 
 def _minimal(A, B, C, tol):
@@ -437,8 +473,9 @@ def _sigma_max(loop, w, channel, tol):
     return np.linalg.svd(H, compute_uv=False)[..., 0]
 
 
-def hinf_norm(loop: FrozenLoop, channel: str = "output", n_grid: int = 2048,
-              tol: float = 1e-9) -> tuple[float, float]:
+def hinf_norm(
+    loop: FrozenLoop, channel: str = "output", n_grid: int = 2048, tol: float = 1e-9
+) -> tuple[float, float]:
     """``(||S1||_inf, w_peak)``: peak of the largest singular value over ``[0, pi]``.
 
     Grid: ``n_grid`` uniform points plus ``n_grid // 4`` logarithmic points in ``[1e-5, pi]``,
@@ -449,8 +486,11 @@ def hinf_norm(loop: FrozenLoop, channel: str = "output", n_grid: int = 2048,
     Am, _, _ = _minimal(A, B, C, tol)
     if Am.size and np.max(np.abs(np.linalg.eigvals(Am))) >= 1.0:
         return float("inf"), float("nan")
-    w = np.unique(np.concatenate([np.linspace(0.0, np.pi, n_grid),
-                                  np.logspace(-5, np.log10(np.pi), max(n_grid // 4, 2))]))
+    w = np.unique(
+        np.concatenate(
+            [np.linspace(0.0, np.pi, n_grid), np.logspace(-5, np.log10(np.pi), max(n_grid // 4, 2))]
+        )
+    )
     s = _sigma_max(loop, w, channel, tol)
     i = int(np.argmax(s))
     lo, hi = w[max(i - 1, 0)], w[min(i + 1, w.size - 1)]
@@ -472,8 +512,9 @@ def hinf_norm(loop: FrozenLoop, channel: str = "output", n_grid: int = 2048,
     return float(best[0]), float(best[1])
 
 
-def small_gain_margin(loop: FrozenLoop, channel: str = "output", n_grid: int = 2048,
-                      tol: float = 1e-9) -> float:
+def small_gain_margin(
+    loop: FrozenLoop, channel: str = "output", n_grid: int = 2048, tol: float = 1e-9
+) -> float:
     """``1 / ||S1||_inf``: the admissible gain of an additive uncertainty ``||ΔW||_inf`` (spec §8;
     ``channel="input"``: of a multiplicative input uncertainty). 0 for an unstable nominal loop,
     ``inf`` when ``S1 = 0`` (e.g. state feedback: the measured output is never used)."""
@@ -498,8 +539,9 @@ def diverged_fraction(metrics, axis: int | None = -1):
         rms = getattr(metrics, "rms_error", None)
         if rms is not None:
             rms = jnp.asarray(rms)
-            bad = ~jnp.all(jnp.isfinite(rms), axis=-1) if rms.ndim > div.ndim else ~jnp.isfinite(
-                rms)
+            bad = (
+                ~jnp.all(jnp.isfinite(rms), axis=-1) if rms.ndim > div.ndim else ~jnp.isfinite(rms)
+            )
             div = div | bad
     else:
         div = jnp.asarray(metrics, bool)

@@ -98,16 +98,20 @@ def relative_degree(mats: SDMatrices, tol: float = 1e-9, output: str = "y") -> i
     nC, nA, nB = (np.linalg.norm(M, 2) if M.size else 0.0 for M in (C, A, B))
     hs = markov_parameters(mats, n0 + 1, output)
     for j, h in enumerate(hs):
-        ref = max(nC * nB, np.linalg.norm(E, 2) if E.size else 0.0) if j == 0 else (
-            nC * nA ** (j - 1) * nB)
+        ref = (
+            max(nC * nB, np.linalg.norm(E, 2) if E.size else 0.0)
+            if j == 0
+            else (nC * nA ** (j - 1) * nB)
+        )
         hn = np.linalg.norm(h, 2) if h.size else 0.0
         if hn > tol * ref and hn > 0.0:
             return j
     return None
 
 
-def expose_through_term(model: StateDependentModel, d: int, theta, *, x0=None, u0=None, p=None,
-                        tol: float = 1e-9) -> StateDependentModel:
+def expose_through_term(
+    model: StateDependentModel, d: int, theta, *, x0=None, u0=None, p=None, tol: float = 1e-9
+) -> StateDependentModel:
     """The re-parametrised model of spec §9: ``C0' = C0 A0^d``, ``E0' = C0 A0^(d-1) B0`` (and the
     same for the measured output); to be used with delay ``k + d``. See the module docstring for
     the conditions (state lags by ``d``; known disturbances shift; exact only when
@@ -139,14 +143,17 @@ def expose_through_term(model: StateDependentModel, d: int, theta, *, x0=None, u
     u0 = jnp.zeros(model.m, dt) if u0 is None else jnp.asarray(u0)
     p = jnp.zeros(model.n_p, dt) if p is None else jnp.asarray(p)
     mats = jax.jit(model.matrices)(x0, u0, p, theta)
-    for output, label in (("y", "controlled output y (C0, E0)"),
-                          ("ym", "measured output ym (C0m, E0m)")):
+    for output, label in (
+        ("y", "controlled output y (C0, E0)"),
+        ("ym", "measured output ym (C0m, E0m)"),
+    ):
         rd = relative_degree(mats, tol, output)
         if rd is not None and rd < d:
             raise ValueError(
                 f"expose_through_term: the {label} has relative degree {rd} < d = {d} at the "
                 f"nominal point (Markov parameter h_{rd} != 0); shifting by d would drop its "
-                f"through term. Expected relative degree >= {d}; use d = {rd} or less.")
+                f"through term. Expected relative degree >= {d}; use d = {rd} or less."
+            )
 
     base = model.matrices
 
@@ -161,12 +168,27 @@ def expose_through_term(model: StateDependentModel, d: int, theta, *, x0=None, u
         else:
             C_lag, Cm_lag = M.C0 @ Ad, M.C0m @ Ad
         return SDMatrices(
-            A0=M.A0, B0=M.B0,
-            C0=C_lag @ M.A0, E0=C_lag @ M.B0,
-            C0m=Cm_lag @ M.A0, E0m=Cm_lag @ M.B0,
-            D0=M.D0)
+            A0=M.A0,
+            B0=M.B0,
+            C0=C_lag @ M.A0,
+            E0=C_lag @ M.B0,
+            C0m=Cm_lag @ M.A0,
+            E0m=Cm_lag @ M.B0,
+            D0=M.D0,
+        )
 
-    name = f"{model.name} [through term exposed, d={d}]" if model.name else (
-        f"through term exposed, d={d}")
-    return StateDependentModel(n0=model.n0, m=model.m, r=model.r, rm=model.rm, nw0=model.nw0,
-                               matrices=matrices, n_p=model.n_p, name=name)
+    name = (
+        f"{model.name} [through term exposed, d={d}]"
+        if model.name
+        else (f"through term exposed, d={d}")
+    )
+    return StateDependentModel(
+        n0=model.n0,
+        m=model.m,
+        r=model.r,
+        rm=model.rm,
+        nw0=model.nw0,
+        matrices=matrices,
+        n_p=model.n_p,
+        name=name,
+    )

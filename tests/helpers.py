@@ -71,10 +71,10 @@ class SDTheta(NamedTuple):
 def sd_matrices(x0, u0, p, theta: SDTheta) -> SDMatrices:
     """State-, input- and scheduling-dependent matrices (smooth; LTI when ``g = 0``)::
 
-        A0 = A0n + g (sin x0[0] + sum p) A1
-        B0 = B0n (1 + g/2 tanh u0[0])
-        E0 = E0n (1 + g x0[-1]^2 / (1 + x0[-1]^2)),  E0m likewise
-        C0, C0m, D0 constant
+    A0 = A0n + g (sin x0[0] + sum p) A1
+    B0 = B0n (1 + g/2 tanh u0[0])
+    E0 = E0n (1 + g x0[-1]^2 / (1 + x0[-1]^2)),  E0m likewise
+    C0, C0m, D0 constant
     """
     M = theta.mats
     s = jnp.sin(x0[0]) + jnp.sum(p)
@@ -88,8 +88,9 @@ def sd_matrices(x0, u0, p, theta: SDTheta) -> SDMatrices:
 
 def sd_test_model(n0: int, m: int, r: int, rm: int, nw0: int, n_p: int = 0) -> StateDependentModel:
     """A :class:`StateDependentModel` using :func:`sd_matrices`; theta: :class:`SDTheta`."""
-    return StateDependentModel(n0=n0, m=m, r=r, rm=rm, nw0=nw0, matrices=sd_matrices, n_p=n_p,
-                               name="test SD model")
+    return StateDependentModel(
+        n0=n0, m=m, r=r, rm=rm, nw0=nw0, matrices=sd_matrices, n_p=n_p, name="test SD model"
+    )
 
 
 def random_mats(rng, n0, m, r, rm, nw0, radius=0.8, through=0.3, meas_through=0.3) -> SDMatrices:
@@ -110,8 +111,13 @@ def random_mats(rng, n0, m, r, rm, nw0, radius=0.8, through=0.3, meas_through=0.
 def random_theta(rng, n0, m, r, rm, nw0, g=0.0, umax=5.0, a=0.5, **kw) -> SDTheta:
     """A :class:`SDTheta` with random nominal matrices (see :func:`random_mats`)."""
     A1 = 0.1 * rng.standard_normal((n0, n0))
-    return SDTheta(random_mats(rng, n0, m, r, rm, nw0, **kw), jnp.asarray(A1), jnp.asarray(g),
-                     jnp.asarray(umax), jnp.asarray(a))
+    return SDTheta(
+        random_mats(rng, n0, m, r, rm, nw0, **kw),
+        jnp.asarray(A1),
+        jnp.asarray(g),
+        jnp.asarray(umax),
+        jnp.asarray(a),
+    )
 
 
 def tanh_saturation(m: int) -> InputSubsystem:
@@ -170,8 +176,8 @@ def pieces_step(mats: SDMatrices, dist, Pc, s: Pieces, u0d, e, d0_t, zeta0, w, D
 
 def split_aug(x, n0: int, nd: int, npp: int, m: int, beta: int) -> Pieces:
     """Split an augmented state ``[x0; xd; xp; xi]`` (order of design.md) into its pieces."""
-    xi = x[n0 + nd + npp:] if beta else jnp.zeros((m,), x.dtype)
-    return Pieces(x[:n0], x[n0:n0 + nd], x[n0 + nd:n0 + nd + npp], xi)
+    xi = x[n0 + nd + npp :] if beta else jnp.zeros((m,), x.dtype)
+    return Pieces(x[:n0], x[n0 : n0 + nd], x[n0 + nd : n0 + nd + npp], xi)
 
 
 def join_aug(s: Pieces, beta: int):
@@ -197,13 +203,23 @@ def reference_k_steps(model, theta, dist, Pc, beta, x_tt, buf, r, p, d, d0, size
         u0d = _plant_input(s, buf[j], beta)
         mats = model.matrices(s.x0, u0d, p[j], theta)
         y = mats.C0 @ s.x0 + mats.E0 @ u0d + dist.Cd @ s.xd + d[j]
-        s = pieces_step(mats, dist, Pc, s, u0d, r[j] - y, d0[j], jnp.zeros(mats.D0.shape[1]),
-                        jnp.zeros(dist.Dd.shape[1]))
+        s = pieces_step(
+            mats,
+            dist,
+            Pc,
+            s,
+            u0d,
+            r[j] - y,
+            d0[j],
+            jnp.zeros(mats.D0.shape[1]),
+            jnp.zeros(dist.Dd.shape[1]),
+        )
     return join_aug(s, beta)
 
 
-def reference_schedule(model, theta, dist, Pc, beta, x_tk, du0_bar, r, p, d, d0, sizes,
-                       frozen_du=None):
+def reference_schedule(
+    model, theta, dist, Pc, beta, x_tk, du0_bar, r, p, d, d0, sizes, frozen_du=None
+):
     """Matrices along the horizon: ``(list of SDMatrices for t+k .. t+k+N, states (N+1, n))``.
 
     Either every entry evaluated once at ``(x0(t+k), u0, p(t+k))`` with ``u0 = beta xi + frozen_du``
@@ -222,8 +238,17 @@ def reference_schedule(model, theta, dist, Pc, beta, x_tk, du0_bar, r, p, d, d0,
         mats = model.matrices(s.x0, u0d, p[i], theta)
         out.append(mats)
         y = mats.C0 @ s.x0 + mats.E0 @ u0d + dist.Cd @ s.xd + d[i]
-        s = pieces_step(mats, dist, Pc, s, u0d, r[i] - y, d0[i], jnp.zeros(mats.D0.shape[1]),
-                        jnp.zeros(dist.Dd.shape[1]))
+        s = pieces_step(
+            mats,
+            dist,
+            Pc,
+            s,
+            u0d,
+            r[i] - y,
+            d0[i],
+            jnp.zeros(mats.D0.shape[1]),
+            jnp.zeros(dist.Dd.shape[1]),
+        )
     return out, jnp.stack(states)
 
 
@@ -241,8 +266,17 @@ def reference_horizon(mats_list, dist, Pc, beta, x_tk, dU0, r, d, d0, sizes):
         e = r[i] - y
         eps.append(Pc.Cp @ s.xp + Pc.Ep @ e)
         ys.append(y)
-        s = pieces_step(mats, dist, Pc, s, u0d, e, d0[i], jnp.zeros(mats.D0.shape[1]),
-                        jnp.zeros(dist.Dd.shape[1]))
+        s = pieces_step(
+            mats,
+            dist,
+            Pc,
+            s,
+            u0d,
+            e,
+            d0[i],
+            jnp.zeros(mats.D0.shape[1]),
+            jnp.zeros(dist.Dd.shape[1]),
+        )
     return jnp.stack(eps), jnp.stack(ys)
 
 

@@ -312,8 +312,12 @@ def test_overrides_return_a_new_validated_config():
     config = load_config(CONFIGS / "robot_arm.yaml")
     new = apply_overrides(
         config,
-        {"controllers.npgmv.horizon": 20, "controllers.npgmv.profile": None,
-         "controllers.pd.kp[1]": 50.0, "seed": 7},
+        {
+            "controllers.npgmv.horizon": 20,
+            "controllers.npgmv.profile": None,
+            "controllers.pd.kp[1]": 50.0,
+            "seed": 7,
+        },
     )
     assert new.controllers["npgmv"].horizon == 20 and new.controllers["pd"].kp == (200.0, 50.0)
     assert new.seed == 7 and config.controllers["npgmv"].horizon == 40 and config.seed == 0
@@ -329,7 +333,8 @@ def test_overrides_return_a_new_validated_config():
         apply_overrides(config, {"controllers.pd.kp[5]": 1.0})
     # cross-field checks run again: a profile no longer covers the new horizon
     profiled = apply_overrides(
-        config, {"controllers.npgmv.profile": [[1, 3], [2, 2], [4, 1]], "controllers.npgmv.horizon": 10}
+        config,
+        {"controllers.npgmv.profile": [[1, 3], [2, 2], [4, 1]], "controllers.npgmv.horizon": 10},
     )
     with pytest.raises(
         ConfigError,

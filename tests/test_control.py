@@ -41,32 +41,50 @@ N1 = N + 1
 T_SIM = 8
 MODEL = sd_test_model(N0, M, R, RM, NW0)
 PC = error_weighting_tf([[1.0, -0.5], [2.0, 0.4]], [[1.0, -0.7], [1.0, 0.3]], R)  # np = 2, stable
-DIST = Disturbance(jnp.asarray([[0.8, 0.1], [0.0, 0.5]]), jnp.asarray(0.3 * np.eye(2)),
-                   jnp.asarray([[1.0, 0.0], [0.5, 1.0]]), jnp.asarray([[1.0, 0.2], [0.0, 1.0]]))
+DIST = Disturbance(
+    jnp.asarray([[0.8, 0.1], [0.0, 0.5]]),
+    jnp.asarray(0.3 * np.eye(2)),
+    jnp.asarray([[1.0, 0.0], [0.5, 1.0]]),
+    jnp.asarray([[1.0, 0.2], [0.0, 1.0]]),
+)
 FC_DYN = control_weighting_tf([[0.3, -0.2], [0.5, 0.1]], [[1.0, -0.6], [1.0, 0.4]], M)
 
 
 def _theta(seed, k, g=0.0, **kw):
     rng = np.random.default_rng(seed)
-    return random_theta(rng, N0, M, R, RM, NW0, g=g, radius=0.9, through=0.5,
-                        meas_through=0.4 if k else 0.0, **kw)
+    return random_theta(
+        rng, N0, M, R, RM, NW0, g=g, radius=0.9, through=0.5, meas_through=0.4 if k else 0.0, **kw
+    )
 
 
 def _inputs(seed, k, T=T_SIM, q=0.1, sigma=0.05):
     """Reference (T+k+N, r) piecewise constant, process and measurement noise, initial state."""
     rng = np.random.default_rng(100 + seed)
-    ref = jnp.asarray(np.repeat(rng.standard_normal((T // 3 + 3, R)), 3, axis=0)[:T + k + N])
-    return (jnp.asarray(0.3 * rng.standard_normal(N0)), ref,
-            jnp.asarray(q * rng.standard_normal((T, NW0))),
-            jnp.asarray(sigma * rng.standard_normal((T, RM))))
+    ref = jnp.asarray(np.repeat(rng.standard_normal((T // 3 + 3, R)), 3, axis=0)[: T + k + N])
+    return (
+        jnp.asarray(0.3 * rng.standard_normal(N0)),
+        ref,
+        jnp.asarray(q * rng.standard_normal((T, NW0))),
+        jnp.asarray(sigma * rng.standard_normal((T, RM))),
+    )
 
 
 def _yp_dt_impl(mats, dist, Pc, beta, x_tk, ref_h):
     sizes = (N0, dist.Ad.shape[0], Pc.Ap.shape[0], M)
 
     def ep_of(dU0):
-        ep, _ = reference_horizon([mats] * N1, dist, Pc, beta, x_tk, dU0.reshape(N1, M), ref_h,
-                                  jnp.zeros((N1, R)), jnp.zeros((N1, N0)), sizes)
+        ep, _ = reference_horizon(
+            [mats] * N1,
+            dist,
+            Pc,
+            beta,
+            x_tk,
+            dU0.reshape(N1, M),
+            ref_h,
+            jnp.zeros((N1, R)),
+            jnp.zeros((N1, N0)),
+            sizes,
+        )
         return ep.reshape(-1)
 
     zero = jnp.zeros(N1 * M)
@@ -116,13 +134,15 @@ def test_gpc_equals_least_squares(case):
     lam = np.asarray(params.lam).reshape(-1)
     _, ref, _, _ = _inputs(GPC_CASES.index(case), k)
     for t in range(T_SIM):
-        YP, Dt = _yp_dt(theta, params, beta, out["x_tk"][t], ref[t + k:t + k + N1])
+        YP, Dt = _yp_dt(theta, params, beta, out["x_tk"][t], ref[t + k : t + k + N1])
         A = np.vstack([YP @ T, np.diag(lam)])
         b = -np.concatenate([Dt, np.zeros(lam.size)])
         V_ls = np.linalg.lstsq(A, b, rcond=None)[0]
         V = np.asarray(out["V"][t])
         assert tree_allclose(V, V_ls, atol=1e-9 * max(1.0, np.max(np.abs(V_ls)))), (
-            t, tree_max_abs_diff(V, V_ls))
+            t,
+            tree_max_abs_diff(V, V_ls),
+        )
     assert np.max(np.abs(out["u"])) > 0.1  # non-trivial controls
 
 
@@ -157,7 +177,7 @@ def _phi_reference(ctrl, params, W1, out, ref, theta, t):
         u_prev = u[j]
     nf = params.Fc.Af.shape[0]
     _, xf = _fc_free_and_forced(params.Fc, np.zeros(nf), v_past)
-    YP, Dt = _yp_dt(theta, params, beta, out["x_tk"][t], ref[t + k:t + k + N1])
+    YP, Dt = _yp_dt(theta, params, beta, out["x_tk"][t], ref[t + k : t + k + N1])
     lam2 = np.asarray(params.lam).reshape(-1) ** 2
 
     def phi(V):
@@ -170,8 +190,7 @@ def _phi_reference(ctrl, params, W1, out, ref, theta, t):
         U0 = np.asarray(U0)
         dU0 = U0 - np.vstack([np.asarray(u0_prev)[None], U0[:-1]]) if beta else U0
         F, _ = _fc_free_and_forced(params.Fc, xf, dU)
-        return (T.T @ YP.T @ (Dt + YP @ dU0.reshape(-1)) + lam2 * (S @ dU0.reshape(-1))
-                + T.T @ F)
+        return T.T @ YP.T @ (Dt + YP @ dU0.reshape(-1)) + lam2 * (S @ dU0.reshape(-1)) + T.T @ F
 
     return phi
 
@@ -191,11 +210,13 @@ def test_npgmv_special_with_identity_w1_and_zero_fc_equals_gpc():
     ``test_gpc_equals_least_squares``: ``u`` and ``V`` agree at every step (atol 1e-10)."""
     case = GPC_CASES[1]
     _, theta, params, out_gpc = _gpc_run(case, seed=1)
-    p_npgmv = SPECIAL_FC.make_params(theta, Pc=PC, Fc=FC_ZERO, lam=params.lam, dist=DIST,
-                                     Rf=0.05**2, q_std=0.1)
+    p_npgmv = SPECIAL_FC.make_params(
+        theta, Pc=PC, Fc=FC_ZERO, lam=params.lam, dist=DIST, Rf=0.05**2, q_std=0.1
+    )
     out = SPECIAL_FC_ROLLOUT(p_npgmv, theta, *_inputs(1, case[1]))
     assert tree_allclose((out["u"], out["V"]), (out_gpc["u"], out_gpc["V"]), atol=1e-10), (
-        tree_max_abs_diff(out["u"], out_gpc["u"]))
+        tree_max_abs_diff(out["u"], out_gpc["u"])
+    )
 
 
 def test_special_form_with_dynamic_fc_solves_phi_and_equals_newton():
@@ -203,8 +224,9 @@ def test_special_form_with_dynamic_fc_solves_phi_and_equals_newton():
     recomputed independently (||Φ|| < 1e-9 at every step), and the Newton solver on the same problem
     gives the same closed loop (``u``, ``V`` atol 1e-8)."""
     theta = _theta(7, 1)
-    params = SPECIAL_FC.make_params(theta, Pc=PC, Fc=FC_DYN, lam=0.3, dist=DIST, Rf=0.05**2,
-                                    q_std=0.1)
+    params = SPECIAL_FC.make_params(
+        theta, Pc=PC, Fc=FC_DYN, lam=0.3, dist=DIST, Rf=0.05**2, q_std=0.1
+    )
     inputs = _inputs(7, 1)
     out = SPECIAL_FC_ROLLOUT(params, theta, *inputs)
     out_n = NEWTON_FC_ROLLOUT(params, theta, *inputs)
@@ -216,7 +238,8 @@ def test_special_form_with_dynamic_fc_solves_phi_and_equals_newton():
         assert res < 1e-9, (t, res)
     assert np.max(np.asarray(out["residual"])) < 1e-9
     assert tree_allclose((out_n["u"], out_n["V"]), (out["u"], out["V"]), atol=1e-8), (
-        tree_max_abs_diff(out_n["u"], out["u"]))
+        tree_max_abs_diff(out_n["u"], out["u"])
+    )
     # the dynamic Fc matters: without it the loop differs (> 1e-3)
     out0 = SPECIAL_FC_ROLLOUT(params._replace(Fc=FC_ZERO), theta, *inputs)
     assert tree_max_abs_diff(out0["u"], out["u"]) > 1e-3
@@ -226,9 +249,12 @@ W1_CASES = {  # name: (input subsystem, beta, k)
     "tanh": (tanh_saturation(M), 0, 2),
     "lag_tanh": (lag_tanh(M), 1, 1),
 }
-W1_CTRL = {name: make_npgmv(MODEL, horizon=N, delay=k, beta=beta, input_subsystem=W1,
-                            profile=[[1, 3], [2, 1]])
-           for name, (W1, beta, k) in W1_CASES.items()}
+W1_CTRL = {
+    name: make_npgmv(
+        MODEL, horizon=N, delay=k, beta=beta, input_subsystem=W1, profile=[[1, 3], [2, 1]]
+    )
+    for name, (W1, beta, k) in W1_CASES.items()
+}
 W1_ROLLOUT = {name: make_rollout(c) for name, c in W1_CTRL.items()}
 
 
@@ -293,8 +319,9 @@ _vm_single = SPECIAL_FC_ROLLOUT
 
 
 def _vm_params(theta, dtype=None):
-    return VM_CTRL.make_params(theta, Pc=PC, Fc=FC_DYN, lam=0.3, dist=DIST, Rf=0.05**2,
-                               q_std=0.1, dtype=dtype)
+    return VM_CTRL.make_params(
+        theta, Pc=PC, Fc=FC_DYN, lam=0.3, dist=DIST, Rf=0.05**2, q_std=0.1, dtype=dtype
+    )
 
 
 def _batched_rollout(params, theta_true, *inputs):
@@ -415,7 +442,7 @@ def _loss(lam, Ep, params, inputs):
     """Tracking cost of a closed-loop rollout (lax.scan of the step) as a function of lam and Ep."""
     params = params._replace(lam=lam, Pc=params.Pc._replace(Ep=Ep))
     out = _vm_single(params, params.theta, *inputs)
-    ref = inputs[1][VM_CTRL.delay:VM_CTRL.delay + T_SIM]
+    ref = inputs[1][VM_CTRL.delay : VM_CTRL.delay + T_SIM]
     return jnp.mean((ref - out["y"]) ** 2) + 0.01 * jnp.mean(out["u"] ** 2)
 
 
@@ -439,8 +466,10 @@ def test_rollout_gradient_matches_finite_differences():
         d_lam = jnp.asarray(rng.standard_normal(lam.shape)) if which != "Ep" else 0 * lam
         d_Ep = jnp.asarray(rng.standard_normal(Ep.shape)) if which != "lam" else 0 * Ep
         ad = float(jnp.sum(g_lam * d_lam) + jnp.sum(g_Ep * d_Ep))
-        fd = float(_loss_jit(lam + h * d_lam, Ep + h * d_Ep, p, inputs)
-                   - _loss_jit(lam - h * d_lam, Ep - h * d_Ep, p, inputs)) / (2 * h)
+        fd = float(
+            _loss_jit(lam + h * d_lam, Ep + h * d_Ep, p, inputs)
+            - _loss_jit(lam - h * d_lam, Ep - h * d_Ep, p, inputs)
+        ) / (2 * h)
         assert abs(ad) > 1e-6, which
         assert abs(ad - fd) <= 1e-5 * abs(fd), (which, ad, fd)
 
@@ -462,14 +491,18 @@ def test_params_validation_errors():
     with pytest.raises(ValueError, match=r"Pc.Bp: expected shape \(2, 2\), got \(2, 1\)"):
         ctrl.make_params(theta, **{**good, "Pc": PC._replace(Bp=jnp.ones((2, 1)))})
     with pytest.raises(ValueError, match=r"Fc.F0: expected shape \(2, 2\), got \(1, 1\)"):
-        ctrl.make_params(theta, **good,
-                         Fc=control_weighting_static(np.eye(2))._replace(F0=jnp.eye(1)))
+        ctrl.make_params(
+            theta, **good, Fc=control_weighting_static(np.eye(2))._replace(F0=jnp.eye(1))
+        )
     with pytest.raises(ValueError, match=r"Fc.Bf: expected shape \(0, 2\), got \(0, 1\)"):
         ctrl.make_params(theta, **good, Fc=control_weighting_static(np.eye(1)))
     with pytest.raises(ValueError, match=r"dist.Cdm: expected shape \(2, 2\), got \(3, 2\)"):
         ctrl.make_params(theta, **{**good, "dist": DIST._replace(Cdm=jnp.ones((3, 2)))})
-    with pytest.raises(ValueError, match=r"lam: expected a scalar, \(5,\) or \(5, 2\), got shape "
-                                         r"\(3,\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"lam: expected a scalar, \(5,\) or \(5, 2\), got shape "
+        r"\(3,\)",
+    ):
         ctrl.make_params(theta, **{**good, "lam": np.ones(3)})
     with pytest.raises(ValueError, match=r"Rf: expected shape \(2, 2\), got \(3, 3\)"):
         ctrl.make_params(theta, **{**good, "Rf": np.eye(3)})
@@ -489,8 +522,11 @@ def test_params_validation_errors():
         ctrl.make_params(theta, **{**good, "Rf": np.nan})
     # the model's matrices must have the declared sizes
     bad_theta = theta._replace(mats=theta.mats._replace(B0=jnp.ones((N0, 3))))
-    with pytest.raises(ValueError, match=r"model.matrices\(\).B0: expected shape \(3, 2\), got "
-                                         r"\(3, 3\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"model.matrices\(\).B0: expected shape \(3, 2\), got "
+        r"\(3, 3\)",
+    ):
         ctrl.make_params(bad_theta, **good)
     # solver 'gpc' needs Fc = 0
     with pytest.raises(ValueError, match=r"Fc: solver 'gpc' needs Fc = 0"):
@@ -503,8 +539,11 @@ def test_delay_zero_with_measurement_through_term_rejected():
     theta = _theta(51, 1)
     assert np.any(np.asarray(theta.mats.E0m) != 0)
     ctrl = make_npgmv(MODEL, horizon=N, delay=0, beta=0)
-    with pytest.raises(ValueError, match=r"delay: k = 0 with a measurement through term E0m != 0 "
-                                         r"creates an algebraic loop; expected k >= 1 or E0m = 0"):
+    with pytest.raises(
+        ValueError,
+        match=r"delay: k = 0 with a measurement through term E0m != 0 "
+        r"creates an algebraic loop; expected k >= 1 or E0m = 0",
+    ):
         ctrl.make_params(theta)
     ctrl.make_params(_theta(51, 0))
     make_npgmv(MODEL, horizon=N, delay=0, beta=0, estimator="state").make_params(theta)
@@ -521,21 +560,33 @@ def test_factory_validation_errors():
         (dict(horizon=-1), r"horizon: expected int >= 0, got -1"),
         (dict(horizon=2.0), r"horizon: expected int >= 0, got 2.0"),
         (dict(delay=-1), r"delay: expected int >= 0, got -1"),
-        (dict(scheduling="frozn"),
-         r"scheduling: expected 'frozen', 'previous' or \('iterate', n\), got 'frozn'"),
+        (
+            dict(scheduling="frozn"),
+            r"scheduling: expected 'frozen', 'previous' or \('iterate', n\), got 'frozn'",
+        ),
         (dict(scheduling=("iterate", 0)), r"scheduling.iterate: expected int >= 1, got 0"),
         (dict(scheduling={"iterate": 1.5}), r"scheduling.iterate: expected int >= 1, got 1.5"),
         (dict(scheduling=("repeat", 2)), r"scheduling: expected .*got \('repeat', 2\)"),
-        (dict(estimator="ekf"), r"estimator: expected one of \('kalman', 'kalman_full', 'state'\), "
-                                r"got 'ekf'"),
+        (
+            dict(estimator="ekf"),
+            r"estimator: expected one of \('kalman', 'kalman_full', 'state'\), "
+            r"got 'ekf'",
+        ),
         (dict(solver="qr"), r"solver: expected one of .*got 'qr'"),
         (dict(newton_iters=0), r"newton_iters: expected int >= 1, got 0"),
-        (dict(input_subsystem=lambda u: u), r"input_subsystem: expected an InputSubsystem, got "
-                                            r"function"),
-        (dict(input_subsystem=tanh_saturation(M), solver="special"),
-         r"solver: 'special' needs W1 = I; use 'newton' for a nonlinear W1"),
-        (dict(input_subsystem=tanh_saturation(M), constraints=object()),
-         r"constraints: the constrained QP needs W1 = I"),
+        (
+            dict(input_subsystem=lambda u: u),
+            r"input_subsystem: expected an InputSubsystem, got "
+            r"function",
+        ),
+        (
+            dict(input_subsystem=tanh_saturation(M), solver="special"),
+            r"solver: 'special' needs W1 = I; use 'newton' for a nonlinear W1",
+        ),
+        (
+            dict(input_subsystem=tanh_saturation(M), constraints=object()),
+            r"constraints: the constrained QP needs W1 = I",
+        ),
     ]
     for kw, msg in cases:
         with pytest.raises(ValueError, match=msg):

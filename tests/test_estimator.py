@@ -28,14 +28,20 @@ MODEL = sd_test_model(N0, M, R, RM, NW0)
 _rng = np.random.default_rng(0)
 THETA = random_theta(_rng, N0, M, R, RM, NW0, g=0.0, radius=0.85, through=0.5)
 THETA = THETA._replace(mats=THETA.mats._replace(C0m=THETA.mats.C0, E0m=THETA.mats.E0))  # y = ym
-DIST = Disturbance(jnp.asarray([[0.9, 0.1], [0.0, 0.5]]), jnp.asarray(0.3 * np.eye(2)),
-                   jnp.asarray([[1.0, 0.5]]), jnp.asarray([[1.0, 0.5]]))
+DIST = Disturbance(
+    jnp.asarray([[0.9, 0.1], [0.0, 0.5]]),
+    jnp.asarray(0.3 * np.eye(2)),
+    jnp.asarray([[1.0, 0.5]]),
+    jnp.asarray([[1.0, 0.5]]),
+)
 PC_STABLE = error_weighting_tf([1.0, -0.5, 0.1], [1.0, -0.6, 0.08], R)  # poles 0.2, 0.4
 PC_PID = error_weighting_tf(*pid_tf(1.0, 2.0, 0.05, 0.1, tf=0.02), R)  # poles 1, 1/6
 assert PC_STABLE.Ap.shape == PC_PID.Ap.shape == (2, 2)
 
-CTRL = {e: make_npgmv(MODEL, horizon=N, delay=K, beta=BETA, estimator=e)
-        for e in ("kalman", "kalman_full")}
+CTRL = {
+    e: make_npgmv(MODEL, horizon=N, delay=K, beta=BETA, estimator=e)
+    for e in ("kalman", "kalman_full")
+}
 ROLLOUT = {e: make_rollout(c) for e, c in CTRL.items()}
 
 
@@ -44,7 +50,7 @@ def _run(estimator, Pc, sigma, seed=1):
     ctrl = CTRL[estimator]
     params = ctrl.make_params(THETA, Pc=Pc, lam=0.1, dist=DIST, Rf=sigma**2, q_std=Q_STD)
     rng = np.random.default_rng(seed)
-    ref = jnp.asarray(np.repeat(rng.standard_normal((T // 20 + 2, R)), 20, axis=0)[:T + K + N])
+    ref = jnp.asarray(np.repeat(rng.standard_normal((T // 20 + 2, R)), 20, axis=0)[: T + K + N])
     w0 = jnp.asarray(Q_STD * rng.standard_normal((T, NW0)))
     vm = jnp.asarray(sigma * rng.standard_normal((T, RM)))
     return params, ROLLOUT[estimator](params, THETA, jnp.zeros(N0), ref, w0, vm)
@@ -57,8 +63,12 @@ def test_full_filter_covariance_converges_to_dare():
     its ``[x0; xd]`` block equals the reduced filter's covariance at every step (atol 1e-12)."""
     params, out = _run("kalman_full", PC_STABLE, 0.3)
     aug = augment(THETA.mats, DIST, PC_STABLE, BETA, D0_scale=params.q_std)
-    P_dare = scipy.linalg.solve_discrete_are(np.asarray(aug.A).T, np.asarray(aug.Cm).T,
-                                             np.asarray(aug.D @ aug.D.T), np.asarray(params.Rf))
+    P_dare = scipy.linalg.solve_discrete_are(
+        np.asarray(aug.A).T,
+        np.asarray(aug.Cm).T,
+        np.asarray(aug.D @ aug.D.T),
+        np.asarray(params.Rf),
+    )
     assert out["P"].shape == (T, 6, 6)
     assert tree_allclose(out["P"][-1], P_dare, atol=1e-8), tree_max_abs_diff(out["P"][-1], P_dare)
     assert np.max(np.abs(P_dare[4:, 4:])) > 1e-3  # the xp block is non-trivial

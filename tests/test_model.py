@@ -31,9 +31,12 @@ def _pieces_setup(seed):
     rng = np.random.default_rng(seed)
     mats = random_mats(rng, N0, M, R, RM, NW0, radius=0.9, through=0.5, meas_through=0.5)
     Ad = np.array([[0.9, 0.2], [-0.1, 0.7]])
-    dist = Disturbance(jnp.asarray(Ad), jnp.asarray(0.5 * rng.standard_normal((ND, NW))),
-                       jnp.asarray(rng.standard_normal((R, ND))),
-                       jnp.asarray(rng.standard_normal((RM, ND))))
+    dist = Disturbance(
+        jnp.asarray(Ad),
+        jnp.asarray(0.5 * rng.standard_normal((ND, NW))),
+        jnp.asarray(rng.standard_normal((R, ND))),
+        jnp.asarray(rng.standard_normal((RM, ND))),
+    )
     # dynamic Pc with np = 2 (one state per channel), non-trivial feed-through Ep
     Pc = error_weighting_tf([[1.0, -0.5], [2.0, 0.3]], [[1.0, -0.7], [1.0, 0.2]], R)
     assert Pc.Ap.shape == (2, 2)
@@ -66,8 +69,12 @@ def test_augment_equals_pieces_simulated_separately(beta, seed):
     assert aug.A.shape == (n, n) and aug.B.shape == (n, M) and aug.D.shape == (n, NW0 + NW)
     assert aug.Cpa.shape == (R, n) and aug.Cm.shape == (RM, n)
 
-    s = Pieces(jnp.asarray(sig["x0"]), jnp.asarray(sig["xd"]), jnp.asarray(sig["xp"]),
-               jnp.asarray(sig["u0_init"]))
+    s = Pieces(
+        jnp.asarray(sig["x0"]),
+        jnp.asarray(sig["xd"]),
+        jnp.asarray(sig["xp"]),
+        jnp.asarray(sig["u0_init"]),
+    )
     x = jnp.concatenate([s.x0, s.xd, s.xp] + ([s.xi] if beta else []))
     u0_prev = sig["u0_init"]
     for t in range(T_SIM):
@@ -116,16 +123,18 @@ def test_tf_to_ss_matches_lfilter(num, den):
     A, B, C, D = tf_to_ss(num, den)
     rng = np.random.default_rng(3)
     e = rng.standard_normal(60)
-    np.testing.assert_allclose(_ss_response(A, B, C, D, e), scipy.signal.lfilter(num, den, e),
-                               atol=1e-12, rtol=0)
+    np.testing.assert_allclose(
+        _ss_response(A, B, C, D, e), scipy.signal.lfilter(num, den, e), atol=1e-12, rtol=0
+    )
 
 
 def test_tf_to_ss_order_and_errors():
     """Order ``q = max(len) - 1`` after trimming common trailing zeros; bad input raises."""
     assert tf_to_ss([2.0, 1.0, 0.0, 0.0], [2.0, 0.4, 0.0])[0].shape == (1, 1)
     assert tf_to_ss([1.0], [1.0])[0].shape == (0, 0)
-    with pytest.raises(ValueError,
-                       match=r"den: expected a leading coefficient != 0, got \[0.0, 1.0\]"):
+    with pytest.raises(
+        ValueError, match=r"den: expected a leading coefficient != 0, got \[0.0, 1.0\]"
+    ):
         tf_to_ss([1.0], [0.0, 1.0])
     with pytest.raises(ValueError, match=r"num/den: expected finite coefficients"):
         tf_to_ss([np.nan], [1.0])
@@ -149,8 +158,9 @@ def test_diagonal_weightings_per_channel_match_lfilter():
             x = A @ x + B @ et
         out = np.asarray(out)
         for c in range(2):
-            np.testing.assert_allclose(out[:, c], scipy.signal.lfilter(nums[c], dens[c], e[:, c]),
-                                       atol=1e-12, rtol=0)
+            np.testing.assert_allclose(
+                out[:, c], scipy.signal.lfilter(nums[c], dens[c], e[:, c]), atol=1e-12, rtol=0
+            )
 
 
 @pytest.mark.parametrize("tf", [0.0, 0.03])

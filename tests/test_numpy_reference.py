@@ -25,9 +25,21 @@ def _compare(sc: Scenario, theta_true=None, key=0):
     res = jax.jit(loop.rollout)(sim, cparams, ref, k)
     v, xi, w0 = noise_sequences(sc, k, sc.steps)
     nr.limit_blas_threads(1)
-    out = nr.rollout(nr.from_scenario(sc, theta_np()), theta_np(sim.theta), X_INIT,
-                     np.asarray(ref), sc.steps, sc.Ts, sc.substeps, v_std=sc.v_std, v_noise=v,
-                     w_std=sc.w_std, w_pole=sc.w_pole, xi_noise=xi, w0=w0)
+    out = nr.rollout(
+        nr.from_scenario(sc, theta_np()),
+        theta_np(sim.theta),
+        X_INIT,
+        np.asarray(ref),
+        sc.steps,
+        sc.Ts,
+        sc.substeps,
+        v_std=sc.v_std,
+        v_noise=v,
+        w_std=sc.w_std,
+        w_pole=sc.w_pole,
+        xi_noise=xi,
+        w0=w0,
+    )
     tr = res.trajectory
     u_jax, y_jax, x_jax = (np.asarray(a) for a in (tr.u, tr.y, tr.x))
     assert not bool(res.metrics.diverged)

@@ -78,8 +78,10 @@ def pid_delay_free(mats: SDMatrices, gains: dict, Ts: float, r: np.ndarray):
     """
     A, B, C, E = (np.asarray(getattr(mats, f), float) for f in ("A0", "B0", "C0", "E0"))
     m = B.shape[1]
-    kp, ki, kd, tf = (np.broadcast_to(np.asarray(gains.get(f, 0.0), float), (m,))
-                      for f in ("kp", "ki", "kd", "tf"))
+    kp, ki, kd, tf = (
+        np.broadcast_to(np.asarray(gains.get(f, 0.0), float), (m,))
+        for f in ("kp", "ki", "kd", "tf")
+    )
     G = np.diag(kp + ki * Ts + kd / (Ts + tf))  # u = a + G e(t)
     x = np.zeros(A.shape[0])
     integ, dprev, eprev = np.zeros(m), np.zeros(m), np.zeros(m)
@@ -143,7 +145,7 @@ def _run_identity(plant, k, beta, form, control="fc"):
     params = apply_weights(ctrl.make_params(theta), w)
     r_full = _reference(model.r, k, T_STEPS)
     u, y = (np.asarray(a) for a in run(params, jnp.asarray(r_full)))
-    u_pid, y_pid = pid_delay_free(theta, gains, TS, r_full[k: k + T_STEPS])
+    u_pid, y_pid = pid_delay_free(theta, gains, TS, r_full[k : k + T_STEPS])
     return u, y, u_pid, y_pid
 
 
@@ -238,8 +240,9 @@ def test_horizon_scaling_and_family_shapes():
     assert fam.Pc.Ap.shape[0] == 4 and fam.Fc.F0.shape == (4, 2, 2)
     rnd = pid_random(0, 5, 2, kp=(0.3, 1.0), ki=(0.1, 0.5), kd=0.0)
     assert np.all((rnd.kp >= 0.3) & (rnd.kp <= 1.0)) and rnd.kp.shape == (5, 2)
-    np.testing.assert_array_equal(pid_random(0, 5, 2, kp=(0.3, 1.0)).kp,
-                                  pid_random(0, 5, 2, kp=(0.3, 1.0)).kp)
+    np.testing.assert_array_equal(
+        pid_random(0, 5, 2, kp=(0.3, 1.0)).kp, pid_random(0, 5, 2, kp=(0.3, 1.0)).kp
+    )
     famr = pid_family(rnd, Ts=TS, E0=E0, beta=1, form="absolute")
     assert famr.Fc.Af.shape == (5, 2, 2)
 
@@ -247,8 +250,11 @@ def test_horizon_scaling_and_family_shapes():
 def test_family_vmap_equals_loop():
     """vmap over a stacked family = one run per candidate = each candidate's delay-free PID."""
     model, theta, _ = _case("siso")
-    cands = [PIDGains(0.5, 0.3, 0.02, 0.01), PIDGains(1.0, 0.6, 0.0, 0.01),
-             PIDGains(0.7, 0.1, 0.05, 0.01)]
+    cands = [
+        PIDGains(0.5, 0.3, 0.02, 0.01),
+        PIDGains(1.0, 0.6, 0.0, 0.01),
+        PIDGains(0.7, 0.1, 0.05, 0.01),
+    ]
     fam = pid_family(cands, Ts=TS, E0=nominal_through_term(model, theta), beta=1)
     k = 1
     ctrl, run = _npgmv_loop("siso", k, 1, T_STEPS)
@@ -256,7 +262,7 @@ def test_family_vmap_equals_loop():
     r_full = jnp.asarray(_reference(1, k, T_STEPS))
     ub, _ = jax.vmap(lambda w: run(apply_weights(params, w), r_full))(fam)
     for i, c in enumerate(cands):
-        u_pid, _ = pid_delay_free(theta, c._asdict(), TS, np.asarray(r_full)[k: k + T_STEPS])
+        u_pid, _ = pid_delay_free(theta, c._asdict(), TS, np.asarray(r_full)[k : k + T_STEPS])
         assert _rel_err(np.asarray(ub[i]), u_pid) < ID_TOL
 
 
@@ -272,11 +278,16 @@ def test_relative_degree_and_transform_lti():
     A = np.diag([0.9, 0.5, -0.3]) + np.diag([1.0, 1.0], 1)
     B = np.array([[0.0], [1.0], [0.0]])
     C = np.array([[1.0, 0.0, 0.0]])
-    mats = SDMatrices(*(jnp.asarray(M) for M in (A, B, C, np.zeros((1, 1)), C, np.zeros((1, 1)),
-                                                  np.zeros((3, 1)))))
+    mats = SDMatrices(
+        *(
+            jnp.asarray(M)
+            for M in (A, B, C, np.zeros((1, 1)), C, np.zeros((1, 1)), np.zeros((3, 1)))
+        )
+    )
     assert relative_degree(mats) == 2
     assert relative_degree(mats._replace(E0=jnp.ones((1, 1)))) == 0
     from npgmv_jax.plants.examples import lti_model
+
     model = lti_model(3, 1, 1, 1, 1)
     with pytest.raises(ValueError, match="relative degree 2 < d = 3"):
         expose_through_term(model, 3, mats)
@@ -346,11 +357,12 @@ def test_arm_pid_weights_stable_tracking():
     res = jax.jit(cl.rollout)(sim, params, ref, jax.random.PRNGKey(0))
     pid = make_pid(ARM_TS, 2)
     cl_pid = ClosedLoop(arm_plant(), pid, ARM_TS, ARM_STEPS)
-    res_pid = jax.jit(cl_pid.rollout)(sim, pid.make_params(**ARM_GAINS), ref,
-                                      jax.random.PRNGKey(0))
+    res_pid = jax.jit(cl_pid.rollout)(sim, pid.make_params(**ARM_GAINS), ref, jax.random.PRNGKey(0))
     rms_ref = np.sqrt(np.mean(np.asarray(ref) ** 2, axis=0))
     rms = np.asarray(res.metrics.rms_error)
     assert not bool(res.metrics.diverged)
     assert np.all(rms < 0.1 * rms_ref), (rms, rms_ref)
     assert np.all(rms < 1.2 * np.asarray(res_pid.metrics.rms_error)), (
-        rms, res_pid.metrics.rms_error)
+        rms,
+        res_pid.metrics.rms_error,
+    )

@@ -37,21 +37,32 @@ _k_steps = jax.jit(predict_k_steps, static_argnums=(0, 2, 3))
 
 def _setup(beta, seed=0):
     rng = np.random.default_rng(seed)
-    theta = random_theta(rng, N0, M, R, RM, NW0, g=0.6, radius=0.9, through=0.5,
-                         meas_through=0.4)
-    dist = Disturbance(jnp.asarray([[0.8, 0.1], [0.0, 0.6]]), jnp.asarray(np.eye(2)),
-                       jnp.asarray(rng.standard_normal((R, 2))),
-                       jnp.asarray(rng.standard_normal((RM, 2))))
+    theta = random_theta(rng, N0, M, R, RM, NW0, g=0.6, radius=0.9, through=0.5, meas_through=0.4)
+    dist = Disturbance(
+        jnp.asarray([[0.8, 0.1], [0.0, 0.6]]),
+        jnp.asarray(np.eye(2)),
+        jnp.asarray(rng.standard_normal((R, 2))),
+        jnp.asarray(rng.standard_normal((RM, 2))),
+    )
     Pc = error_weighting_tf([[1.0, -0.4], [1.5, 0.5, 0.1]], [[1.0, -0.8], [1.0, -0.2, 0.05]], R)
-    params = NPGMVParams(theta, Pc, control_weighting_static(np.zeros((M, M))),
-                         jnp.zeros((N1, M)), dist, jnp.eye(RM), jnp.ones(NW0))
+    params = NPGMVParams(
+        theta,
+        Pc,
+        control_weighting_static(np.zeros((M, M))),
+        jnp.zeros((N1, M)),
+        dist,
+        jnp.eye(RM),
+        jnp.ones(NW0),
+    )
     sz = sizes_of(MODEL, params, beta)
     L = 3 + N1  # rows for k <= 3 plus the horizon
-    sig = Signals(r=jnp.asarray(rng.standard_normal((L, R))),
-                  p=jnp.asarray(0.5 * rng.standard_normal((L, NP_SCHED))),
-                  d=jnp.asarray(rng.standard_normal((L, R))),
-                  dm=jnp.asarray(rng.standard_normal((L, RM))),
-                  d0=jnp.asarray(0.3 * rng.standard_normal((L, N0))))
+    sig = Signals(
+        r=jnp.asarray(rng.standard_normal((L, R))),
+        p=jnp.asarray(0.5 * rng.standard_normal((L, NP_SCHED))),
+        d=jnp.asarray(rng.standard_normal((L, R))),
+        dm=jnp.asarray(rng.standard_normal((L, RM))),
+        d0=jnp.asarray(0.3 * rng.standard_normal((L, N0))),
+    )
     x = jnp.asarray(rng.standard_normal(sz.n))
     du0_bar = jnp.asarray(0.5 * rng.standard_normal((N1, M)))
     return params, sz, sig, x, du0_bar
@@ -61,24 +72,61 @@ def _reference(params, sz, beta, x_tk, du0_bar, sig_h, frozen_du=None):
     """Independent prediction: matrices on the scheduling trajectory, then the pieces' simulation
     ``ΔU0 -> (ep, y)``; ``Y_P``/``Gy`` by ``jax.jacfwd`` of it, ``Dt``/``y_free`` at ``ΔU0 = 0``."""
     sizes = (sz.n0, sz.nd, sz.np, sz.m)
-    mats_list, states = reference_schedule(MODEL, params.theta, params.dist, params.Pc, beta, x_tk,
-                                           du0_bar, sig_h.r, sig_h.p, sig_h.d, sig_h.d0, sizes,
-                                           frozen_du=frozen_du)
+    mats_list, states = reference_schedule(
+        MODEL,
+        params.theta,
+        params.dist,
+        params.Pc,
+        beta,
+        x_tk,
+        du0_bar,
+        sig_h.r,
+        sig_h.p,
+        sig_h.d,
+        sig_h.d0,
+        sizes,
+        frozen_du=frozen_du,
+    )
 
     def ep_of(dU0_flat):
-        ep, _ = reference_horizon(mats_list, params.dist, params.Pc, beta, x_tk,
-                                  dU0_flat.reshape(N1, M), sig_h.r, sig_h.d, sig_h.d0, sizes)
+        ep, _ = reference_horizon(
+            mats_list,
+            params.dist,
+            params.Pc,
+            beta,
+            x_tk,
+            dU0_flat.reshape(N1, M),
+            sig_h.r,
+            sig_h.d,
+            sig_h.d0,
+            sizes,
+        )
         return ep.reshape(-1)
 
     def y_of(dU0_flat):
-        _, y = reference_horizon(mats_list, params.dist, params.Pc, beta, x_tk,
-                                 dU0_flat.reshape(N1, M), sig_h.r, sig_h.d, sig_h.d0, sizes)
+        _, y = reference_horizon(
+            mats_list,
+            params.dist,
+            params.Pc,
+            beta,
+            x_tk,
+            dU0_flat.reshape(N1, M),
+            sig_h.r,
+            sig_h.d,
+            sig_h.d0,
+            sizes,
+        )
         return y.reshape(-1)
 
     zero = jnp.zeros(N1 * M)
-    return dict(Dt=ep_of(zero).reshape(N1, -1), YP=jax.jacfwd(ep_of)(zero),
-                y_free=y_of(zero).reshape(N1, -1), Gy=jax.jacfwd(y_of)(zero), states=states,
-                ep_of=ep_of)
+    return dict(
+        Dt=ep_of(zero).reshape(N1, -1),
+        YP=jax.jacfwd(ep_of)(zero),
+        y_free=y_of(zero).reshape(N1, -1),
+        Gy=jax.jacfwd(y_of)(zero),
+        states=states,
+        ep_of=ep_of,
+    )
 
 
 @pytest.mark.parametrize("beta", [0, 1])
@@ -115,12 +163,15 @@ def test_frozen_prediction_uses_one_set_of_matrices(beta):
     """Frozen scheduling: every horizon matrix evaluated once at ``(x(t+k), u0, p(t+k))``; equals
     the pieces' simulation with that single set (atol 1e-10), and ignores the guess ``ΔU0bar``."""
     params, sz, sig, x_tk, du0_bar = _setup(beta, seed=1)
-    sig_h = Signals(*(s[2:2 + N1] for s in sig))
+    sig_h = Signals(*(s[2 : 2 + N1] for s in sig))
     frozen_du = jnp.asarray([0.3, -0.2])
     pred = _horizon(MODEL, params, sz, beta, x_tk, du0_bar, sig_h, frozen_du)
     ref = _reference(params, sz, beta, x_tk, du0_bar, sig_h, frozen_du=frozen_du)
-    assert tree_allclose((pred.YP, pred.Dt, pred.Gy, pred.y_free),
-                         (ref["YP"], ref["Dt"], ref["Gy"], ref["y_free"]), atol=1e-10)
+    assert tree_allclose(
+        (pred.YP, pred.Dt, pred.Gy, pred.y_free),
+        (ref["YP"], ref["Dt"], ref["Gy"], ref["y_free"]),
+        atol=1e-10,
+    )
     pred2 = _horizon(MODEL, params, sz, beta, x_tk, 5.0 * du0_bar + 1.0, sig_h, frozen_du)
     assert tree_allclose((pred2.YP, pred2.Dt), (pred.YP, pred.Dt), atol=0.0)
     # one set of matrices: Y_P is block Toeplitz (Markov parameters of one LTI model), atol 1e-12
@@ -141,8 +192,20 @@ def test_k_step_prediction_equals_direct_loop(k, beta):
     buf = jnp.asarray(0.7 * np.random.default_rng(k).standard_normal((k, M)))
     x_k = _k_steps(MODEL, params, sz, beta, x_tt, buf, sig, None)
     sizes = (sz.n0, sz.nd, sz.np, sz.m)
-    ref = reference_k_steps(MODEL, params.theta, params.dist, params.Pc, beta, x_tt, buf,
-                            sig.r, sig.p, sig.d, sig.d0, sizes)
+    ref = reference_k_steps(
+        MODEL,
+        params.theta,
+        params.dist,
+        params.Pc,
+        beta,
+        x_tt,
+        buf,
+        sig.r,
+        sig.p,
+        sig.d,
+        sig.d0,
+        sizes,
+    )
     assert tree_allclose(x_k, ref, atol=1e-12), tree_max_abs_diff(x_k, ref)
     if k:
         aug_t = eval_aug(MODEL, params, sz, beta, x_tt, buf[0], sig.p[0])

@@ -54,7 +54,7 @@ def test_kron_with_two_channels(incremental):
     # channel c of sample i depends only on channel c of the moves
     for c in range(2):
         np.testing.assert_array_equal(T2[c::2, c::2], T1)
-        np.testing.assert_array_equal(T2[c::2, (1 - c)::2], np.zeros_like(T1))
+        np.testing.assert_array_equal(T2[c::2, (1 - c) :: 2], np.zeros_like(T1))
 
 
 @pytest.mark.parametrize("profile", [PAPER_PROFILE, [[2, 1], [1, 2], [4, 1]], [[1, 5]], [[5, 1]]])
@@ -111,13 +111,17 @@ def test_validation_errors():
         validate_profile([[1, 2], [0, 3]])
     with pytest.raises(ValueError, match=r"profile\[0\].repetitions: expected int >= 1, got -1"):
         validate_profile([[2, -1]])
-    with pytest.raises(ValueError,
-                       match=r"profile\[0\].interval_length: expected int >= 1, got 1.5"):
+    with pytest.raises(
+        ValueError, match=r"profile\[0\].interval_length: expected int >= 1, got 1.5"
+    ):
         validate_profile([[1.5, 2]])
     with pytest.raises(ValueError, match=r"profile\[0\].repetitions: expected int >= 1, got True"):
         validate_profile([[1, True]])
-    with pytest.raises(ValueError, match=r"profile\[1\]: expected a pair \[interval_length, "
-                                         r"repetitions\], got \[1, 2, 3\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"profile\[1\]: expected a pair \[interval_length, "
+        r"repetitions\], got \[1, 2, 3\]",
+    ):
         validate_profile([[1, 1], [1, 2, 3]])
     with pytest.raises(ValueError, match=r"profile\[0\]: expected a pair .*got 3"):
         validate_profile([3])

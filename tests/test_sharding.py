@@ -87,11 +87,14 @@ SINGLE_HOST = SETUP + textwrap.dedent("""
     print("RESULT " + json.dumps(report))
 """)
 
-MULTI_HOST = textwrap.dedent("""
+MULTI_HOST = (
+    textwrap.dedent("""
     import sys
     from npgmv_jax.sharding import initialize_distributed
     initialize_distributed(sys.argv[1], 2, int(sys.argv[2]))
-""") + SETUP + textwrap.dedent("""
+""")
+    + SETUP
+    + textwrap.dedent("""
     mesh = sample_mesh()
     args = inputs(6)
     sh = sharded_batched(loop.rollout, axes, mesh)(*args)
@@ -103,6 +106,7 @@ MULTI_HOST = textwrap.dedent("""
         report["max_diff"] = max_diff(jax.tree_util.tree_map(np.asarray, un), sh)
     print("RESULT " + json.dumps(report))
 """)
+)
 
 
 def _env(n_devices: int) -> dict:
@@ -116,14 +120,20 @@ def _env(n_devices: int) -> dict:
 def _result(stdout: str) -> dict:
     lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
     assert lines, f"no RESULT line in the subprocess output:\n{stdout}"
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
 def test_sharded_equals_unsharded_on_4_devices():
     """8 samples (a multiple of 4) and 6 (padded to 8 by repeating the last sample) on four
     devices equal the unsharded ``batched`` rollout; the padding is dropped."""
-    proc = subprocess.run([sys.executable, "-c", SINGLE_HOST], env=_env(4), cwd=ROOT,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", SINGLE_HOST],
+        env=_env(4),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     rep = _result(proc.stdout)
     assert rep["devices"] == {"devices": 4, "processes": 1, "local_devices": 4}
@@ -150,9 +160,17 @@ def test_two_processes_via_jax_distributed():
     to 8) equals the unsharded batched rollout (computed by process 0 only, one compile fewer),
     and every process gets all 6 samples back."""
     coord = f"127.0.0.1:{_free_port()}"
-    procs = [subprocess.Popen([sys.executable, "-c", MULTI_HOST, coord, str(i)], env=_env(2),
-                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", MULTI_HOST, coord, str(i)],
+            env=_env(2),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     outs = []
     try:
         for p in procs:
@@ -176,8 +194,9 @@ def test_two_processes_via_jax_distributed():
 
 def test_pad_samples_repeats_last_row():
     x = np.arange(6.0).reshape(3, 2)
-    np.testing.assert_array_equal(pad_samples(x, 5), np.array(
-        [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]], float))
+    np.testing.assert_array_equal(
+        pad_samples(x, 5), np.array([[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]], float)
+    )
     assert pad_samples(x, 3) is not None and pad_samples(x, 3).shape == (3, 2)
     with pytest.raises(ValueError, match="n_to"):
         pad_samples(x, 2)

@@ -94,8 +94,9 @@ def test_absolute_form_redundant_mode_is_unreachable():
     rho = {}
     for form in ("velocity", "absolute"):
         ctrl = make_npgmv(model, horizon=0, delay=1, beta=1, estimator="state")
-        params = apply_weights(ctrl.make_params(theta), pid_weights(g, Ts=0.1, E0=E0, beta=1,
-                                                                    form=form))
+        params = apply_weights(
+            ctrl.make_params(theta), pid_weights(g, Ts=0.1, E0=E0, beta=1, form=form)
+        )
         loop = linearise_loop(ctrl, params, theta)
         rho[form] = (spectral_radius(loop, "reachable"), spectral_radius(loop, "all"))
     assert rho["absolute"][1] > 1 - 1e-9
@@ -131,8 +132,12 @@ def test_stability_agrees_with_simulation():
     model, theta = siso_through_term_model(), siso_through_term_nominal()
     k = 1
     ctrl = make_npgmv(model, horizon=0, delay=k, beta=1, estimator="kalman")
-    fam = pid_family([(0.8, 0.5, 0.05, 0.02), (-1.6, 0.0, 0.3, 0.02)], Ts=0.1,
-                     E0=nominal_through_term(model, theta), beta=1)
+    fam = pid_family(
+        [(0.8, 0.5, 0.05, 0.02), (-1.6, 0.0, 0.3, 0.02)],
+        Ts=0.1,
+        E0=nominal_through_term(model, theta),
+        beta=1,
+    )
     params = ctrl.make_params(theta, Rf=1e-3)
     A = jax.jit(jax.vmap(lambda w: linearise_loop(ctrl, apply_weights(params, w), theta).A))(fam)
     rho = [float(np.max(np.abs(np.linalg.eigvals(np.asarray(a))))) for a in A]
@@ -151,13 +156,15 @@ def test_small_gain_margin_vs_numpy():
     mats = SDMatrices(*(jnp.asarray(M) for M in (A, B, C, D, C, D, np.array([[0.5]]))))
     Ep, F0, Rf, k = 1.5, 0.2, 0.05, 1
     ctrl = make_npgmv(lti_model(1, 1, 1, 1, 1), horizon=0, delay=k, beta=0, estimator="kalman")
-    params = ctrl.make_params(mats, Pc=error_weighting_static([[Ep]]),
-                              Fc=control_weighting_static([[F0]]), Rf=Rf)
+    params = ctrl.make_params(
+        mats, Pc=error_weighting_static([[Ep]]), Fc=control_weighting_static([[F0]]), Rf=Rf
+    )
     loop = linearise_loop(ctrl, params, mats)
     # --- independent NumPy controller: state [xhat(t|t-1), u(t-1)], input zm, output u
     a, b, c, d = (float(np.asarray(M)[0, 0]) for M in (A, B, C, D))
-    P = scipy.linalg.solve_discrete_are(np.array([[a]]), np.array([[c]]), np.array([[0.25]]),
-                                        np.array([[Rf]]))[0, 0]
+    P = scipy.linalg.solve_discrete_are(
+        np.array([[a]]), np.array([[c]]), np.array([[0.25]]), np.array([[Rf]])
+    )[0, 0]
     L = P * c / (c * c * P + Rf)
     gain = Ep**2 * d / (Ep**2 * d**2 + F0)  # N = 0 law: u = gain (r - c xhat(t+1|t))
     # xtt = (1 - L c) xh + L zm - L d u1 ; xp1 = a xtt + b u1 ; u = -gain c xp1
@@ -179,9 +186,12 @@ def test_small_gain_margin_vs_numpy():
     np.testing.assert_allclose(np.abs(H), np.abs(s1(w)), rtol=1e-8, atol=1e-10)
     wd = np.linspace(0, np.pi, 20001)
     i = int(np.argmax(np.abs(s1(wd))))
-    opt = scipy.optimize.minimize_scalar(lambda x: -abs(s1(x)[0]),
-                                         bounds=(wd[max(i - 1, 0)], wd[min(i + 1, wd.size - 1)]),
-                                         method="bounded", options={"xatol": 1e-12})
+    opt = scipy.optimize.minimize_scalar(
+        lambda x: -abs(s1(x)[0]),
+        bounds=(wd[max(i - 1, 0)], wd[min(i + 1, wd.size - 1)]),
+        method="bounded",
+        options={"xatol": 1e-12},
+    )
     ref_norm = max(-opt.fun, float(np.abs(s1(wd)).max()))
     norm, w_peak = hinf_norm(loop)
     assert 0.1 < w_peak < 3.0
@@ -204,8 +214,9 @@ def test_pid_scaled_start_for_horizon_is_stable():
     plant with the Kalman filter gives a stable frozen loop with a finite small-gain margin."""
     model, theta = mimo_through_term_model(), mimo_through_term_nominal()
     g = pid_gains([0.6, 0.9], [0.4, 0.3], [0.03, 0.06], [0.0, 0.05], m=2)
-    w = pid_weights(g, Ts=0.1, E0=nominal_through_term(model, theta), beta=1, form="absolute",
-                    horizon=4)
+    w = pid_weights(
+        g, Ts=0.1, E0=nominal_through_term(model, theta), beta=1, form="absolute", horizon=4
+    )
     ctrl = make_npgmv(model, horizon=4, delay=1, beta=1, estimator="kalman")
     loop = linearise_loop(ctrl, apply_weights(ctrl.make_params(theta, Rf=1e-3), w), theta)
     assert spectral_radius(loop) < 0.99
@@ -223,8 +234,13 @@ def test_general_plant_path_matches_lti_path():
     k = 2
     ctrl = make_npgmv(lti_model(2, 1, 1, 1, 1), horizon=1, delay=k, beta=1, estimator="kalman")
     params = ctrl.make_params(mats, Pc=error_weighting_static([[1.0]]), lam=0.3, Rf=1e-2)
-    plant = DiscretePlant(nx=2, m=1, ny=1, step=lambda x, u, w, th: th.A0 @ x + th.B0 @ u,
-                          output=lambda x, th: th.C0 @ x)
+    plant = DiscretePlant(
+        nx=2,
+        m=1,
+        ny=1,
+        step=lambda x, u, w, th: th.A0 @ x + th.B0 @ u,
+        output=lambda x, th: th.C0 @ x,
+    )
     cl = ClosedLoop(plant, ctrl, 1.0, 10, io_delay=k)
     rho_cl = spectral_radius(linearise_closed_loop(cl, params, mats))
     rho_lti = spectral_radius(linearise_loop(ctrl, params, mats))

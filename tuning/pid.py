@@ -78,8 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npgmv_jax.model import _block_diag
-from npgmv_jax.model import ControlWeighting, ErrorWeighting, StateDependentModel
+from npgmv_jax.model import ControlWeighting, ErrorWeighting, StateDependentModel, _block_diag
 
 __all__ = [
     "PIDGains",
@@ -154,24 +153,41 @@ def stack_gains(cands: Sequence, m: int) -> PIDGains:
         elif isinstance(c, (tuple, list)) and 1 <= len(c) <= 4:
             g = pid_gains(*c, m=m)
         else:
-            raise ValueError(f"pid family[{i}]: expected PIDGains, a dict or a (kp, ki, kd, tf) "
-                             f"tuple, got {c!r}")
+            raise ValueError(
+                f"pid family[{i}]: expected PIDGains, a dict or a (kp, ki, kd, tf) tuple, got {c!r}"
+            )
         rows.append(g)
     if not rows:
         raise ValueError("pid family: expected at least one candidate, got none")
     return PIDGains(*(np.stack([getattr(g, f) for g in rows]) for f in PIDGains._fields))
 
 
-def pid_grid(m: int, *, kp: Sequence[float], ki: Sequence[float] = (0.0,),
-             kd: Sequence[float] = (0.0,), tf: Sequence[float] = (0.0,)) -> PIDGains:
+def pid_grid(
+    m: int,
+    *,
+    kp: Sequence[float],
+    ki: Sequence[float] = (0.0,),
+    kd: Sequence[float] = (0.0,),
+    tf: Sequence[float] = (0.0,),
+) -> PIDGains:
     """Cartesian product of gain values (the same gains on every channel): ``(C, m)`` with
     ``C = len(kp) len(ki) len(kd) len(tf)``, ordered with ``tf`` varying fastest."""
     cands = [pid_gains(a, b, c, d, m=m) for a, b, c, d in itertools.product(kp, ki, kd, tf)]
     return stack_gains(cands, m)
 
 
-def pid_random(seed: int, n: int, m: int, *, kp, ki=0.0, kd=0.0, tf=0.0, log: bool = True,
-               per_channel: bool = False) -> PIDGains:
+def pid_random(
+    seed: int,
+    n: int,
+    m: int,
+    *,
+    kp,
+    ki=0.0,
+    kd=0.0,
+    tf=0.0,
+    log: bool = True,
+    per_channel: bool = False,
+) -> PIDGains:
     """``n`` random candidates from ``jax.random.PRNGKey(seed)`` (reproducible).
 
     Each of ``kp, ki, kd, tf`` is a fixed value or a ``(lo, hi)`` range drawn log-uniformly
@@ -190,8 +206,9 @@ def pid_random(seed: int, n: int, m: int, *, kp, ki=0.0, kd=0.0, tf=0.0, log: bo
             raise ValueError(f"pid_random.{name}: expected a value or (lo, hi), got {spec!r}")
         lo, hi = float(spec[0]), float(spec[1])
         if not lo <= hi or (log and lo <= 0):
-            raise ValueError(f"pid_random.{name}: expected {'0 < ' if log else ''}lo <= hi, got "
-                             f"({lo}, {hi})")
+            raise ValueError(
+                f"pid_random.{name}: expected {'0 < ' if log else ''}lo <= hi, got ({lo}, {hi})"
+            )
         shape = (n, m) if per_channel else (n, 1)
         uni = np.asarray(jax.random.uniform(key, shape), float)
         vals = np.exp(np.log(lo) + uni * (np.log(hi) - np.log(lo))) if log else lo + uni * (hi - lo)
@@ -253,8 +270,11 @@ def _channel_tf(kp, ki, kd, tf, Ts, form, integral, derivative):
 
 def _direct_term(g: PIDGains, Ts: float, integral: bool, derivative: bool) -> np.ndarray:
     """``Ep``: the leading coefficient of ``K`` (and of ``(1 - z^-1) K``), per channel (m,)."""
-    return (np.asarray(g.kp) + (np.asarray(g.ki) * Ts if integral else 0.0)
-            + (np.asarray(g.kd) / (Ts + np.asarray(g.tf)) if derivative else 0.0))
+    return (
+        np.asarray(g.kp)
+        + (np.asarray(g.ki) * Ts if integral else 0.0)
+        + (np.asarray(g.kd) / (Ts + np.asarray(g.tf)) if derivative else 0.0)
+    )
 
 
 def _structure(g: PIDGains, integral, derivative):
@@ -269,15 +289,24 @@ def _structure(g: PIDGains, integral, derivative):
 
 
 def _check_Ts(Ts) -> float:
-    if isinstance(Ts, bool) or not isinstance(Ts, (int, float, np.floating, np.integer)) or (
-            not Ts > 0):
+    if (
+        isinstance(Ts, bool)
+        or not isinstance(Ts, (int, float, np.floating, np.integer))
+        or (not Ts > 0)
+    ):
         raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
     return float(Ts)
 
 
-def pid_error_weighting(gains: PIDGains, Ts: float, *, form: str = "absolute",
-                        integral: bool | None = None, derivative: bool | None = None,
-                        dtype=None) -> ErrorWeighting:
+def pid_error_weighting(
+    gains: PIDGains,
+    Ts: float,
+    *,
+    form: str = "absolute",
+    integral: bool | None = None,
+    derivative: bool | None = None,
+    dtype=None,
+) -> ErrorWeighting:
     """Diagonal error weighting ``Pc = K`` (``form="absolute"``) or ``(1 - z^-1) K``
     (``"velocity"``), one PID per channel, as a fixed-size state space (see module docstring).
 
@@ -293,14 +322,15 @@ def pid_error_weighting(gains: PIDGains, Ts: float, *, form: str = "absolute",
         raise ValueError(f"form: expected one of {FORMS}, got {form!r}")
     integral, derivative = _structure(gains, integral, derivative)
     parts = [
-        _ocf(*_channel_tf(float(kp), float(ki), float(kd), float(tf), Ts, form, integral,
-                          derivative))
-        for kp, ki, kd, tf in zip(*(np.atleast_1d(np.asarray(x, float)) for x in gains),
-                                  strict=True)
+        _ocf(
+            *_channel_tf(float(kp), float(ki), float(kd), float(tf), Ts, form, integral, derivative)
+        )
+        for kp, ki, kd, tf in zip(
+            *(np.atleast_1d(np.asarray(x, float)) for x in gains), strict=True
+        )
     ]
     dt = dtype or jnp.zeros(()).dtype
-    return ErrorWeighting(*(jnp.asarray(_block_diag([p[i] for p in parts]), dt)
-                            for i in range(4)))
+    return ErrorWeighting(*(jnp.asarray(_block_diag([p[i] for p in parts]), dt) for i in range(4)))
 
 
 def nominal_through_term(model: StateDependentModel, theta, x0=None, u0=None, p=None) -> np.ndarray:
@@ -317,28 +347,42 @@ def _validate_through_term(Ep: np.ndarray, E0: np.ndarray, tol: float):
     if Ep.shape[0] != m or r != m:
         raise ValueError(
             f"pid: the PID-derived weighting needs dim ep = r = m (one PID per input channel); "
-            f"got {Ep.shape[0]} PID channels, E0 of shape {E0.shape} (r = {r}, m = {m})")
+            f"got {Ep.shape[0]} PID channels, E0 of shape {E0.shape} (r = {r}, m = {m})"
+        )
     EpE0 = Ep[:, None] * E0
     sv = np.linalg.svd(EpE0, compute_uv=False)
     if not np.all(np.isfinite(sv)) or sv[-1] <= tol * max(sv[0], 1.0):
         raise ValueError(
             f"pid: Y0 = -Ep E0 must be invertible; got Ep = {Ep.tolist()}, "
             f"E0 = {E0.tolist()} (singular values of Ep E0 {sv.tolist()}). A plant without a "
-            "through term (E0 = 0) needs npgmv_jax.transforms.expose_through_term first.")
+            "through term (E0 = 0) needs npgmv_jax.transforms.expose_through_term first."
+        )
     det = np.linalg.det(np.eye(m) + EpE0)
     scale = np.prod(1.0 + sv)
     if not abs(det) > tol * scale:
         raise ValueError(
             f"pid: det(I + Ep E0) = {det:.3g} ~ 0: the delay-free PID loop is ill-posed "
-            f"(Y0'Y0 + F0 singular); got Ep = {Ep.tolist()}, E0 = {E0.tolist()}")
+            f"(Y0'Y0 + F0 singular); got Ep = {Ep.tolist()}, E0 = {E0.tolist()}"
+        )
     return EpE0
 
 
-def pid_weights(gains: PIDGains, *, Ts: float, E0, beta: int, form: str | None = None,
-                horizon: int = 0, nv: int | None = None, scaling: str = "spread",
-                control: str = "fc", integral: bool | None = None,
-                derivative: bool | None = None, tol: float = 1e-10,
-                dtype=None) -> PIDWeighting:
+def pid_weights(
+    gains: PIDGains,
+    *,
+    Ts: float,
+    E0,
+    beta: int,
+    form: str | None = None,
+    horizon: int = 0,
+    nv: int | None = None,
+    scaling: str = "spread",
+    control: str = "fc",
+    integral: bool | None = None,
+    derivative: bool | None = None,
+    tol: float = 1e-10,
+    dtype=None,
+) -> PIDWeighting:
     """PID-derived ``Pc``, ``Fc`` and ``Lambda`` (spec §9; table in the module docstring).
 
     Args:
@@ -390,8 +434,9 @@ def pid_weights(gains: PIDGains, *, Ts: float, E0, beta: int, form: str | None =
     EpE0 = _validate_through_term(Ep, E0, tol)
     F0 = EpE0.T  # = -Y0'
     dt = dtype or jnp.zeros(()).dtype
-    Pc = pid_error_weighting(gains, Ts, form=form, integral=integral, derivative=derivative,
-                             dtype=dt)
+    Pc = pid_error_weighting(
+        gains, Ts, form=form, integral=integral, derivative=derivative, dtype=dt
+    )
     if scaling == "spread" and horizon > 0:
         s = 1.0 / np.sqrt(horizon + 1.0)
         Pc = Pc._replace(Cp=Pc.Cp * s, Ep=Pc.Ep * s)
@@ -399,11 +444,13 @@ def pid_weights(gains: PIDGains, *, Ts: float, E0, beta: int, form: str | None =
     if control == "lambda":
         d = np.diag(0.5 * (F0 + F0.T))
         if np.any(d <= 0):
-            raise ValueError(f"control: 'lambda' needs diag(F0) > 0 (Lambda^2 = F0), got "
-                             f"{d.tolist()}")
+            raise ValueError(
+                f"control: 'lambda' needs diag(F0) > 0 (Lambda^2 = F0), got {d.tolist()}"
+            )
         lam = np.broadcast_to(np.sqrt(d), (nv, m)).copy()
-        Fc = ControlWeighting(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)),
-                              np.zeros((m, m)))
+        Fc = ControlWeighting(
+            np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.zeros((m, m))
+        )
     elif beta == 1 and form == "absolute":
         # f(t) = F0 sum_{j<=t} v(j): xf(t+1) = xf(t) + v(t), f = F0 xf + F0 v
         Fc = ControlWeighting(np.eye(m), np.eye(m), F0, F0)
@@ -434,8 +481,9 @@ def pid_family(gains, *, Ts: float, E0, beta: int, m: int | None = None, **kw) -
     G = PIDGains(*(np.asarray(x, float).reshape(-1, m) for x in gains))
     C = G.kp.shape[0]
     if any(x.shape != (C, m) for x in G):
-        raise ValueError(f"pid family: expected every gain of shape ({C}, {m}), got "
-                         f"{[x.shape for x in G]}")
+        raise ValueError(
+            f"pid family: expected every gain of shape ({C}, {m}), got {[x.shape for x in G]}"
+        )
     kw.setdefault("integral", bool(np.any(G.ki != 0)))
     kw.setdefault("derivative", bool(np.any(G.kd != 0)))
     out = []
