@@ -124,7 +124,7 @@ def identity_input() -> InputSubsystem:
 # ----------------------------------------------------------------------------------------------
 
 
-def tf_to_ss(num, den):
+def tf_to_ss(num, den, order: int | None = None):
     """Observable canonical state space of a SISO ``H(z^-1) = num(z^-1) / den(z^-1)``.
 
     Args:
@@ -133,7 +133,8 @@ def tf_to_ss(num, den):
 
     Returns:
       ``(A (q,q), B (q,1), C (1,q), D (1,1))`` NumPy arrays with ``x+ = A x + B e``,
-      ``y = C x + D e``. ``q = max(len(num), len(den)) - 1`` (after trimming trailing zeros).
+      ``y = C x + D e``. ``q = max(len(num), len(den)) - 1`` (after trimming trailing zeros), or
+      exactly ``order`` states when given (zero-padded; used for fixed-size families).
     """
     num = np.atleast_1d(np.asarray(num, dtype=float))
     den = np.atleast_1d(np.asarray(den, dtype=float))
@@ -149,10 +150,16 @@ def tf_to_ss(num, den):
     a = np.zeros(q + 1)
     b[: num.size] = num
     a[: den.size] = den
-    # trim common trailing zeros (no effect on the transfer function)
-    while q > 0 and b[q] == 0.0 and a[q] == 0.0:
-        q -= 1
-    b, a = b[: q + 1], a[: q + 1]
+    if order is not None:  # a fixed state count (sizes independent of the values: families)
+        if order < q:
+            raise ValueError(f"order: expected >= {q} (the transfer function's order), got {order}")
+        q = int(order)
+        b = np.pad(b, (0, q + 1 - b.size))
+        a = np.pad(a, (0, q + 1 - a.size))
+    else:  # trim common trailing zeros (no effect on the transfer function)
+        while q > 0 and b[q] == 0.0 and a[q] == 0.0:
+            q -= 1
+        b, a = b[: q + 1], a[: q + 1]
     A = np.zeros((q, q))
     if q:
         A[:, 0] = -a[1:]

@@ -78,7 +78,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npgmv_jax.model import ControlWeighting, ErrorWeighting, StateDependentModel, _block_diag
+from npgmv_jax.model import (
+    ControlWeighting,
+    ErrorWeighting,
+    StateDependentModel,
+    _block_diag,
+    tf_to_ss,
+)
 
 __all__ = [
     "PIDGains",
@@ -224,19 +230,7 @@ def pid_random(
 def _ocf(num: np.ndarray, den: np.ndarray, q: int):
     """Observable canonical form of ``num/den`` in ``z^-1`` with exactly ``q`` states (no
     trimming, so the size does not depend on the values). ``den[0] = 1``."""
-    b = np.zeros(q + 1)
-    a = np.zeros(q + 1)
-    b[: num.size] = num
-    a[: den.size] = den
-    A = np.zeros((q, q))
-    if q:
-        A[:, 0] = -a[1:]
-        A[: q - 1, 1:] += np.eye(q - 1)
-    B = (b[1:] - a[1:] * b[0]).reshape(q, 1)
-    C = np.zeros((1, q))
-    if q:
-        C[0, 0] = 1.0
-    return A, B, C, np.array([[b[0]]])
+    return tf_to_ss(num, den, order=q)
 
 
 def _channel_tf(kp, ki, kd, tf, Ts, form, integral, derivative):
