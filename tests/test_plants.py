@@ -23,6 +23,7 @@ from npgmv_jax.plants.arm import (
     arm_plant,
     arm_rhs,
     arm_sd_continuous,
+    phi_functions_2x2,
 )
 from npgmv_jax.simulate import ContinuousPlant, DiscretePlant, plant_step, rk4_step
 
@@ -84,7 +85,7 @@ def _hdot_minus_2c(x, theta):
 
 vm_hdot_minus_2c = jax.jit(jax.vmap(_hdot_minus_2c, in_axes=(0, None)))
 
-MODELS = {d: arm_model(TS, d) for d in ("zoh", "euler", "rk4")}
+MODELS = {d: arm_model(TS, d) for d in ("zoh", "zoh_expm", "euler", "rk4")}
 vm_mats = {
     d: jax.jit(jax.vmap(lambda x, md=md: md.matrices(x, Z2, jnp.zeros(0), THETA)))
     for d, md in MODELS.items()
@@ -266,6 +267,50 @@ def test_zoh_matches_scipy_expm():
         E = scipy.linalg.expm(M * TS)
         np.testing.assert_allclose(mats.A0[i], E[:4, :4], rtol=0, atol=1e-12)
         np.testing.assert_allclose(mats.B0[i], E[:4, 4:], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("qd_scale", [0.0, 2.0, 50.0, 400.0])
+def test_structured_zoh_matches_scipy_expm_and_the_expm_path(qd_scale):
+    """The fast "zoh" (2x2 phi functions) equals scipy.linalg.expm of the 6x6 block matrix (rel.
+    1e-12 of the block's scale) and the generic "zoh_expm" path (rel. 1e-12), from rest up to
+    velocities that need the scaling-and-squaring doublings (||Ts H^-1 C||_1 up to ~10)."""
+    X = _random_states(16, seed=11, qd_scale=qd_scale)
+    Ac, Bc = vm_sd(X, THETA)
+    fast, ref = vm_mats["zoh"](X), vm_mats["zoh_expm"](X)
+    for i in range(X.shape[0]):
+        M = np.zeros((6, 6))
+        M[:4, :4], M[:4, 4:] = np.asarray(Ac[i]), np.asarray(Bc[i])
+        E = scipy.linalg.expm(M * TS)
+        for got, want in ((fast.A0[i], E[:4, :4]), (fast.B0[i], E[:4, 4:])):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+        for got, want in ((fast.A0[i], ref.A0[i]), (fast.B0[i], ref.B0[i])):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+
+
+def test_phi_functions_2x2_against_series_float32_and_range():
+    """exp, phi1, phi2 of 2x2 matrices vs scipy (expm of the 6x6 [[X, I, 0], [0, 0, I], [0, 0, 0]]
+    block, rel. 1e-13) including non-normal and large-norm X; float32 in -> float32 out (rel.
+    1e-5); NaN beyond the squaring range (||X||_1 > 16)."""
+    rng = np.random.default_rng(3)
+    fn = jax.jit(phi_functions_2x2)
+    cases = [
+        rng.standard_normal((2, 2)) * s + np.array([[0, 2 * s], [0, 0]]) for s in (0, 0.01, 0.3, 2)
+    ]
+    cases.append(np.array([[-10.0, 3.0], [1.0, -2.0]]))  # ||X||_1 = 11: five doublings
+    for Xn in cases:
+        M = np.zeros((6, 6))
+        M[:2, :2], M[:2, 2:4], M[2:4, 4:] = Xn, np.eye(2), np.eye(2)
+        F = scipy.linalg.expm(M)  # [[e^X, phi1, phi2], ...]
+        want = (F[:2, :2], F[:2, 2:4], F[:2, 4:])
+        got = fn(jnp.asarray(Xn))
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-13 * max(1.0, np.max(np.abs(w))))
+        got32 = fn(jnp.asarray(Xn, jnp.float32))
+        for g, w in zip(got32, want, strict=True):
+            assert g.dtype == jnp.float32
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-5 * max(1.0, np.max(np.abs(w))))
+    big = fn(jnp.asarray([[20.0, 0.0], [0.0, 0.0]]))
+    assert all(bool(jnp.all(jnp.isnan(a))) for a in big)
 
 
 def test_zoh_matches_rk4_of_frozen_system():

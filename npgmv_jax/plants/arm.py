@@ -20,6 +20,7 @@ Controller model: :func:`arm_model`, the state-dependent form (96)
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -30,7 +31,7 @@ from npgmv_jax.linalg import expm_fixed
 from npgmv_jax.model import SDMatrices, StateDependentModel
 from npgmv_jax.simulate import ContinuousPlant
 
-DISCRETISATIONS = ("zoh", "euler", "rk4")
+DISCRETISATIONS = ("zoh", "zoh_expm", "euler", "rk4")
 
 
 class ArmParams(NamedTuple):
@@ -184,12 +185,71 @@ def arm_sd_continuous(x0: jax.Array, theta: ArmParams) -> tuple[jax.Array, jax.A
     return Ac, Bc
 
 
+def phi_functions_2x2(X, degree: int = 10, max_squarings: int = 6):
+    """``exp(X)``, ``phi1(X) = sum X^j/(j+1)!`` and ``phi2(X) = sum X^j/(j+2)!`` of a (2, 2) ``X``.
+
+    Scaling and squaring with a fixed operation count: ``phi2`` by Horner (degree ``degree``) at
+    ``X / 2^s`` with ``s = clip(ceil(log2(||X||_1 / 0.25)), 0, max_squarings)``,
+    ``phi1 = I + X phi2``, ``exp = I + X phi1``, then ``s`` masked doublings
+    ``phi2(2X) = phi2/2 + phi1^2/4``, ``phi1(2X) = phi1 (exp + I)/2``, ``exp(2X) = exp^2``.
+    Truncation below ``0.25^11 / 13! ~ 4e-17`` (relative); NaN for
+    ``||X||_1 > 0.25 * 2^max_squarings``. Returns three (2, 2) arrays.
+
+    (2x2 products are cheap under ``vmap``; a batched 6x6 product, as in the generic ZOH
+    ``expm``, costs ~40x more on XLA:CPU. Written as entry-wise scalar arithmetic instead, XLA
+    fuses the whole chain into its consumers and re-evaluates it per use, which is slower still.)
+    """
+    dtype = X.dtype
+    eye = jnp.eye(2, dtype=dtype)
+    norm = jnp.max(jnp.sum(jnp.abs(X), axis=0))
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / 0.25)), 0, max_squarings)
+    Xs = X * 0.5**s
+    fact = [1.0 / math.factorial(j + 2) for j in range(degree + 1)]
+    p2 = fact[degree] * eye
+    for j in range(degree - 1, -1, -1):
+        p2 = Xs @ p2 + fact[j] * eye
+    p1 = eye + Xs @ p2
+    E = eye + Xs @ p1
+    for i in range(max_squarings):
+        on = i < s
+        p2n = 0.5 * p2 + 0.25 * (p1 @ p1)
+        p1n = 0.5 * (p1 @ (E + eye))
+        E = jnp.where(on, E @ E, E)
+        p2 = jnp.where(on, p2n, p2)
+        p1 = jnp.where(on, p1n, p1)
+    ok = norm <= 0.25 * 2.0**max_squarings
+    return tuple(jnp.where(ok, a, jnp.nan) for a in (E, p1, p2))
+
+
+def arm_zoh(x0: jax.Array, theta: ArmParams, Ts: float) -> tuple[jax.Array, jax.Array]:
+    """Exact ZOH of the frozen form (96) from its 2x2 blocks (the fast ``"zoh"`` path).
+
+    With ``G = H^-1 C`` and ``X = -Ts G`` the block matrix ``[[0, I, 0], [0, -G, H^-1], [0, 0, 0]]``
+    has the exponential ``[[I, Ts phi1(X), Ts^2 phi2(X) H^-1], [0, exp(X), Ts phi1(X) H^-1],
+    [0, 0, I]]``, so ``A0 = [[I, Ts phi1], [0, exp(X)]]`` and ``B0 = [[Ts^2 phi2 H^-1];
+    [Ts phi1 H^-1]]`` (:func:`phi_functions_2x2`). Equal to
+    ``discretise(Ac, Bc, Ts, "zoh_expm")`` to rounding (tests).
+
+    Returns ``A0`` (4, 4), ``B0`` (4, 2).
+    """
+    q, qd = x0[:2], x0[2:]
+    Hinv = _inv2(arm_inertia(q, theta))
+    G = Hinv @ arm_coriolis(q, qd, theta)
+    E, p1, p2 = phi_functions_2x2(-Ts * G)
+    dtype = E.dtype
+    Z, I2 = jnp.zeros((2, 2), dtype), jnp.eye(2, dtype=dtype)
+    A0 = jnp.block([[I2, Ts * p1], [Z, E]])
+    B0 = jnp.concatenate([(Ts * Ts) * (p2 @ Hinv), Ts * (p1 @ Hinv)], axis=0)
+    return A0, B0
+
+
 def discretise(Ac: jax.Array, Bc: jax.Array, Ts: float, method: str) -> tuple[jax.Array, jax.Array]:
     """Discretise a frozen ``x' = Ac x + Bc u`` with ``u`` held over ``Ts``.
 
     Args:
       Ac: (n, n); Bc: (n, m); Ts: sample time (static float or scalar array).
-      method: ``"zoh"`` exact ZOH via ``expm([[Ac, Bc], [0, 0]] Ts)``; ``"euler"``
+      method: ``"zoh"`` / ``"zoh_expm"`` exact ZOH via ``expm([[Ac, Bc], [0, 0]] Ts)`` (the arm
+        model's ``"zoh"`` uses the structured :func:`arm_zoh` instead); ``"euler"``
         ``(I + Ts Ac, Ts Bc)``; ``"rk4"`` one classical RK4 step of the frozen system (the degree-4
         Taylor truncation of the ZOH pair).
 
@@ -200,7 +260,7 @@ def discretise(Ac: jax.Array, Bc: jax.Array, Ts: float, method: str) -> tuple[ja
     eye = jnp.eye(n, dtype=Ac.dtype)
     if method == "euler":
         return eye + Ts * Ac, Ts * Bc
-    if method == "zoh":
+    if method in ("zoh", "zoh_expm"):
         M = jnp.zeros((n + m, n + m), Ac.dtype).at[:n, :n].set(Ac).at[:n, n:].set(Bc)
         E = expm_fixed(M * Ts)  # fixed-cost expm (npgmv_jax.linalg): ~2x faster under vmap
         return E[:n, :n], E[:n, n:]
@@ -218,8 +278,10 @@ def arm_model(Ts: float, discretisation: str = "zoh") -> StateDependentModel:
     """The controller's state-dependent arm model, form (96) discretised at ``Ts``.
 
     ``matrices(x0 (4,), u0_delayed (2,), p (0,), theta: ArmParams)`` returns ``SDMatrices`` with
-    ``A0, B0`` the discretisation (``"zoh"`` | ``"euler"`` | ``"rk4"``, see :func:`discretise`) of
-    ``Ac(x0), Bc(x0)``; ``C0 = C0m = [I 0]`` (y = ym = q), ``E0 = E0m = 0`` and ``D0 = B0`` (the
+    ``A0, B0`` the discretisation of ``Ac(x0), Bc(x0)``: ``"zoh"`` (exact, by the structured
+    :func:`arm_zoh`: 2x2 entry-wise arithmetic, the fast path), ``"zoh_expm"`` (exact, by the
+    6x6 :func:`npgmv_jax.linalg.expm_fixed`, the reference), ``"euler"`` or ``"rk4"`` (see
+    :func:`discretise`); ``C0 = C0m = [I 0]`` (y = ym = q), ``E0 = E0m = 0`` and ``D0 = B0`` (the
     torque disturbance enters like the torque). ``u0_delayed`` and ``p`` are unused.
 
     Sizes: ``n0 = 4, m = 2, r = 2, rm = 2, nw0 = 2, n_p = 0``.
@@ -238,8 +300,11 @@ def arm_model(Ts: float, discretisation: str = "zoh") -> StateDependentModel:
 
     def matrices(x0, u0_delayed, p, theta):
         del u0_delayed, p
-        Ac, Bc = arm_sd_continuous(x0, theta)
-        A0, B0 = discretise(Ac, Bc, Ts, discretisation)
+        if discretisation == "zoh":
+            A0, B0 = arm_zoh(x0, theta, Ts)
+        else:
+            Ac, Bc = arm_sd_continuous(x0, theta)
+            A0, B0 = discretise(Ac, Bc, Ts, discretisation)
         dtype = A0.dtype
         C0 = jnp.concatenate([jnp.eye(2, dtype=dtype), jnp.zeros((2, 2), dtype)], axis=1)
         E0 = jnp.zeros((2, 2), dtype)
