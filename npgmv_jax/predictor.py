@@ -7,7 +7,8 @@
   either one frozen set of matrices or the trajectory driven by a guess ``ΔU0bar`` of the future
   inputs (``previous`` / ``iterate`` modes). The prediction is affine in ``ΔU0`` for a fixed
   scheduling trajectory, so ``Y_P`` is its Jacobian; it is built by the forward-sensitivity
-  recursion ``X(i+1) = A_i X(i) + B_i ⊗ e_i`` (the cheapest one for a block-triangular ``Y_P``).
+  recursion ``X(i+1) = A_i X(i) + B_i ⊗ e_i`` (the cheapest one for a block-triangular ``Y_P``),
+  one stacked matrix product per horizon step.
 """
 
 from __future__ import annotations
@@ -128,29 +129,40 @@ def predict_horizon(
         ``(x_tk, frozen_u0_du)`` (``frozen`` scheduling).
     """
     N1, m = du0_bar.shape
-    eye = jnp.eye(N1, dtype=x_tk.dtype)
+    n, re, r = sz.n, sz.re, sz.r
+    nV = N1 * m
     frozen = None
     if frozen_u0_du is not None:
         frozen = eval_aug(model, params, sz, beta, x_tk, frozen_u0_du, sig_h.p[0])
 
-    def body(carry, inp):
-        xb, xf, X = carry
-        i_onehot, du0, p_t, r_t, d_t, d0_t = inp
+    # One product per horizon step: [A; Cpa; C] (n+re+r, n) times Z = [X | xf | xb] (n, nV+2)
+    # (the sensitivity X, the free-response state xf and the scheduling state xb side by side).
+    # The column block i of X is zero before step i, so writing B_i (Epa_i, E_i) into it equals
+    # the kron(e_i, B_i) addition of the recursion.
+    def body(Z, inp):
+        i, du0, p_t, r_t, d_t, d0_t = inp
+        xb = Z[:, nV + 1]
         aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
         dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
-        ep_free = dp + aug.Cpa @ xf
-        y_free = d_t + aug.C @ xf
-        Bi = jnp.kron(i_onehot[None, :], aug.B)  # (n, N1 m): B_i in column block i
-        yp_row = aug.Cpa @ X + jnp.kron(i_onehot[None, :], aug.Epa)
-        gy_row = aug.C @ X + jnp.kron(i_onehot[None, :], aug.E)
-        xb_next = aug.A @ xb + aug.B @ du0 + dx
-        xf_next = aug.A @ xf + dx
-        X_next = aug.A @ X + Bi
-        return (xb_next, xf_next, X_next), (ep_free, yp_row, y_free, gy_row, xb)
+        W = jnp.concatenate([aug.A, aug.Cpa, aug.C], axis=0) @ Z
+        col = i * m
+        zero = jnp.zeros((), i.dtype)
+        yp_row = jax.lax.dynamic_update_slice(W[n : n + re, :nV], aug.Epa, (zero, col))
+        gy_row = jax.lax.dynamic_update_slice(W[n + re :, :nV], aug.E, (zero, col))
+        ep_free = dp + W[n : n + re, nV]
+        y_free = d_t + W[n + re :, nV]
+        X_next = jax.lax.dynamic_update_slice(W[:n, :nV], aug.B, (zero, col))
+        xf_next = W[:n, nV] + dx
+        xb_next = W[:n, nV + 1] + aug.B @ du0 + dx
+        Z_next = jnp.concatenate([X_next, xf_next[:, None], xb_next[:, None]], axis=1)
+        return Z_next, (ep_free, yp_row, y_free, gy_row, xb)
 
-    X0 = jnp.zeros((sz.n, N1 * m), x_tk.dtype)
+    Z0 = jnp.concatenate(
+        [jnp.zeros((n, nV), x_tk.dtype), x_tk[:, None], x_tk[:, None]], axis=1
+    )
+    idx = jnp.arange(N1, dtype=jnp.int32)
     _, (Dt, YP, y_free, Gy, xbar) = jax.lax.scan(
-        body, (x_tk, x_tk, X0), (eye, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
+        body, Z0, (idx, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
     )
     return Prediction(
         Dt, YP.reshape(N1 * sz.re, N1 * m), y_free, Gy.reshape(N1 * sz.r, N1 * m), xbar
