@@ -30,6 +30,7 @@ Per step at time t (``zm`` observed, ``r(t .. t+k+N)`` previewed):
 from __future__ import annotations
 
 import ctypes
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,6 +149,41 @@ def arm_zoh(x0, th: dict, Ts: float, coef=None):
     return E[:4, :4], E[:4, 4:]
 
 
+def phi_2x2(X, degree: int = 10, max_squarings: int = 6):
+    """``(exp(X), phi1(X), phi2(X))`` of a (2, 2) ``X``: Horner for ``phi2`` at ``X / 2^s``, then
+    ``s`` doublings (the algorithm of ``npgmv_jax.plants.arm.phi_functions_2x2``, in NumPy)."""
+    norm = np.max(np.sum(np.abs(X), axis=0))
+    if not norm <= 0.25 * 2.0**max_squarings:
+        nan = np.full((2, 2), np.nan)
+        return nan, nan, nan
+    s = int(np.clip(np.ceil(np.log2(max(norm, 1e-300) / 0.25)), 0, max_squarings))
+    Xs = X * 0.5**s
+    eye = np.eye(2)
+    fact = [1.0 / math.factorial(j + 2) for j in range(degree + 1)]
+    p2 = fact[degree] * eye
+    for j in range(degree - 1, -1, -1):
+        p2 = Xs @ p2 + fact[j] * eye
+    p1 = eye + Xs @ p2
+    E = eye + Xs @ p1
+    for _ in range(s):
+        p2, p1, E = 0.5 * p2 + 0.25 * (p1 @ p1), 0.5 * (p1 @ (E + eye)), E @ E
+    return E, p1, p2
+
+
+def arm_zoh_structured(x0, th: dict, Ts: float, coef=None):
+    """The same ZOH pair as :func:`arm_zoh` from the 2x2 blocks (``X = -Ts H^-1 C``):
+    ``A0 = [[I, Ts phi1], [0, exp(X)]]``, ``B0 = [[Ts^2 phi2 H^-1]; [Ts phi1 H^-1]]``."""
+    H, C = arm_HC(x0, th, coef)
+    Hinv = inv2(H)
+    E, p1, p2 = phi_2x2(-Ts * (Hinv @ C))
+    A0 = np.zeros((4, 4))
+    A0[:2, :2] = np.eye(2)
+    A0[:2, 2:] = Ts * p1
+    A0[2:, 2:] = E
+    B0 = np.vstack([Ts * Ts * (p2 @ Hinv), Ts * (p1 @ Hinv)])
+    return A0, B0
+
+
 # ---------------------------------------------------------------------------------------------
 # Controller
 # ---------------------------------------------------------------------------------------------
@@ -178,8 +214,15 @@ class NumpyNPGMV:
     Dd: np.ndarray
     Cd: np.ndarray
     Cdm: np.ndarray
+    zoh: str = "structured"  # "structured" (2x2 phi functions, as the JAX model) | "expm" (scipy)
+    solver: str = "cholesky"  # "cholesky" (symmetric F0, as the benchmark's JAX controller) | "lu"
 
     def __post_init__(self):
+        if self.zoh not in ("structured", "expm"):
+            raise ValueError(f"zoh: expected 'structured' or 'expm', got {self.zoh!r}")
+        if self.solver not in ("cholesky", "lu"):
+            raise ValueError(f"solver: expected 'cholesky' or 'lu', got {self.solver!r}")
+        self._zoh = arm_zoh_structured if self.zoh == "structured" else arm_zoh
         if self.k < 1:
             raise ValueError(f"k: expected >= 1, got {self.k}")
         self.m = 2
@@ -201,7 +244,7 @@ class NumpyNPGMV:
     def aug(self, x):
         """``(A (n,n), B (n,m), Df (nf, nw))`` at augmented state ``x`` (matrices depend on x0)."""
         n0, nd, m, n = self.n0, self.nd, self.m, self.n
-        A0, B0 = arm_zoh(x[:n0], self.theta, self.Ts, self.coef)
+        A0, B0 = self._zoh(x[:n0], self.theta, self.Ts, self.coef)
         A = np.zeros((n, n))
         A[:n0, :n0] = A0
         A[:n0, n0 + nd :] = B0
@@ -268,10 +311,13 @@ class NumpyNPGMV:
             xf = A @ xf
             X[:, :cols] = A @ X[:, :cols]
             X[:, i * m : cols] += B
-        # 4. special-form solve (LU)
+        # 4. special-form solve (Cholesky: M is symmetric positive definite for this F0; or LU)
         Mmat = YP.T @ YP + self.M_const
         b = YP.T @ Dt.reshape(-1)
-        V = -np.linalg.solve(Mmat, b)
+        if self.solver == "cholesky":
+            V = -sla.cho_solve(sla.cho_factor(Mmat, lower=True, check_finite=False), b)
+        else:
+            V = -np.linalg.solve(Mmat, b)
         dU = V.reshape(N1, m)
         u = s["u_prev"] + dU[0]
         # 5. filter time update
@@ -344,9 +390,11 @@ def rollout_batch(
     return [rollout(ctrl, th, x_init, ref, steps, Ts, substeps) for th in thetas]
 
 
-def from_scenario(sc, theta: dict) -> NumpyNPGMV:
+def from_scenario(
+    sc, theta: dict, zoh: str = "structured", solver: str | None = None
+) -> NumpyNPGMV:
     """The NumPy controller of a :class:`benchmarks.scenario.Scenario` for model parameters
-    ``theta``."""
+    ``theta`` (``solver`` default: the scenario's, ``"cholesky"`` or ``"lu"`` for ``"special"``)."""
     from .scenario import disturbance_np
 
     Ad, Dd, Cd, Cdm = disturbance_np(sc)
@@ -364,4 +412,6 @@ def from_scenario(sc, theta: dict) -> NumpyNPGMV:
         Dd=Dd,
         Cd=Cd,
         Cdm=Cdm,
+        zoh=zoh,
+        solver=solver or ("lu" if sc.solver == "special" else "cholesky"),
     )

@@ -170,74 +170,74 @@ def _rollout_axes(sim):
 # ---------------------------------------------------------------------------------------------
 
 
-def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, pade_products: int = 3):
-    """Flops per sample-step (a multiply-add = 2 flops) of the benchmark loop.
+def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: int = 6):
+    """Flops per sample-step (a multiply-add = 2 flops) of the benchmark loop as the engine runs it.
 
     Sizes: ``n0 = 4`` plant states, ``m = r = rm = re = 2``, ``nd`` disturbance states,
     ``n = n0 + nd + m`` augmented states (integrator, ``np = 0``), ``nf = n0 + nd`` filtered,
-    ``N1 = N + 1``, ``nV = N1 m`` moves, ``z = n0 + m = 6`` (ZOH block matrix).
+    ``N1 = N + 1``, ``nV = N1 m`` moves (``T_u = I``: no connection-matrix products are run).
 
-    Terms (the engine's algorithm as written; ``essential`` drops the work a structure-aware
-    implementation avoids):
+    Terms (``essential`` drops the work a structure-aware implementation avoids):
 
-    - model evaluation, ``N1 + k + 1`` per step (filter, k-step, horizon): ``H, C, H^-1`` and the
-      ZOH ``expm`` of a z x z matrix by Padé with ``pade_products`` matrix products (3 for the
-      degree-5 approximant the arm's ``||M Ts||_1 < 0.25`` selects) plus an LU solve with z
-      right-hand sides: ``(2 pade_products + 8/3) z^3``. Under ``vmap`` JAX's ``expm`` evaluates
-      all five Padé branches (20 products) and 16 masked squarings: ``expm_vmap``;
+    - model evaluation, ``N1 + k + 1`` per step (filter, k-step, horizon): ``H, C, H^-1``,
+      ``G = H^-1 C`` and the structured ZOH (``npgmv_jax.plants.arm.arm_zoh``): 2x2 products
+      (12 flops each) for the degree-10 Horner ``phi2`` (10), ``phi1``/``exp`` (2), ``squarings``
+      masked doublings of 3 products each (all executed; ``essential``: none, the arm needs
+      ``s = 0`` here) and ``phi H^-1`` (2), plus ~120 flops of entries, scaling and assembly;
     - Kalman measurement update (Joseph form) and time update: ``~8 nf^3 + 8 nf^2 rm``;
     - k-step prediction: ``2 k (n^2 + n m)``;
-    - ``Y_P`` recursion: per horizon step ``A X``, ``Cpa X``, ``C X`` on ``X`` (n, nV):
-      ``N1 (2 n^2 + 4 r n) nV`` (the engine multiplies the full ``X``; only the first i+1 column
-      blocks are non-zero, so ``essential`` halves it);
-    - normal equations: ``YT = Y_P T_u`` (``2 N1 re nV^2``), ``YT'YT`` (``2 nV^2 N1 re``),
-      ``T_u' TF T_u`` (``4 nV^3``), ``YT' Dt`` and the residual (``~6 nV^2``). With ``T_u = I``
-      and a static ``Fc`` only the Gram product is needed (``essential``: ``nV^2 N1 re``,
-      exploiting the triangular ``Y_P`` and the symmetric result);
-    - LU solve: ``2/3 nV^3 + 2 nV^2``;
+    - ``Y_P`` recursion: per horizon step one product ``[A; Cpa; C] (n+re+r, n)`` by
+      ``[X | xf | xb] (n, nV+2)``: ``2 N1 (n + 2r) n (nV + 2)`` (only the first i+1 column blocks
+      of ``X`` are non-zero, so ``essential`` halves the ``X`` part);
+    - normal equations: the Gram ``Y_P' Y_P`` (``2 N1 re nV^2``), ``Y_P' Dt`` and the residual
+      (``~4 N1 re nV + 2 nV^2``); ``essential`` exploits the triangular ``Y_P`` and the symmetric
+      result (``N1 re nV^2 / 3``);
+    - Cholesky solve: ``nV^3 / 3 + 2 nV^2``;
     - true plant: RK4, ``4 substeps`` right-hand sides of ~70 flops.
     """
     n0, m, r = 4, 2, 2
-    n, nf, N1, z = n0 + nd + m, n0 + nd, N + 1, n0 + m
+    n, nf, N1 = n0 + nd + m, n0 + nd, N + 1
     nV = N1 * m
     n_eval = N1 + k + 1
-    expm = (2 * pade_products + 8 / 3) * z**3 + 60
-    expm_vmap = (2 * 36 + 8 / 3) * z**3 + 60
+    mm2 = 12
+    zoh = (10 + 2 + 3 * squarings + 2) * mm2 + 120
+    zoh_ess = (10 + 2 + 2) * mm2 + 120
+    yp_X = 2 * N1 * (n + 2 * r) * n * nV
+    yp_vec = 2 * N1 * (n + 2 * r) * n * 2
     terms = {
-        "model_eval_zoh": n_eval * expm,
+        "model_eval_zoh": n_eval * zoh,
         "kalman": 8 * nf**3 + 8 * nf**2 * r + 4 * n**2,
         "k_step": 2 * k * (n**2 + n * m),
-        "yp_recursion": N1 * (2 * n**2 + 4 * r * n) * nV + N1 * 4 * n**2,
-        "normal_equations": 2 * N1 * r * nV**2 + 2 * nV**2 * N1 * r + 4 * nV**3 + 6 * nV**2,
-        "lu_solve": 2 / 3 * nV**3 + 2 * nV**2,
+        "yp_recursion": yp_X + yp_vec,
+        "normal_equations": 2 * N1 * r * nV**2 + 4 * N1 * r * nV + 2 * nV**2,
+        "cholesky_solve": nV**3 / 3 + 2 * nV**2,
         "rk4_plant": 4 * substeps * 70,
     }
     essential = dict(terms)
-    essential["yp_recursion"] = terms["yp_recursion"] / 2
-    essential["normal_equations"] = nV**2 * N1 * r + 4 * nV**2
+    essential["model_eval_zoh"] = n_eval * zoh_ess
+    essential["yp_recursion"] = yp_X / 2 + yp_vec
+    essential["normal_equations"] = N1 * r * nV**2 / 3 + 4 * N1 * r * nV + 2 * nV**2
     total = sum(terms.values())
     return {
         "terms": terms,
         "total": total,
         "essential_total": sum(essential.values()),
-        "executed_under_vmap": total + n_eval * (expm_vmap - expm),
         "sizes": {"n": n, "nf": nf, "N1": N1, "nV": nV, "model_evals": n_eval},
     }
 
 
 FLOP_NOTES = """Flop count (multiply-add = 2; n0 = 4, m = r = 2, n = n0 + nd + m, nf = n0 + nd,
-N1 = N + 1, nV = N1 m, z = 6):
-- `model_eval_zoh`: N1 + k + 1 evaluations of the arm matrices and of the ZOH `expm` of a 6x6
-  block matrix, Padé degree 5 (3 products) + LU with 6 right-hand sides = (6 + 8/3) z^3 each;
-  `executed under vmap` adds what JAX's `expm` does under `vmap`: all five Padé branches
-  (20 products) and 16 masked squarings per evaluation;
+N1 = N + 1, nV = N1 m), of the algorithm as the engine runs it:
+- `model_eval_zoh`: N1 + k + 1 evaluations of the arm matrices with the structured ZOH
+  (2x2 phi functions: 10 Horner + 2 + 18 masked-doubling + 2 products of 12 flops, + ~120);
+  `essential` drops the 6 masked doublings (not needed at these speeds);
 - `kalman`: Joseph-form update and covariance time update, ~8 nf^3 + 8 nf^2 rm;
 - `k_step`: 2 k (n^2 + n m);
-- `yp_recursion`: per horizon step A X, Cpa X, C X on the (n, nV) sensitivity X:
-  N1 (2 n^2 + 4 r n) nV (`essential`: half, the upper column blocks of X are zero);
-- `normal_equations`: as built, Y_P T_u, Gram, T_u' TF T_u (dense products with T_u = I):
-  4 N1 r nV^2 + 4 nV^3 (`essential`: the triangular, symmetric Gram only, N1 r nV^2);
-- `lu_solve`: 2/3 nV^3 + 2 nV^2;  `rk4_plant`: 4 substeps right-hand sides of ~70 flops."""
+- `yp_recursion`: per horizon step [A; Cpa; C] times [X | xf | xb]: 2 N1 (n + 2r) n (nV + 2)
+  (`essential`: half of the X part, the upper column blocks of X are zero);
+- `normal_equations`: Gram Y_P'Y_P, Y_P'Dt and the residual: 2 N1 r nV^2 + 4 N1 r nV + 2 nV^2
+  (`essential`: the triangular, symmetric Gram only, N1 r nV^2 / 3);
+- `cholesky_solve`: nV^3 / 3 + 2 nV^2;  `rk4_plant`: 4 substeps right-hand sides of ~70 flops."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -394,23 +394,32 @@ def compare_section(plan, bar) -> list[dict]:
         step_c = jax.jit(_loop_step_fn(loop))
         u_b, y_b = _python_loop(loop, cparams, sim, ref, key, sc.steps, step_c)
         # (a) NumPy
-        ctrl_np = nr.from_scenario(sc, theta_np())
+        ctrl_np = nr.from_scenario(sc, theta_np())  # same algorithms as the JAX step
+        # the variant a user writes first: scipy.linalg.expm of the 6x6 ZOH block and an LU solve
+        ctrl_np_x = nr.from_scenario(sc, theta_np(), zoh="expm", solver="lu")
         out_a = nr.rollout(
             ctrl_np, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts, sc.substeps
         )
         u_a, y_a = out_a["u"], out_a["y"]
+        out_x = nr.rollout(
+            ctrl_np_x, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts, sc.substeps
+        )
         u_scale = max(1.0, float(np.max(np.abs(u_c))))
         diffs = {
             "y_numpy_vs_scan": float(np.max(np.abs(y_a - y_c))),
             "y_pyloop_vs_scan": float(np.max(np.abs(y_b - y_c))),
             "u_numpy_vs_scan": float(np.max(np.abs(u_a - u_c))),
             "u_pyloop_vs_scan": float(np.max(np.abs(u_b - u_c))),
+            "y_numpy_expm_vs_scan": float(np.max(np.abs(out_x["y"] - y_c))),
+            "u_numpy_expm_vs_scan": float(np.max(np.abs(out_x["u"] - u_c))),
         }
         ok = (
             diffs["y_numpy_vs_scan"] <= 1e-8
             and diffs["y_pyloop_vs_scan"] <= 1e-8
             and diffs["u_numpy_vs_scan"] <= 1e-8 * u_scale
             and diffs["u_pyloop_vs_scan"] <= 1e-8 * u_scale
+            and diffs["y_numpy_expm_vs_scan"] <= 1e-8
+            and diffs["u_numpy_expm_vs_scan"] <= 1e-8 * u_scale
         )
         if not ok:
             raise RuntimeError(f"implementations disagree (N={N}): {diffs}")
@@ -426,11 +435,15 @@ def compare_section(plan, bar) -> list[dict]:
             th_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], sim_t.theta) for i in range(ns)]
         th_np = [theta_np(th) for th in th_list]
         np_wall, np_cpu, py_wall, py_cpu = np.inf, np.inf, np.inf, np.inf
+        npx_wall = np.inf
         for _ in range(plan["impl_repeats"]):  # best of a few: less sensitive to other load
             t, c = time.perf_counter(), time.process_time()
             nr.rollout_batch(ctrl_np, th_np, X_INIT, np.asarray(ref_t), S, sc.Ts, sc.substeps)
             np_wall = min(np_wall, time.perf_counter() - t)
             np_cpu = min(np_cpu, time.process_time() - c)
+            t = time.perf_counter()
+            nr.rollout_batch(ctrl_np_x, th_np, X_INIT, np.asarray(ref_t), S, sc.Ts, sc.substeps)
+            npx_wall = min(npx_wall, time.perf_counter() - t)
             t, c = time.perf_counter(), time.process_time()
             for th in th_list:
                 _python_loop(loop_t, cparams, sim._replace(theta=th), ref_t, key, S, step_c)
@@ -448,6 +461,7 @@ def compare_section(plan, bar) -> list[dict]:
                 "samples": ns,
                 "steps": S,
                 "numpy_sps": work / np_wall,
+                "numpy_expm_lu_sps": work / npx_wall,
                 "pyloop_sps": work / py_wall,
                 "scan_sps": work / sc_wall,
                 "numpy_sps_cpu": work / np_cpu,
@@ -518,7 +532,6 @@ def profile_section(plan, bar) -> list[dict]:
         jnp.zeros((N + 1, 2)),
         jnp.zeros((N + 1, 4)),
     )
-    T = jnp.asarray(ctrl.T_u)
 
     def p_of(th):
         return cparams._replace(theta=th)
@@ -530,7 +543,7 @@ def profile_section(plan, bar) -> list[dict]:
         ),
         (thetas, csB, X),
     )
-    pieces[f"model evaluations (ZOH expm), {n_eval} per step"] = (
+    pieces[f"model evaluations (structured ZOH), {n_eval} per step"] = (
         lambda th, xs: jax.vmap(
             lambda th, xs: jax.vmap(
                 lambda x: eval_aug(model, p_of(th), sz, 1, x, jnp.zeros(2), jnp.zeros(0)).A
@@ -550,11 +563,10 @@ def profile_section(plan, bar) -> list[dict]:
     TF = _markov_toeplitz(cparams.Fc, N + 1, 2)
     lam2 = cparams.lam.reshape(-1) ** 2
 
-    def normal_eq(YP, Dt):
-        YT = YP @ T
-        return YT.T @ YT + T.T @ TF @ T + jnp.diag(lam2), YT.T @ Dt.reshape(-1)
+    def normal_eq(YP, Dt):  # as the engine builds them for T_u = I (no T_u products)
+        return YP.T @ YP + TF + jnp.diag(lam2), YP.T @ Dt.reshape(-1)
 
-    pieces["normal equations as built (Y_P T_u, Gram, T_u' TF T_u)"] = (
+    pieces["normal equations as built (Gram + TF + Λ², T_u = I)"] = (
         lambda YP, Dt: jax.vmap(normal_eq)(YP, Dt),
         (pred.YP, pred.Dt),
     )
@@ -563,8 +575,11 @@ def profile_section(plan, bar) -> list[dict]:
         (pred.YP, pred.Dt),
     )
     Mb = jax.jit(jax.vmap(normal_eq))(pred.YP, pred.Dt)
-    pieces["LU solve (jnp.linalg.solve)"] = (lambda M, b: jax.vmap(jnp.linalg.solve)(M, b), Mb)
-    pieces["Cholesky solve (same matrix)"] = (
+    pieces["LU solve (jnp.linalg.solve; solver='special')"] = (
+        lambda M, b: jax.vmap(jnp.linalg.solve)(M, b),
+        Mb,
+    )
+    pieces["Cholesky solve (same matrix; solver='cholesky', used here)"] = (
         lambda M, b: jax.vmap(lambda M, b: cho_solve(cho_factor(M), b))(M, b),
         Mb,
     )
@@ -818,6 +833,12 @@ def render_markdown(res: dict) -> str:
                     if best
                     else "-"
                 ),
+                _fmt(r.get("numpy_expm_lu_sps", float("nan")), 0),
+                (
+                    _fmt(best["sps"] / r["numpy_expm_lu_sps"], 1)
+                    if best and "numpy_expm_lu_sps" in r
+                    else "-"
+                ),
                 f"{max(d['y_numpy_vs_scan'], d['y_pyloop_vs_scan']):.1e} / "
                 f"{max(d['u_numpy_vs_scan'], d['u_pyloop_vs_scan']):.1e}",
             ]
@@ -830,7 +851,9 @@ def render_markdown(res: dict) -> str:
         "loop, (c) `lax.scan` rollout (vmap over the samples). Outputs checked equal before "
         "timing (max |Δy| / max |Δu| over the check run; u up to ~200 N m). NumPy and (b) "
         "loop over samples, so their throughput does not depend on the batch: `best vmap / a` "
-        "is the best batched throughput of the next table over NumPy's.",
+        "is the best batched throughput of the next table over NumPy's. (a) runs the same "
+        "algorithms as the JAX step (structured 2x2 ZOH, Cholesky); (a') is the NumPy a user "
+        "writes first (`scipy.linalg.expm` of the 6x6 ZOH block, LU), checked equal too.",
         "",
         _table(
             [
@@ -843,6 +866,8 @@ def render_markdown(res: dict) -> str:
                 "c/b",
                 "b/a",
                 "best vmap / a",
+                "(a') NumPy expm+LU sps",
+                "best vmap / a'",
                 "max |Δy| / |Δu|",
             ],
             rows,
@@ -907,7 +932,6 @@ def render_markdown(res: dict) -> str:
             + [
                 _fmt(float(fl["total"]), 0),
                 _fmt(float(fl["essential_total"]), 0),
-                _fmt(float(fl["executed_under_vmap"]), 0),
             ]
         )
     md += [
@@ -917,7 +941,7 @@ def render_markdown(res: dict) -> str:
         _table(
             ["N"]
             + list(next(iter(res["flops"].values()))["terms"])
-            + ["total", "essential", "executed under vmap"],
+            + ["total", "essential"],
             fl_rows,
         ),
     ]

@@ -7,7 +7,8 @@ run exactly the same problem:
 
 - controller model: :func:`npgmv_jax.plants.arm.arm_model` with ZOH discretisation at ``Ts``;
 - NPGMV, ``beta = 1``, ``W1 = I``, static ``Pc`` (``Ep = I``), constant ``Fc = F0``, ``lam``
-  on every move, delay ``k``, ``scheduling="previous"``, a move every sample (``T_u = I``);
+  on every move, delay ``k``, ``scheduling="previous"``, a move every sample (``T_u = I``),
+  the special form solved by Cholesky (``solver="cholesky"``: ``F0 = f0 I`` is symmetric);
 - reduced Kalman filter (``estimator="kalman"``) on ``[x0; xd]``;
 - optional LTI output-disturbance model with ``nd`` states (``nd/2`` AR(1) blocks on both joints)
   to scale the filtered state size;
@@ -51,8 +52,13 @@ class Scenario:
     v_std: float = 0.0  # measurement-noise std in the true loop
     w_std: float = 0.0  # torque-disturbance std in the true loop
     w_pole: float = 0.9
+    solver: str = "cholesky"  # special form by Cholesky (F0 = f0 I is symmetric) | "special" (LU)
 
     def __post_init__(self):
+        if self.solver not in ("cholesky", "special"):
+            raise ValueError(
+                f"scenario.solver: expected 'cholesky' or 'special', got {self.solver!r}"
+            )
         if self.nd % 2:
             raise ValueError(f"scenario.nd: expected an even number of states, got {self.nd}")
 
@@ -93,7 +99,13 @@ def jax_setup(sc: Scenario, dtype=jnp.float64):
     """``(loop, ctrl, cparams, sim, ref)`` of the JAX closed loop for ``sc`` in ``dtype``."""
     model = arm_model(sc.Ts, "zoh")
     ctrl = make_npgmv(
-        model, horizon=sc.N, delay=sc.k, beta=1, scheduling="previous", estimator="kalman"
+        model,
+        horizon=sc.N,
+        delay=sc.k,
+        beta=1,
+        scheduling="previous",
+        estimator="kalman",
+        solver=sc.solver,
     )
     plant = arm_plant()
     dist = Disturbance(*(jnp.asarray(M, dtype) for M in disturbance_np(sc)))

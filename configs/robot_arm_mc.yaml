@@ -109,7 +109,7 @@ controllers:
       measurement_std_deg: null  # [deg]
     limits: {}           # no limits in the optimisation: unconstrained
     qp: {iters: 30, tol: 1.0e-8}
-    solver: auto         # auto | special | newton
+    solver: auto         # auto | special | cholesky | newton
     newton_iters: 20
 
   npgmv_constrained:     # the same controller, torque rate limits "taken account of directly" (QP)

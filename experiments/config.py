@@ -1094,9 +1094,10 @@ class NPGMVConfig(_Model):
     noise: FilterNoise = Field(default_factory=FilterNoise, description="filter noise model")
     limits: Limits = Field(default_factory=Limits, description="constraints; all infinite = none")
     qp: QPConfig = Field(default_factory=QPConfig, description="QP solver settings")
-    solver: _choice_type("auto", "special", "newton") = Field(
+    solver: _choice_type("auto", "special", "cholesky", "newton") = Field(
         "auto",
-        description="unconstrained solve: special form (linear), Newton, or chosen automatically",
+        description="unconstrained solve: special form (LU), special form by Cholesky (static"
+        " symmetric PSD F0), Newton, or chosen automatically",
     )
     newton_iters: PosInt = Field(20, description="Newton iterations of the general solution")
 

@@ -17,6 +17,9 @@ Solutions (move space, ``ΔU = T_u V``, ``ΔU0 = W1_N(ΔU)``):
 - GPC (53): ``V* = -(T'Y'YT + Λ²)^-1 T'Y'Dt`` by Cholesky (``make_gpc``).
 - NPGMV special form (94), ``W1 = I`` and linear ``Fc = F0 + F1(z^-1)``: one LU solve of
   ``(T'(Y'Y + Toeplitz_F)T + Λ²) V = -T'(Y'Dt + f_free)`` (not symmetric when ``Fc`` is dynamic).
+- ``solver="cholesky"``: the same special form when ``Fc = F0`` is static and symmetric positive
+  semi-definite (checked by ``make_params``): the matrix is then symmetric positive definite and one
+  Cholesky factorisation replaces the LU (about 2x cheaper batched on CPU).
 - NPGMV general form (81), nonlinear ``W1``: Newton's method on
   ``Φ(V) = T'Y'(Dt + Y ΔU0) + Λ² S ΔU0 + T' F_N(ΔU) = 0`` with the Jacobian from ``jax.jacfwd``,
   warm-started from the previous (shifted) solution, a fixed iteration budget, the final residual
@@ -62,7 +65,7 @@ from .predictor import (
 from .profiles import connection_matrix, first_sample_selector, validate_profile
 
 SCHEDULING = ("frozen", "previous", "iterate")
-SOLVERS = ("auto", "special", "newton", "gpc")
+SOLVERS = ("auto", "special", "cholesky", "newton", "gpc")
 
 
 class NPGMVParams(NamedTuple):
@@ -221,8 +224,10 @@ def make_npgmv(
       scheduling: ``"frozen"``, ``"previous"`` (default) or ``("iterate", n)``.
       estimator: ``"kalman"`` (reduced filter), ``"kalman_full"`` or ``"state"``.
       input_subsystem: nonlinear input subsystem ``W1`` (None: identity).
-      solver: ``"auto"`` (special form for ``W1 = I``, Newton otherwise), ``"special"``, ``"newton"``,
-        or ``"gpc"`` (Cholesky on the symmetric GPC matrix; requires ``Fc = 0``).
+      solver: ``"auto"`` (special form for ``W1 = I``, Newton otherwise), ``"special"`` (LU),
+        ``"cholesky"`` (the special form by Cholesky; requires a static symmetric positive
+        semi-definite ``F0`` and no ``F1`` dynamics, checked by ``make_params``), ``"newton"``, or
+        ``"gpc"`` (Cholesky on the symmetric GPC matrix; requires ``Fc = 0``).
       newton_iters: fixed Newton budget (general form).
       newton_backtracks: step halvings tried per Newton iteration (damped Newton: the first
         step length that decreases ``||Φ||`` is taken; none: the iterate is kept).
@@ -248,7 +253,7 @@ def make_npgmv(
         raise ValueError(f"input_subsystem: expected an InputSubsystem, got {type(W1).__name__}")
     if solver == "auto":
         solver = "special" if W1.is_identity else "newton"
-    if solver in ("special", "gpc") and not W1.is_identity:
+    if solver in ("special", "cholesky", "gpc") and not W1.is_identity:
         raise ValueError(f"solver: {solver!r} needs W1 = I; use 'newton' for a nonlinear W1")
     if constraints is not None and solver == "newton":
         raise ValueError("constraints: the constrained QP needs W1 = I (solver 'special' or 'gpc')")
@@ -375,6 +380,21 @@ def make_npgmv(
                 )
         if solver == "gpc" and np.any(np.asarray(p.Fc.F0) != 0) or (solver == "gpc" and nfc > 0):
             raise ValueError("Fc: solver 'gpc' needs Fc = 0 (use 'special' for NPGMV)")
+        if solver == "cholesky":
+            F0 = np.asarray(p.Fc.F0, dtype=float)
+            scale = max(float(np.max(np.abs(F0))), 1e-300)
+            if nfc > 0:
+                raise ValueError(
+                    f"Fc: solver 'cholesky' needs a static Fc (no F1 dynamics), got {nfc} "
+                    "F1 states; use solver 'special'"
+                )
+            if np.max(np.abs(F0 - F0.T)) > 1e-12 * scale or (
+                np.min(np.linalg.eigvalsh(0.5 * (F0 + F0.T))) < -1e-12 * scale
+            ):
+                raise ValueError(
+                    "Fc.F0: solver 'cholesky' needs a symmetric positive semi-definite F0, "
+                    f"got {F0.tolist()!r}; use solver 'special'"
+                )
         # model sizes / measurement through term at a nominal point
         fdt = p.Rf.dtype
         mats = model.matrices(
@@ -517,11 +537,11 @@ def make_npgmv(
                 hard.hi,
                 (V_warm, None),
                 soft=soft,
-                objective="cost" if solver == "gpc" else "signal",
+                objective="cost" if solver in ("gpc", "cholesky") else "signal",
                 **qp_options,
             )
             qp_info = (ci.status, ci.iterations, ci.max_violation, ci.soft_violation)
-        elif solver == "gpc":
+        elif solver in ("gpc", "cholesky"):
             V = -cho_solve(cho_factor(M), b)
         else:
             V = -jnp.linalg.solve(M, b)

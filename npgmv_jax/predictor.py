@@ -129,7 +129,7 @@ def predict_horizon(
         ``(x_tk, frozen_u0_du)`` (``frozen`` scheduling).
     """
     N1, m = du0_bar.shape
-    n, re, r = sz.n, sz.re, sz.r
+    n, re = sz.n, sz.re
     nV = N1 * m
     frozen = None
     if frozen_u0_du is not None:
@@ -157,9 +157,7 @@ def predict_horizon(
         Z_next = jnp.concatenate([X_next, xf_next[:, None], xb_next[:, None]], axis=1)
         return Z_next, (ep_free, yp_row, y_free, gy_row, xb)
 
-    Z0 = jnp.concatenate(
-        [jnp.zeros((n, nV), x_tk.dtype), x_tk[:, None], x_tk[:, None]], axis=1
-    )
+    Z0 = jnp.concatenate([jnp.zeros((n, nV), x_tk.dtype), x_tk[:, None], x_tk[:, None]], axis=1)
     idx = jnp.arange(N1, dtype=jnp.int32)
     _, (Dt, YP, y_free, Gy, xbar) = jax.lax.scan(
         body, Z0, (idx, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)

@@ -245,6 +245,44 @@ def test_special_form_with_dynamic_fc_solves_phi_and_equals_newton():
     assert tree_max_abs_diff(out0["u"], out["u"]) > 1e-3
 
 
+CHOL_FC = make_npgmv(MODEL, solver="cholesky", **FC_CASE)
+CHOL_FC_ROLLOUT = make_rollout(CHOL_FC)
+
+
+def test_cholesky_solver_equals_special_form_with_static_symmetric_f0():
+    """``solver="cholesky"`` with a static symmetric positive-definite ``F0`` gives the LU special
+    form's closed loop (``u``, ``V`` atol 1e-10) and ``||Φ|| < 1e-9``; a non-symmetric or
+    indefinite ``F0`` and a dynamic ``Fc`` are refused by ``make_params``, naming the field."""
+    theta = _theta(5, 1)
+    F0 = np.array([[0.4, 0.1], [0.1, 0.2]])
+    Fc = control_weighting_static(F0)
+    kw = dict(Pc=PC, lam=0.3, dist=DIST, Rf=0.05**2, q_std=0.1)
+    p_lu = SPECIAL_FC.make_params(theta, Fc=Fc, **kw)
+    p_ch = CHOL_FC.make_params(theta, Fc=Fc, **kw)
+    inputs = _inputs(5, 1)
+    out_lu = SPECIAL_FC_ROLLOUT(p_lu, theta, *inputs)
+    out_ch = CHOL_FC_ROLLOUT(p_ch, theta, *inputs)
+    assert tree_allclose((out_ch["u"], out_ch["V"]), (out_lu["u"], out_lu["V"]), atol=1e-10), (
+        tree_max_abs_diff(out_ch["u"], out_lu["u"])
+    )
+    assert np.max(np.asarray(out_ch["residual"])) < 1e-9
+    # F0 matters (so the equality is not vacuous)
+    out0 = CHOL_FC_ROLLOUT(
+        p_ch._replace(Fc=FC_ZERO._replace(Af=Fc.Af, Bf=Fc.Bf, Cf=Fc.Cf)), theta, *inputs
+    )
+    assert tree_max_abs_diff(out0["u"], out_ch["u"]) > 1e-4
+    with pytest.raises(ValueError, match=r"Fc.F0: solver 'cholesky' needs a symmetric"):
+        CHOL_FC.make_params(
+            theta, Fc=control_weighting_static(np.array([[0.4, 0.1], [0.0, 0.2]])), **kw
+        )
+    with pytest.raises(ValueError, match=r"Fc.F0: solver 'cholesky' needs a symmetric"):
+        CHOL_FC.make_params(theta, Fc=control_weighting_static(np.diag([0.4, -0.2])), **kw)
+    with pytest.raises(ValueError, match=r"Fc: solver 'cholesky' needs a static Fc"):
+        CHOL_FC.make_params(theta, Fc=FC_DYN, **kw)
+    with pytest.raises(ValueError, match=r"solver: 'cholesky' needs W1 = I"):
+        make_npgmv(MODEL, solver="cholesky", input_subsystem=tanh_saturation(M), **FC_CASE)
+
+
 W1_CASES = {  # name: (input subsystem, beta, k)
     "tanh": (tanh_saturation(M), 0, 2),
     "lag_tanh": (lag_tanh(M), 1, 1),

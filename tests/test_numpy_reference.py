@@ -17,7 +17,7 @@ from benchmarks.scenario import X_INIT, Scenario, jax_setup, noise_sequences, th
 STEPS = 50
 
 
-def _compare(sc: Scenario, theta_true=None, key=0):
+def _compare(sc: Scenario, theta_true=None, key=0, zoh="structured"):
     loop, _, cparams, sim, ref = jax_setup(sc)
     if theta_true is not None:
         sim = sim._replace(theta=theta_true)
@@ -26,7 +26,7 @@ def _compare(sc: Scenario, theta_true=None, key=0):
     v, xi, w0 = noise_sequences(sc, k, sc.steps)
     nr.limit_blas_threads(1)
     out = nr.rollout(
-        nr.from_scenario(sc, theta_np()),
+        nr.from_scenario(sc, theta_np(), zoh=zoh),
         theta_np(sim.theta),
         X_INIT,
         np.asarray(ref),
@@ -53,8 +53,15 @@ def _compare(sc: Scenario, theta_true=None, key=0):
 
 
 def test_noise_free_matches_jax():
-    """k = 1, no disturbance model, non-zero initial state, changing reference, no noise."""
+    """k = 1, no disturbance model, non-zero initial state, changing reference, no noise
+    (JAX: structured ZOH, Cholesky; NumPy: the same algorithms)."""
     _compare(Scenario(N=10, k=1, nd=0, steps=STEPS))
+
+
+def test_scipy_expm_and_lu_variant_matches_jax():
+    """The NumPy variant a user would write first (``scipy.linalg.expm`` of the 6x6 ZOH block,
+    LU solve) against the JAX loop with the LU special form (``solver="special"``)."""
+    _compare(Scenario(N=10, k=1, nd=0, steps=STEPS, solver="special"), zoh="expm")
 
 
 def test_same_noise_sequence_matches_jax():
