@@ -78,7 +78,7 @@ FULL = dict(
     mem_samples=8192,
     mem_steps=1000,
     peak_n=2048,
-    repeats=2,
+    repeats=1,  # batch 8192 x 1000 steps at N = 30 takes ~15 min; best-of-several is for quick
     throughput_configs=((10, "float64"), (30, "float64"), (10, "float32"), (30, "float32")),
     latency_N=(10, 30),
     compare_N=(10, 30),

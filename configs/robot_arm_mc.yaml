@@ -145,3 +145,8 @@ output:
   formats: [png]         # png | pdf | svg
   dpi: 150
   trajectories: true     # save the nominal time series (npz)
+
+execution:               # where the Monte-Carlo rollouts run; results do not depend on it
+  shard: false           # true (or `npgmv run --shard`): samples over all JAX devices
+  host_devices: null     # CPU: split this host into N XLA devices (`--devices N`)
+  distributed: null      # multi-host: {coordinator: "host0:1234", num_processes: 2, process_id: 0}

@@ -166,6 +166,10 @@ def _cmd_run(args) -> int:
         overrides["scenario.samples"] = args.samples
     if args.seed is not None:
         overrides["seed"] = args.seed
+    if args.shard:
+        overrides["execution.shard"] = True
+    if args.devices is not None:
+        overrides["execution.host_devices"] = args.devices
     overrides.update(_parse_sets(args.set))
     config = _load(args.config, "run", overrides)
     run_study = _entry("experiments.robot_arm", "run_study", "run")
@@ -243,6 +247,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--samples", type=int, metavar="S", help="Monte-Carlo samples (scenario.samples)"
     )
     p.add_argument("--seed", type=int, metavar="N", help="random seed (seed)")
+    p.add_argument(
+        "--shard",
+        action="store_true",
+        help="shard the Monte-Carlo samples over all JAX devices (execution.shard)",
+    )
+    p.add_argument(
+        "--devices",
+        type=int,
+        metavar="N",
+        help="CPU: split the host into N XLA devices (execution.host_devices)",
+    )
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("tune", help="robust weight search and refinement (spec §10)")

@@ -973,8 +973,9 @@ class Weights(_Model):
     )
     pid_form: _choice_type("auto", "position", "velocity") = Field(
         "auto",
-        description="how a PID error weighting enters for beta = 1 (spec §9): 'velocity' uses "
-        "Pc = (1 - z^-1) K, 'position' uses Pc = K; 'auto' = velocity if beta = 1 else position",
+        description="how a PID error weighting enters (spec §9): 'velocity' uses "
+        "Pc = (1 - z^-1) K, 'position' uses Pc = K; 'auto' = with F0: auto, velocity if beta = 1 "
+        "else position; with an explicit F0, position",
     )
     control: ControlWeight = Field(default_factory=ControlWeight, description="Fc = F0 + F1(z^-1)")
     lam: LambdaT = Field(
@@ -1145,6 +1146,49 @@ class NPGMVConfig(_Model):
 Controller = Annotated[PDConfig | NPGMVConfig, Field(discriminator="type")]
 
 
+class DistributedConfig(_Model):
+    """One process of a multi-host run (``jax.distributed.initialize``)."""
+
+    coordinator: Str = Field(description="host:port of process 0 (the same on every process)")
+    num_processes: PosInt = Field(description="number of processes (one per host)")
+    process_id: NonNegInt = Field(description="this process's index, 0 .. num_processes - 1")
+
+    @model_validator(mode="after")
+    def _check(self):
+        problems = []
+        if self.process_id >= self.num_processes:
+            problems.append(
+                (
+                    "process_id",
+                    f"expected < num_processes ({self.num_processes}), got {self.process_id}",
+                )
+            )
+        host, _, port = self.coordinator.rpartition(":")
+        if not host or not port.isdigit():
+            problems.append(("coordinator", f"expected 'host:port', got {self.coordinator!r}"))
+        if problems:
+            raise _cross(problems)
+        return self
+
+
+class ExecutionConfig(_Model):
+    """Where the batched Monte-Carlo rollouts run (``npgmv run``; results do not depend on it)."""
+
+    shard: Bool = Field(
+        False,
+        description="lay the Monte-Carlo samples over all JAX devices (jax.sharding Mesh over "
+        "the sample axis); results equal the unsharded run",
+    )
+    host_devices: PosInt | None = Field(
+        None,
+        description="CPU only: split this host into N XLA devices "
+        "(--xla_force_host_platform_device_count), applied before JAX starts",
+    )
+    distributed: DistributedConfig | None = Field(
+        None, description="multi-host run: this process's place (jax.distributed.initialize)"
+    )
+
+
 class OutputConfig(_Model):
     """What a study writes besides its tables (always written: config.yaml, JSON, CSV, Markdown)."""
 
@@ -1209,6 +1253,10 @@ class StudyConfig(_Model):
         description="controllers compared, by key (the study expects pd, npgmv, npgmv_constrained)"
     )
     output: OutputConfig = Field(default_factory=OutputConfig, description="figures and files")
+    execution: ExecutionConfig = Field(
+        default_factory=ExecutionConfig,
+        description="devices and hosts of the Monte-Carlo rollouts (npgmv run)",
+    )
 
     @model_validator(mode="after")
     def _check_channels(self):

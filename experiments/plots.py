@@ -76,6 +76,15 @@ def _as2d(x, name: str) -> np.ndarray:
     return a
 
 
+def _wants_log(values, log: bool | None) -> bool:
+    """``log`` if given, else True when the finite values are positive and span > 100x."""
+    if log is not None:
+        return bool(log)
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    return bool(v.size and v.min() > 0 and v.max() / v.min() > 100)
+
+
 def _figure(nrows: int, ncols: int, width: float, height: float, **kw):
     fig = Figure(figsize=(width, height), layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
@@ -271,13 +280,16 @@ def plot_ranking(
     lower_is_better: bool = True,
     xlabel: str = "robust objective",
     title: str | None = None,
+    logx: bool | None = None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
 ) -> list[Path]:
     """Horizontal bars of the best ``top`` candidates, best on top.
 
     ``scores``: (C,) objective per candidate; ``errors``: optional (C,) spread drawn as error bars;
-    non-finite scores rank last and are counted in the title.
+    non-finite scores rank last and are counted in the title. ``logx``: log objective axis
+    (default: when the shown scores are positive and span more than 100x, e.g. a divergence
+    penalty next to ordinary costs).
     """
     s = np.asarray(scores, dtype=float).ravel()
     if len(labels) != s.size:
@@ -293,6 +305,8 @@ def plot_ranking(
     ax.barh(y, s[order], xerr=err, color="tab:blue", alpha=0.7, capsize=2)
     ax.set_yticks(y)
     ax.set_yticklabels([str(labels[i]) for i in order], fontsize="small")
+    if _wants_log(s[order], logx):
+        ax.set_xscale("log")
     ax.set_xlabel(xlabel)
     ax.grid(alpha=0.3, axis="x")
     head = title or f"best {len(order)} of {s.size} candidates"
@@ -396,13 +410,7 @@ def plot_refinement(
             sh = np.linspace(st[0] if st.size else 0, st[-1] if st.size else 0, ho.size)
         ax.plot(sh, ho, "o-", color="tab:orange", lw=1.2, ms=3, label="held-out")
         values.append(ho)
-    allv = np.concatenate(values)
-    allv = allv[np.isfinite(allv)]
-    if (
-        logy
-        if logy is not None
-        else (allv.size and allv.min() > 0 and allv.max() / allv.min() > 100)
-    ):
+    if _wants_log(np.concatenate(values), logy):
         ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel(ylabel)
@@ -442,11 +450,13 @@ def plot_sweep(
     param_name: str = "parameter",
     objective_name: str = "objective",
     logx: bool = False,
+    logy: bool | None = None,
     title: str | None = None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
 ) -> list[Path]:
-    """Objective against a swept parameter.
+    """Objective against a swept parameter (``logy``: log objective axis; default when the
+    values are positive and span more than 100x).
 
     ``objective``: (P,) one value per parameter value, (P, S) samples per value (median and IQR
     band), or a mapping label -> either (one line per label, e.g. per controller). Non-numeric
@@ -476,6 +486,9 @@ def plot_sweep(
         ax.set_xticklabels([str(v) for v in vals], rotation=20, fontsize="small")
     elif logx:
         ax.set_xscale("log")
+    allv = np.concatenate([np.asarray(y, dtype=float).ravel() for y in series.values()])
+    if _wants_log(allv, logy):
+        ax.set_yscale("log")
     ax.set_xlabel(param_name)
     ax.set_ylabel(objective_name)
     ax.grid(alpha=0.3)

@@ -86,23 +86,35 @@ def reference_signal(scn, n_rows: int) -> np.ndarray:
     return out
 
 
+def _joint_value(v, j):
+    """Entry ``j`` of a per-joint value (a scalar applies to every joint)."""
+    a = np.ravel(np.asarray(v, float))
+    return float(a[0] if a.size == 1 else a[j])
+
+
 def _error_weighting(weights, Ts):
+    """Per-joint transfer functions of ``Pc`` from ``weights.error`` (one entry for every joint,
+    or one per joint; a PID entry's gains may themselves be per joint). A PID enters as
+    ``Pc = K`` (``pid_form`` ``position`` or ``auto``) or ``(1 - z^-1) K`` (``velocity``)."""
     entries = weights.error if isinstance(weights.error, tuple) else (weights.error,) * M
     if len(entries) == 1:
         entries = entries * M
+    velocity = getattr(weights, "pid_form", "auto") == "velocity"
     nums, dens = [], []
-    for e in entries:
+    for j, e in enumerate(entries):
         if hasattr(e, "num"):
             nums.append(list(e.num))
             dens.append(list(e.den))
         else:
             n, d = pid_tf(
-                e.kp if np.ndim(e.kp) == 0 else e.kp[0],
-                e.ki if np.ndim(e.ki) == 0 else e.ki[0],
-                e.kd if np.ndim(e.kd) == 0 else e.kd[0],
+                _joint_value(e.kp, j),
+                _joint_value(e.ki, j),
+                _joint_value(e.kd, j),
                 Ts,
-                e.td,
+                _joint_value(e.td, j),
             )
+            if velocity:
+                n = np.convolve(np.asarray(n, float), [1.0, -1.0]).tolist()
             nums.append(n)
             dens.append(d)
     return nums, dens, entries
@@ -114,10 +126,9 @@ def _pid_entries_per_joint(weights):
     if any(hasattr(e, "num") for e in entries):
         return None
     if len(entries) == 1:
-        e = entries[0]
-        return _chan(e.kp), _chan(e.ki), _chan(e.kd), _chan(e.td)
+        entries = entries * M
     return tuple(
-        np.array([float(np.ravel([getattr(e, f)])[0]) for e in entries])
+        np.array([_joint_value(getattr(e, f), j) for j, e in enumerate(entries)])
         for f in ("kp", "ki", "kd", "td")
     )
 
@@ -372,7 +383,10 @@ def run_study(
     """
     from tqdm.auto import tqdm
 
+    from experiments.execution import batched_rollout, start
+
     t_start = time.perf_counter()
+    exe = start(config.execution)  # devices / hosts, before JAX starts its backends
     jax.config.update("jax_enable_x64", config.precision == "float64")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -453,7 +467,7 @@ def run_study(
         axes = jax.tree_util.tree_map(lambda _: None, base)._replace(
             theta=jax.tree_util.tree_map(lambda _: 0, base.theta)
         )
-        f = jax.jit(jax.vmap(loop_m.rollout, in_axes=(axes, None, None, 0)))
+        f = batched_rollout(loop_m.rollout, (axes, None, None, 0), exe["shard"])
         chunks = []
         C = scn.mc_chunk
         for s0 in range(0, S, C):
@@ -472,6 +486,9 @@ def run_study(
     findings = _findings(results)
     wall = time.perf_counter() - t_start
     report = _report(config, results, findings, info, compile_times, wall, S, seed, steps)
+    report["execution"] = exe
+    if exe["process_id"] != 0:  # multi-host: every process has all results; process 0 writes
+        return report
     _write_outputs(out, config, report, results, trajectories, ref[:steps], scn, mc)
     print(report["table_markdown"])
     for f_ in findings.values():

@@ -396,22 +396,11 @@ def apply_scales(w: Weights, scales: Mapping[str, Any], auto_f0: bool) -> Weight
 
 
 def _effective_gains(wcfg, auto_f0: bool) -> dict[str, np.ndarray]:
-    """Per-joint PID gains as ``npgmv run`` reads them from ``weights.error``.
-
-    (With an explicit ``F0`` the run reads only the first entry of a per-joint gain list inside a
-    single PID entry; reproduce that so the start candidate is what the run simulates.)
-    """
-    if auto_f0:
-        kp, ki, kd, td = _pid_entries_per_joint(wcfg)
-        return {"kp": kp, "ki": ki, "kd": kd, "td": td}
-    entries = wcfg.error if isinstance(wcfg.error, tuple) else (wcfg.error,)
-    if len(entries) == 1:
-        entries = entries * M
-
-    def first(v):
-        return float(v if np.ndim(v) == 0 else v[0])
-
-    return {f: np.array([first(getattr(e, f)) for e in entries]) for f in ("kp", "ki", "kd", "td")}
+    """Per-joint PID gains as ``npgmv run`` reads them from ``weights.error`` (a scalar gain
+    applies to every joint; a list gives one gain per joint)."""
+    del auto_f0  # both paths read the gains the same way
+    kp, ki, kd, td = _pid_entries_per_joint(wcfg)
+    return {"kp": kp, "ki": ki, "kd": kd, "td": td}
 
 
 def weights_config(
@@ -596,6 +585,7 @@ class _PIDSetup:
     derivative: bool
     control_scale: float
     dtype: Any
+    explicit_form: str = "absolute"  # Pc = K, or (1 - z^-1) K for pid_form "velocity" (explicit F0)
 
     def weights(self, gains):
         """``PIDWeighting`` (auto) or ``ErrorWeighting`` (explicit F0) of one candidate."""
@@ -617,7 +607,7 @@ class _PIDSetup:
         return pid_error_weighting(
             gains,
             self.Ts,
-            form="absolute",
+            form=self.explicit_form,
             integral=self.integral,
             derivative=self.derivative,
             dtype=self.dtype,
@@ -658,6 +648,7 @@ def _pid_setup(ccfg, scn, theta_nom, info, auto_f0, nv, cands, dtype) -> _PIDSet
         bool(np.any(kd != 0)),
         float(ccfg.weights.control.scale),
         dtype,
+        "velocity" if ccfg.weights.pid_form == "velocity" else "absolute",
     )
 
 

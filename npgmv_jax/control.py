@@ -537,7 +537,7 @@ def make_npgmv(
                 hard.hi,
                 (V_warm, None),
                 soft=soft,
-                objective="cost" if solver in ("gpc", "cholesky") else "signal",
+                objective="cost" if solver == "gpc" else "signal",  # spec §7
                 **qp_options,
             )
             qp_info = (ci.status, ci.iterations, ci.max_violation, ci.soft_violation)

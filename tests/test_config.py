@@ -659,3 +659,15 @@ def test_copy_of_base_is_untouched(base):
     snapshot = copy.deepcopy(base)
     validate_config(base)
     assert base == snapshot  # validation never mutates the input data
+
+
+def test_log_axis_choice_for_ranking_sweep_and_refinement_plots(tmp_path):
+    """Positive values spanning > 100x (a divergence penalty of 1000 beside costs ~5) get a log
+    axis; a narrow or non-positive range stays linear; an explicit choice wins; NaN is ignored."""
+    assert plots._wants_log([5.0, 4.8, 1000.0, np.nan], None)
+    assert not plots._wants_log([5.0, 4.8, 6.0], None)
+    assert not plots._wants_log([-1.0, 500.0], None)
+    assert plots._wants_log([5.0, 6.0], True) and not plots._wants_log([1.0, 1e4], False)
+    out = plots.plot_ranking([5.0, 4.8, 1000.0], ["a", "b", "c"], tmp_path / "rank.png")
+    out += plots.plot_sweep([1, 2, 3], [5.0, 1000.0, 4.0], tmp_path / "sweep.png")
+    assert all(is_png(p) for p in out)

@@ -344,3 +344,37 @@ def test_cli_tune_end_to_end_and_resume(tmp_path, capsys):
     m2 = json.loads((out / "metrics.json").read_text())
     assert m2["final_weights"] == m["final_weights"]
     assert copy.deepcopy(m2["refined"][0]["history"]) == m["refined"][0]["history"]
+
+
+@pytest.mark.parametrize("pid_form", ["auto", "velocity"])
+def test_single_pid_entry_with_per_joint_gains_builds_per_joint_pc(pid_form):
+    """One PID entry with per-joint gain lists (explicit F0): joint j's Pc is the PID of gain j
+    (not joint 1's for both), as an independent transfer function ``kp + ki Ts/(1 - z^-1) +
+    kd (1 - z^-1)/(Ts + td (1 - z^-1))`` evaluated on the unit circle (rel. 1e-9), times
+    ``(1 - z^-1)`` for ``pid_form: velocity``; the tune start candidate is the same weighting."""
+    from npgmv_jax.plants.arm import arm_nominal
+
+    data = tiny_data()
+    w = data["controllers"]["npgmv"]["weights"]
+    kp, ki, kd, td = [150.0, 80.0], [5.0, 2.0], [5.0, 2.0], 0.02
+    w.update(
+        error={"kp": kp, "ki": ki, "kd": kd, "td": td},
+        control={"F0": [0.02, 0.05], "scale": 1.0, "dynamic": None},
+        pid_form=pid_form,
+    )
+    config = validate_config(data, "tune")
+    ccfg = config.controllers["npgmv"]
+    Ts = config.scenario.Ts
+    _, params, _ = build_npgmv(ccfg, config.scenario, arm_nominal())
+    got = rational(*params.Pc, Z)  # (len(Z), 2, 2)
+    zi = 1.0 / Z
+    for j in range(2):
+        want = kp[j] + ki[j] * Ts / (1 - zi) + kd[j] * (1 - zi) / (Ts + td * (1 - zi))
+        if pid_form == "velocity":
+            want = want * (1 - zi)
+        np.testing.assert_allclose(got[:, j, j], want, rtol=1e-9)
+        assert np.max(np.abs(got[:, j, 1 - j])) == 0.0
+    problem = build_problem(config)
+    w0 = jax.tree_util.tree_map(lambda a: a[0], problem.weights)
+    base = problem.base_params
+    assert_same_weights(w0, Weights(base.Pc, base.Fc, base.lam))
