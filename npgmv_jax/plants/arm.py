@@ -185,15 +185,16 @@ def arm_sd_continuous(x0: jax.Array, theta: ArmParams) -> tuple[jax.Array, jax.A
     return Ac, Bc
 
 
-def phi_functions_2x2(X, degree: int = 10, max_squarings: int = 6):
+def phi_functions_2x2(X, max_squarings: int = 4):
     """``exp(X)``, ``phi1(X) = sum X^j/(j+1)!`` and ``phi2(X) = sum X^j/(j+2)!`` of a (2, 2) ``X``.
 
-    Scaling and squaring with a fixed operation count: ``phi2`` by Horner (degree ``degree``) at
-    ``X / 2^s`` with ``s = clip(ceil(log2(||X||_1 / 0.25)), 0, max_squarings)``,
-    ``phi1 = I + X phi2``, ``exp = I + X phi1``, then ``s`` masked doublings
-    ``phi2(2X) = phi2/2 + phi1^2/4``, ``phi1(2X) = phi1 (exp + I)/2``, ``exp(2X) = exp^2``.
-    Truncation below ``0.25^11 / 13! ~ 4e-17`` (relative); NaN for
-    ``||X||_1 > 0.25 * 2^max_squarings``. Returns three (2, 2) arrays.
+    Scaling and squaring with a fixed operation count (16 2x2 products): ``phi2`` at
+    ``Xs = X / 2^s``, ``s = clip(ceil(log2(||X||_1)), 0, max_squarings)``, by its degree-16
+    Taylor polynomial (Paterson-Stockmeyer: 6 products), ``phi1 = I + Xs phi2``, then ``s`` masked
+    doublings of two products each, ``phi2(2Y) = phi2/2 + phi1^2/4`` and
+    ``phi1(2Y) = phi1 + Y phi1^2/2``, and finally ``exp = I + X phi1``. Truncation below
+    ``1/19! ~ 8e-18`` (relative, ``||Xs||_1 <= 1``); NaN for ``||X||_1 > 2^max_squarings``.
+    Returns three (2, 2) arrays.
 
     (2x2 products are cheap under ``vmap``; a batched 6x6 product, as in the generic ZOH
     ``expm``, costs ~40x more on XLA:CPU. Written as entry-wise scalar arithmetic instead, XLA
@@ -202,22 +203,31 @@ def phi_functions_2x2(X, degree: int = 10, max_squarings: int = 6):
     dtype = X.dtype
     eye = jnp.eye(2, dtype=dtype)
     norm = jnp.max(jnp.sum(jnp.abs(X), axis=0))
-    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / 0.25)), 0, max_squarings)
-    Xs = X * 0.5**s
-    fact = [1.0 / math.factorial(j + 2) for j in range(degree + 1)]
-    p2 = fact[degree] * eye
-    for j in range(degree - 1, -1, -1):
-        p2 = Xs @ p2 + fact[j] * eye
-    p1 = eye + Xs @ p2
-    E = eye + Xs @ p1
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300))), 0, max_squarings)
+    Y = X * 0.5**s
+    c = [1.0 / math.factorial(j + 2) for j in range(17)]
+    Y2 = Y @ Y
+    Y3 = Y2 @ Y
+    Y4 = Y2 @ Y2
+
+    def block(k):
+        return c[k] * eye + c[k + 1] * Y + c[k + 2] * Y2 + c[k + 3] * Y3
+
+    P = block(12) + c[16] * Y4
+    P = block(8) + Y4 @ P
+    P = block(4) + Y4 @ P
+    p2 = block(0) + Y4 @ P
+    p1 = eye + Y @ p2
     for i in range(max_squarings):
         on = i < s
-        p2n = 0.5 * p2 + 0.25 * (p1 @ p1)
-        p1n = 0.5 * (p1 @ (E + eye))
-        E = jnp.where(on, E @ E, E)
-        p2 = jnp.where(on, p2n, p2)
+        q = p1 @ p1
+        p1n = p1 + 0.5 * (Y @ q)
+        p2n = 0.5 * p2 + 0.25 * q
         p1 = jnp.where(on, p1n, p1)
-    ok = norm <= 0.25 * 2.0**max_squarings
+        p2 = jnp.where(on, p2n, p2)
+        Y = jnp.where(on, 2.0 * Y, Y)
+    E = eye + Y @ p1
+    ok = norm <= 2.0**max_squarings
     return tuple(jnp.where(ok, a, jnp.nan) for a in (E, p1, p2))
 
 
