@@ -170,7 +170,7 @@ def _rollout_axes(sim):
 # ---------------------------------------------------------------------------------------------
 
 
-def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: int = 6):
+def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: int = 4):
     """Flops per sample-step (a multiply-add = 2 flops) of the benchmark loop as the engine runs it.
 
     Sizes: ``n0 = 4`` plant states, ``m = r = rm = re = 2``, ``nd`` disturbance states,
@@ -181,9 +181,10 @@ def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: in
 
     - model evaluation, ``N1 + k + 1`` per step (filter, k-step, horizon): ``H, C, H^-1``,
       ``G = H^-1 C`` and the structured ZOH (``npgmv_jax.plants.arm.arm_zoh``): 2x2 products
-      (12 flops each) for the degree-10 Horner ``phi2`` (10), ``phi1``/``exp`` (2), ``squarings``
-      masked doublings of 3 products each (all executed; ``essential``: none, the arm needs
-      ``s = 0`` here) and ``phi H^-1`` (2), plus ~120 flops of entries, scaling and assembly;
+      (12 flops each): ``G`` (1), the degree-16 Paterson-Stockmeyer ``phi2`` (6), ``phi1`` and
+      ``exp`` (2), ``squarings`` masked doublings of 2 products each (all executed;
+      ``essential``: none, the arm needs ``s = 0`` here) and ``phi H^-1`` (2), plus ~120 flops of
+      entries, scaling and assembly;
     - Kalman measurement update (Joseph form) and time update: ``~8 nf^3 + 8 nf^2 rm``;
     - k-step prediction: ``2 k (n^2 + n m)``;
     - ``Y_P`` recursion: per horizon step one product ``[A; Cpa; C] (n+re+r, n)`` by
@@ -200,8 +201,8 @@ def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: in
     nV = N1 * m
     n_eval = N1 + k + 1
     mm2 = 12
-    zoh = (10 + 2 + 3 * squarings + 2) * mm2 + 120
-    zoh_ess = (10 + 2 + 2) * mm2 + 120
+    zoh = (1 + 6 + 2 + 2 * squarings + 2) * mm2 + 120
+    zoh_ess = (1 + 6 + 2 + 2) * mm2 + 120
     yp_X = 2 * N1 * (n + 2 * r) * n * nV
     yp_vec = 2 * N1 * (n + 2 * r) * n * 2
     terms = {
@@ -229,8 +230,8 @@ def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: in
 FLOP_NOTES = """Flop count (multiply-add = 2; n0 = 4, m = r = 2, n = n0 + nd + m, nf = n0 + nd,
 N1 = N + 1, nV = N1 m), of the algorithm as the engine runs it:
 - `model_eval_zoh`: N1 + k + 1 evaluations of the arm matrices with the structured ZOH
-  (2x2 phi functions: 10 Horner + 2 + 18 masked-doubling + 2 products of 12 flops, + ~120);
-  `essential` drops the 6 masked doublings (not needed at these speeds);
+  (2x2 products of 12 flops: G, 6 Paterson-Stockmeyer, 2, 8 masked-doubling, 2; + ~120);
+  `essential` drops the 4 masked doublings (not needed at these speeds);
 - `kalman`: Joseph-form update and covariance time update, ~8 nf^3 + 8 nf^2 rm;
 - `k_step`: 2 k (n^2 + n m);
 - `yp_recursion`: per horizon step [A; Cpa; C] times [X | xf | xb]: 2 N1 (n + 2r) n (nV + 2)
