@@ -940,9 +940,7 @@ def render_markdown(res: dict) -> str:
         "## Analytic flops per sample-step (see `benchmarks.run.flop_count`)",
         "",
         _table(
-            ["N"]
-            + list(next(iter(res["flops"].values()))["terms"])
-            + ["total", "essential"],
+            ["N"] + list(next(iter(res["flops"].values()))["terms"]) + ["total", "essential"],
             fl_rows,
         ),
     ]
@@ -1081,19 +1079,35 @@ def plot_scaling(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(out=None, quick: bool = False) -> dict:
-    """Run the benchmark; write ``bench.json``, ``bench.md``, ``scaling.png`` to ``out``."""
+PARTIAL = "bench_partial.json"
+
+
+def main(out=None, quick: bool = False, resume: bool = False) -> dict:
+    """Run the benchmark; write ``bench.json``, ``bench.md``, ``scaling.png`` to ``out``.
+
+    Every finished section is written at once (atomically) to ``out/bench_partial.json``; with
+    ``resume`` the sections found there (same plan) are kept and only the rest are run, so an
+    interrupted full run (about 40 min on 2 cores) loses at most the section it was in. (A
+    resumed run's profile section uses initial controller states if the latency section, which
+    records realistic ones, was not re-run.)
+    """
+    from experiments.io import atomic_write
+
     jax.config.update("jax_enable_x64", True)  # float64 runs need it; float32 is by dtype
     out = Path(out or "bench_out")
     out.mkdir(parents=True, exist_ok=True)
     plan = QUICK if quick else FULL
     t_start = time.perf_counter()
     nr.limit_blas_threads(1)
-    res = {
-        "quick": bool(quick),
-        "plan": {k: list(v) if isinstance(v, tuple) else v for k, v in plan.items()},
-        "machine": machine_info(),
-    }
+    plan_json = {k: list(v) if isinstance(v, tuple) else v for k, v in plan.items()}
+    done: dict = {}
+    part = out / PARTIAL
+    if resume and part.is_file():
+        old = json.loads(part.read_text())
+        if old.get("plan") == json.loads(json.dumps(plan_json)) and old.get("quick") == quick:
+            done = old.get("sections", {})
+    res = {"quick": bool(quick), "plan": plan_json, "machine": machine_info()}
+    sections: dict = {}
     n_thr = sum(
         len(QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
         for _, d in plan["throughput_configs"]
@@ -1110,25 +1124,35 @@ def main(out=None, quick: bool = False) -> dict:
         + 1
     )
     with tqdm(total=total, desc="npgmv bench", file=sys.stderr, dynamic_ncols=True) as bar:
-        bar.set_postfix_str("peak")
-        res["peak"] = peak_matmul(plan["peak_n"])
-        bar.update(1)
-        bar.set_postfix_str("latency")
-        res["latency"] = latency_section(plan, bar)
-        bar.set_postfix_str("3 implementations")
-        res["compare"] = compare_section(plan, bar)
-        bar.set_postfix_str("throughput")
-        res["throughput"] = throughput_section(plan, bar, quick)
-        bar.set_postfix_str("constrained step")
-        res["constrained"] = bc.run(quick=quick)
-        bar.update(1)
-        bar.set_postfix_str("profile")
-        res["profile"] = profile_section(plan, bar)
-        bar.set_postfix_str("scaling")
-        res["scaling"] = scaling_section(plan, bar)
-        bar.set_postfix_str("memory")
-        res["memory"] = memory_section(plan)
-        bar.update(1)
+
+        def section(name, fn):
+            if name in done:
+                res[name] = sections[name] = done[name]
+                return
+            bar.set_postfix_str(name)
+            res[name] = sections[name] = json.loads(json.dumps(fn(), default=float))
+            atomic_write(
+                part,
+                json.dumps({"quick": bool(quick), "plan": plan_json, "sections": sections}),
+            )
+
+        def counted(fn, n=1):
+            def run():
+                r = fn()
+                bar.update(n)
+                return r
+
+            return run
+
+        section("peak", counted(lambda: peak_matmul(plan["peak_n"])))
+        section("latency", lambda: latency_section(plan, bar))
+        section("compare", lambda: compare_section(plan, bar))
+        section("throughput", lambda: throughput_section(plan, bar, quick))
+        section("constrained", counted(lambda: bc.run(quick=quick)))
+        section("profile", lambda: profile_section(plan, bar))
+        section("scaling", lambda: scaling_section(plan, bar))
+        section("memory", counted(lambda: memory_section(plan)))
+    res["resumed_sections"] = sorted(done)
     res["flops"] = {
         str(N): flop_count(N)
         for N in sorted({r["N"] for r in res["throughput"]} | set(plan["scale_N"]))
@@ -1136,12 +1160,12 @@ def main(out=None, quick: bool = False) -> dict:
     res["total_s"] = time.perf_counter() - t_start
     res["loadavg_end"] = list(os.getloadavg())
     md = render_markdown(res)
-    (out / "bench.json").write_text(json.dumps(res, indent=2, default=float))
-    (out / "bench.md").write_text(md)
-    (out / "bench_constrained.json").write_text(
-        json.dumps(res["constrained"], indent=2, default=float)
+    atomic_write(out / "bench.json", json.dumps(res, indent=2, default=float))
+    atomic_write(out / "bench.md", md)
+    atomic_write(
+        out / "bench_constrained.json", json.dumps(res["constrained"], indent=2, default=float)
     )
-    (out / "bench_constrained.md").write_text(bc.render_markdown(res["constrained"]))
+    atomic_write(out / "bench_constrained.md", bc.render_markdown(res["constrained"]))
     plot_scaling(res, out / "scaling.png")
     print(md)
     return res
@@ -1151,8 +1175,9 @@ def _cli(argv=None):
     p = argparse.ArgumentParser(prog="npgmv bench", description=__doc__.splitlines()[0])
     p.add_argument("--out", default=None, help="output folder (default bench_out/)")
     p.add_argument("--quick", action="store_true", help="fewer steps and batches (minutes)")
+    p.add_argument("--resume", action="store_true", help="keep the finished sections in --out")
     args = p.parse_args(argv)
-    main(args.out, args.quick)
+    main(args.out, args.quick, args.resume)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@
     npgmv run   CONFIG [--out DIR] [--samples S] [--seed N] [--set PATH=VALUE ...]
     npgmv tune  CONFIG [--out DIR] [--resume] [--set PATH=VALUE ...]
     npgmv sweep CONFIG [--out DIR] [--resume] [--set PATH=VALUE ...]
-    npgmv bench [--out DIR] [--quick]
+    npgmv bench [--out DIR] [--quick] [--resume]
     npgmv check CONFIG [--kind auto|run|tune|sweep] [--set PATH=VALUE ...]
 
 Every command reads and validates its configuration first, before anything is imported from the
@@ -204,7 +204,7 @@ def _cmd_bench(args) -> int:
     out = Path(args.out) if args.out else make_run_dir("runs", "bench")
     out.mkdir(parents=True, exist_ok=True)
     print(f"{PROG}: bench: results in {out}", file=sys.stderr)
-    return _rc(bench(out, args.quick))
+    return _rc(bench(out, args.quick, args.resume))
 
 
 def _cmd_check(args) -> int:
@@ -271,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="timing benchmarks")
     p.add_argument("--out", metavar="DIR", help="output folder (default: runs/bench-<timestamp>)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    p.add_argument(
+        "--resume", action="store_true", help="keep the sections already finished in --out DIR"
+    )
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("check", help="validate a config and print it with defaults filled")
