@@ -65,6 +65,9 @@ from npgmv_jax.simulate import plant_step
 FULL = dict(
     steps=1000,
     batches=(1, 64, 1024, 8192),
+    # N = 30 at batch 8192 x 1000 steps runs > 30 min per dtype on 2 cores (out of cache):
+    # batch 8192 is timed at N = 10 only
+    max_batch={30: 1024},
     latency_calls=1000,
     eq_steps=50,
     impl_steps=1000,
@@ -478,7 +481,10 @@ def throughput_section(plan, bar, quick) -> list[dict]:
     rows = []
     for N, dname in plan["throughput_configs"]:
         batches = QUICK_BATCHES_F32 if (quick and dname == "float32") else plan["batches"]
+        cap = plan.get("max_batch", {}).get(N)  # the largest batches only where they fit in time
         for B in batches:
+            if cap is not None and B > cap:
+                continue
             comp, args, t_c = rollout_compiled(N, dname, B, plan["steps"])
             wall, cpu, res = _timed(comp, *args, repeats=plan["repeats"])
             rows.append(
@@ -1109,8 +1115,12 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
     res = {"quick": bool(quick), "plan": plan_json, "machine": machine_info()}
     sections: dict = {}
     n_thr = sum(
-        len(QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
-        for _, d in plan["throughput_configs"]
+        sum(
+            1
+            for B in (QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
+            if B <= plan.get("max_batch", {}).get(N, B)
+        )
+        for N, d in plan["throughput_configs"]
     )
     total = (
         1
