@@ -438,6 +438,9 @@ def compare_section(plan, bar) -> list[dict]:
         else:
             th_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], sim_t.theta) for i in range(ns)]
         th_np = [theta_np(th) for th in th_list]
+        # the timed reference is longer than the check run's: compile the step for it first, so
+        # (b) is not charged a recompilation
+        _python_loop(loop_t, cparams, sim._replace(theta=th_list[0]), ref_t, key, 1, step_c)
         np_wall, np_cpu, py_wall, py_cpu = np.inf, np.inf, np.inf, np.inf
         npx_wall = np.inf
         for _ in range(plan["impl_repeats"]):  # best of a few: less sensitive to other load
