@@ -92,6 +92,18 @@ def _joint_value(v, j):
     return float(a[0] if a.size == 1 else a[j])
 
 
+def pid_form_of(ccfg, auto_f0: bool):
+    """The ``tuning.pid`` form of ``weights.pid_form``. With ``F0: auto``: ``None`` (the spec §9
+    default: velocity for beta = 1) unless ``position``/``velocity`` is given (beta = 0 always
+    ``None``). With an explicit ``F0``: ``"velocity"`` only if asked for, else ``"absolute"``."""
+    pf = ccfg.weights.pid_form
+    if not auto_f0:
+        return "velocity" if pf == "velocity" else "absolute"
+    if pf == "auto" or ccfg.beta == 0:
+        return None
+    return "absolute" if pf == "position" else "velocity"
+
+
 def _error_weighting(weights, Ts):
     """Per-joint transfer functions of ``Pc`` from ``weights.error`` (one entry for every joint,
     or one per joint; a PID entry's gains may themselves be per joint). A PID enters as
@@ -189,13 +201,7 @@ def build_npgmv(ccfg, scn, theta_nom):
                 "(weights.error: {kp, ki, kd, td})"
             )
         E0 = nominal_through_term(model, theta_nom)
-        form = (
-            None
-            if w.pid_form == "auto"
-            else ("absolute" if w.pid_form == "position" else "velocity")
-        )
-        if ccfg.beta == 0:
-            form = None
+        form = pid_form_of(ccfg, auto_f0=True)
         pw = pid_weights(
             pid_gains(*gains, m=M),
             Ts=Ts,

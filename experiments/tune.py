@@ -99,6 +99,7 @@ from experiments.robot_arm import (
     _uncertainty_spec,
     arm_theta,
     build_npgmv,
+    pid_form_of,
     reference_signal,
 )
 from npgmv_jax.model import ControlWeighting, ErrorWeighting
@@ -626,14 +627,7 @@ def _pid_setup(ccfg, scn, theta_nom, info, auto_f0, nv, cands, dtype) -> _PIDSet
         if d:
             model = expose_through_term(model, d, theta_nom)
         E0 = nominal_through_term(model, theta_nom)
-        w = ccfg.weights
-        form = (
-            None
-            if w.pid_form == "auto"
-            else ("absolute" if w.pid_form == "position" else "velocity")
-        )
-        if ccfg.beta == 0:
-            form = None
+        form = pid_form_of(ccfg, auto_f0=True)
     ki = np.stack([c.gains["ki"] for c in cands])
     kd = np.stack([c.gains["kd"] for c in cands])
     return _PIDSetup(
@@ -648,7 +642,7 @@ def _pid_setup(ccfg, scn, theta_nom, info, auto_f0, nv, cands, dtype) -> _PIDSet
         bool(np.any(kd != 0)),
         float(ccfg.weights.control.scale),
         dtype,
-        "velocity" if ccfg.weights.pid_form == "velocity" else "absolute",
+        pid_form_of(ccfg, auto_f0=False),
     )
 
 
