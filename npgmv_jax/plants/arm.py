@@ -330,3 +330,78 @@ def arm_model(Ts: float, discretisation: str = "zoh") -> StateDependentModel:
         n_p=0,
         name=f"two-link arm ({discretisation}, Ts={Ts:g})",
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Registry entry (``plant.kind: two_link_arm``)
+
+from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
+
+from npgmv_jax.plants.base import Channel, ControllerModel, Plant, PlantSpec, register_plant  # noqa: E402
+
+_ARM_RELATIVE_DEGREE = {"zoh": 1, "zoh_expm": 1, "rk4": 1, "euler": 2}
+
+
+class ArmConfigParams(BaseModel):
+    """The arm's physical parameters as a config writes them (Slotine & Li's data by default;
+    ``de`` in degrees, the rest SI). Masses, lengths and inertias are > 0, frictions >= 0."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    m1: float = Field(1.0, gt=0, description="link 1 mass [kg]")
+    l1: float = Field(1.0, gt=0, description="link 1 length [m]")
+    me: float = Field(2.0, gt=0, description="link 2 + end-effector mass [kg]")
+    de: float = Field(30.0, description="end-effector mass offset angle [deg]")
+    I1: float = Field(0.12, gt=0, description="link 1 inertia [kg m^2]")
+    lc1: float = Field(0.5, gt=0, description="joint 1 to link 1 centre of mass [m]")
+    Ie: float = Field(0.25, gt=0, description="link 2 + end-effector inertia [kg m^2]")
+    lce: float = Field(0.6, gt=0, description="joint 2 to link 2 centre of mass [m]")
+    d1: float = Field(0.0, ge=0, description="joint 1 viscous friction [N m s]")
+    d2: float = Field(0.0, ge=0, description="joint 2 viscous friction [N m s]")
+
+
+def arm_theta_from_config(values) -> ArmParams:
+    """Config-unit parameter values (``de`` in degrees) -> :class:`ArmParams` (jnp, vmappable)."""
+    d = dict(values)
+    out = {k: jnp.asarray(d[k]) for k in ArmParams._fields}
+    out["de"] = jnp.deg2rad(out["de"])
+    return ArmParams(**out)
+
+
+def _arm_controller_model(Ts: float, discretisation: str) -> ControllerModel:
+    return ControllerModel(
+        arm_model(Ts, discretisation), None, _ARM_RELATIVE_DEGREE[discretisation]
+    )
+
+
+def build_arm(params: ArmConfigParams) -> Plant:
+    """The two-link arm as a :class:`~npgmv_jax.plants.base.Plant` (angles shown in degrees)."""
+    deg = 180.0 / math.pi
+    return Plant(
+        name="two_link_arm",
+        inputs=(Channel("tau1", "N m"), Channel("tau2", "N m")),
+        outputs=(
+            Channel("q1", "rad", "deg", scale=deg),
+            Channel("q2", "rad", "deg", scale=deg),
+        ),
+        disturbances=(Channel("w1", "N m"), Channel("w2", "N m")),
+        theta=arm_theta_from_config,
+        nominal=params.model_dump(),
+        true_plant=lambda Ts: arm_plant(),
+        controller_model=_arm_controller_model,
+        discretisations=("zoh", "zoh_expm", "euler", "rk4"),
+        initial_state=lambda y0: np.concatenate([np.asarray(y0, float), np.zeros(2)]),
+        x_bound=(2 * math.pi, 2 * math.pi, 1e4, 1e4),
+        u_bound=1e4,
+        description="two-link planar robot arm of the paper's §8 (Slotine & Li's data)",
+    )
+
+
+ARM_SPEC = register_plant(
+    PlantSpec(
+        name="two_link_arm",
+        params=ArmConfigParams,
+        build=build_arm,
+        description="two-link planar robot arm (paper §8; Slotine & Li's data), 2 torques -> 2 angles",
+    )
+)
