@@ -156,6 +156,13 @@ def _write_config(out: Path, config: StudyConfig) -> None:
     write_yaml(out / "config.yaml", resolve(config))
 
 
+def _precision(config: StudyConfig) -> None:
+    from experiments.execution import start, use_precision
+
+    start(config.execution)  # devices / hosts first: before JAX starts its backends
+    use_precision(config.precision)
+
+
 def _rc(value: Any) -> int:
     return value if isinstance(value, int) and not isinstance(value, bool) else 0
 
@@ -172,8 +179,9 @@ def _cmd_run(args) -> int:
         overrides["execution.host_devices"] = args.devices
     overrides.update(_parse_sets(args.set))
     config = _load(args.config, "run", overrides)
-    run_study = _entry("experiments.robot_arm", "run_study", "run")
+    run_study = _entry("experiments.run", "run_study", "run")
     out = _out_dir(args.out, config)
+    _precision(config)
     _write_config(out, config)
     print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
     return _rc(run_study(config, out, samples=config.scenario.samples, seed=config.seed))
@@ -183,6 +191,7 @@ def _cmd_tune(args) -> int:
     config = _load(args.config, "tune", _parse_sets(args.set))
     run_tune = _entry("experiments.tune", "run_tune", "tune")
     out = _out_dir(args.out, config, resume=args.resume, guard=True)
+    _precision(config)
     _write_config(out, config)
     print(f"{PROG}: tune {config.name!r}: results in {out}", file=sys.stderr)
     return _rc(run_tune(config, out, args.resume))
@@ -192,6 +201,7 @@ def _cmd_sweep(args) -> int:
     config = _load(args.config, "sweep", _parse_sets(args.set))
     run_sweep = _entry("experiments.sweep", "run_sweep", "sweep")
     out = _out_dir(args.out, config, resume=args.resume, guard=True)
+    _precision(config)
     _write_config(out, config)
     print(f"{PROG}: sweep {config.name!r}: results in {out}", file=sys.stderr)
     return _rc(run_sweep(config, out, args.resume))

@@ -91,3 +91,16 @@ def batched_rollout(rollout, in_axes, shard: bool):
         return jax.tree_util.tree_map(np.asarray, f(*args))
 
     return run
+
+
+def use_precision(precision: str) -> None:
+    """Set JAX's float precision once, at the entry point, before anything is built.
+
+    ``"float64"`` enables ``jax_enable_x64``; ``"float32"`` disables it. Library code never flips
+    it; a study checks that the active precision is the one its config asks for.
+    """
+    import jax
+
+    if precision not in ("float64", "float32"):
+        raise ValueError(f"precision: expected 'float64' or 'float32', got {precision!r}")
+    jax.config.update("jax_enable_x64", precision == "float64")

@@ -35,6 +35,7 @@ __all__ = [
 ]
 
 _KNOWN = {"pd": "tab:blue", "npgmv": "tab:orange", "npgmv_constrained": "tab:green"}
+_STYLES = ["-", "--", "-.", ":"]
 _CYCLE = ["tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"]
 
 
@@ -101,11 +102,17 @@ def plot_tracking(
     joint_names: Sequence[str] | None = None,
     angle_unit: str = "deg",
     torque_unit: str = "N m",
+    output_labels: Sequence[str] | None = None,
+    input_labels: Sequence[str] | None = None,
     title: str | None = None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
 ) -> list[Path]:
-    """Joint angles against the reference (top row) and torques (bottom row), per joint (Fig. 6).
+    """Outputs against the reference (top row) and inputs (bottom row), per channel (Fig. 6).
+
+    ``output_labels`` / ``input_labels`` (e.g. ``"q1 [deg]"``) name the axes; by default the arm's
+    ``q1 [deg]``, ``tau1 [N m]``. Every panel has a legend; controllers differ by colour and line
+    style.
 
     Args:
       t: (T,) times [s].
@@ -122,26 +129,33 @@ def plot_tracking(
     for j in range(m):
         ax = axes[0, j]
         ax.plot(t, ref[:, j], "k--", lw=1.2, label="reference", zorder=5)
-        for name, q in q_by_ctrl.items():
+        for i, (name, q) in enumerate(q_by_ctrl.items()):
             ax.plot(
-                t, _as2d(q, f"q_by_ctrl[{name!r}]")[:, j], color=colors[name], lw=1.0, label=name
+                t,
+                _as2d(q, f"q_by_ctrl[{name!r}]")[:, j],
+                color=colors[name],
+                ls=_STYLES[i % len(_STYLES)],
+                lw=1.0,
+                label=name,
             )
-        ax.set_ylabel(f"q{j + 1} [{angle_unit}]")
+        ax.set_ylabel(output_labels[j] if output_labels else f"q{j + 1} [{angle_unit}]")
         ax.set_title(names[j])
         ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize="x-small")
         ax = axes[1, j]
-        for name, tau in tau_by_ctrl.items():
+        for i, (name, tau) in enumerate(tau_by_ctrl.items()):
             ax.plot(
                 t,
                 _as2d(tau, f"tau_by_ctrl[{name!r}]")[:, j],
                 color=colors[name],
+                ls=_STYLES[i % len(_STYLES)],
                 lw=0.8,
                 label=name,
             )
-        ax.set_ylabel(f"tau{j + 1} [{torque_unit}]")
+        ax.set_ylabel(input_labels[j] if input_labels else f"tau{j + 1} [{torque_unit}]")
         ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="best", fontsize="small")
+        ax.legend(loc="best", fontsize="x-small")
     if title:
         fig.suptitle(title)
     return save_figure(fig, path, formats, dpi)
@@ -182,6 +196,7 @@ def plot_zoom(
     *,
     width: float | None = None,
     torque_unit: str = "N m",
+    input_labels: Sequence[str] | None = None,
     title: str | None = None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
@@ -199,12 +214,20 @@ def plot_zoom(
     fig, axes = _figure(m, 1, 7.0, 2.6 * m, sharex=True)
     for j in range(m):
         ax = axes[j, 0]
-        for name, tau in taus.items():
-            ax.step(t[sel], tau[sel, j], where="post", color=colors[name], lw=1.0, label=name)
-        ax.set_ylabel(f"tau{j + 1} [{torque_unit}]")
+        for i, (name, tau) in enumerate(taus.items()):
+            ax.step(
+                t[sel],
+                tau[sel, j],
+                where="post",
+                color=colors[name],
+                ls=_STYLES[i % len(_STYLES)],
+                lw=1.0,
+                label=name,
+            )
+        ax.set_ylabel(input_labels[j] if input_labels else f"tau{j + 1} [{torque_unit}]")
         ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize="x-small")
     axes[-1, 0].set_xlabel("time [s]")
-    axes[0, 0].legend(loc="best", fontsize="small")
     fig.suptitle(title or f"torques, {t0:.2f} s to {t1:.2f} s")
     return save_figure(fig, path, formats, dpi)
 
@@ -496,3 +519,61 @@ def plot_sweep(
         ax.legend(loc="best", fontsize="small")
     ax.set_title(title or f"{objective_name} vs {param_name}")
     return save_figure(fig, path, formats, dpi)
+
+
+def _display(channels, a) -> np.ndarray:
+    return np.stack([c.to_display(a[:, j]) for j, c in enumerate(channels)], axis=1)
+
+
+def study_figures(out, config, report, results, trajectories, studies, mc) -> None:
+    """A study's figures: ``tracking[_variant].png`` (outputs and inputs of every result key,
+    limited copies included), ``zoom[_variant].png`` (the predictive controllers' inputs where
+    they change most) and, over Monte-Carlo samples, ``boxplots.png`` (one panel per statistic,
+    the diverged count under each box)."""
+    fmt, dpi = list(config.output.formats), config.output.dpi
+    for v, study in studies.items():
+        plant = study.plant
+        tag = "" if v is None else f"_{v}"
+        names = [n for n in trajectories if (n.partition("@")[2] or None) == v]
+        if not names:
+            continue
+        t = np.arange(study.steps) * config.scenario.Ts
+        ref = _display(plant.outputs, trajectories[names[0]]["r"])
+        ys = {n.partition("@")[0]: _display(plant.outputs, trajectories[n]["y"]) for n in names}
+        us = {n.partition("@")[0]: _display(plant.inputs, trajectories[n]["u"]) for n in names}
+        plot_tracking(
+            t,
+            ref,
+            ys,
+            us,
+            out / f"tracking{tag}.png",
+            joint_names=[c.name for c in plant.outputs],
+            output_labels=[c.label for c in plant.outputs],
+            input_labels=[c.label for c in plant.inputs],
+            title=f"{config.name}: outputs and inputs" + (f" ({v})" if v else ""),
+            formats=fmt,
+            dpi=dpi,
+        )
+        pred = {k: u for k, u in us.items() if getattr(study.controllers.get(k), "type", "") == "npgmv"}
+        if pred:
+            plot_zoom(
+                t,
+                pred,
+                None,
+                out / f"zoom{tag}.png",
+                input_labels=[c.label for c in plant.inputs],
+                formats=fmt,
+                dpi=dpi,
+            )
+    if not mc:
+        return
+    plant = next(iter(studies.values())).plant
+    stats, div = {}, {}
+    for n, res in results.items():
+        s = res["samples"]
+        ok = ~s["diverged"]
+        div[n] = int(np.sum(~ok))
+        d = {f"RMS err {c.label}": s["rms_error"][ok, j] for j, c in enumerate(plant.outputs)}
+        d.update({f"std {c.label}": s["std_control"][ok, j] for j, c in enumerate(plant.inputs)})
+        stats[n] = d
+    plot_mc_boxplots(stats, out / "boxplots.png", diverged=div, formats=fmt, dpi=dpi)

@@ -1,5 +1,6 @@
 """Uncertainty sampling: reproducible, within bounds, right statistics, clear validation errors."""
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -12,7 +13,9 @@ from tuning.uncertainty import (
     make_samples,
     noise_keys,
     sample_params,
+    Support,
     split_samples,
+    supports_of_model,
     validate_spec,
 )
 
@@ -119,11 +122,11 @@ def test_more_kinds():
     [
         (
             {"m1": {"kind": "uniform_frac", "frac": 1.5}},
-            r"uncertainty\.m1\.frac: expected float in \[0, 1\), got 1\.5",
+            r"uncertainty\.m1\.frac: expected float in \(0, 1\) \(use kind: fixed for a constant\), got 1\.5",
         ),
         (
             {"m1": {"kind": "uniform_frac", "frac": "0.2"}},
-            r"uncertainty\.m1\.frac: expected float in \[0, 1\), got '0\.2' \(str\)",
+            r"uncertainty\.m1\.frac: expected float in \(0, 1\), got '0\.2' \(str\)",
         ),
         ({"m1": {"kind": "uniform_frac"}}, r"uncertainty\.m1\.frac: required for kind"),
         (
@@ -137,19 +140,35 @@ def test_more_kinds():
             {"m2": {"kind": "uniform", "low": 2.0, "high": 1.0}},
             r"uncertainty\.m2\.high: expected high > low",
         ),
-        ({"l1": {"kind": "normal", "std": -0.1}}, r"uncertainty\.l1\.std: expected float >= 0"),
-        ({"l1": {"kind": "normal", "std": True}}, r"uncertainty\.l1\.std: expected float >= 0"),
+        ({"l1": {"kind": "normal", "std": -0.1}}, r"uncertainty\.l1\.std: expected float > 0"),
+        (
+            {"l1": {"kind": "normal", "std": 0.0}},
+            r"uncertainty\.l1\.std: expected float > 0 \(use kind: fixed",
+        ),
+        ({"l1": {"kind": "normal", "std": True}}, r"uncertainty\.l1\.std: expected float > 0"),
+        (
+            {"m2": {"kind": "uniform", "low": 1.0, "high": 1.0}},
+            r"uncertainty\.m2\.high: expected high > low, got low=1\.0, high=1\.0 \(use kind: fixed",
+        ),
+        (
+            {"m1": {"kind": "uniform_frac", "frac": 0.0}},
+            r"uncertainty\.m1\.frac: expected float in \(0, 1\)",
+        ),
         (
             {"I1": {"kind": "lognormal", "sigma": float("nan")}},
-            r"uncertainty\.I1\.sigma: expected finite",
+            r"uncertainty\.I1\.sigma: expected float > 0 \(finite\)",
         ),
         (
             {"me": {"kind": "choice", "values": []}},
             r"uncertainty\.me\.values: expected a non-empty list",
         ),
         (
-            {"me": {"kind": "choice", "values": [1.0, 2.0], "probs": [0.5, 0.6]}},
-            r"uncertainty\.me\.probs: expected non-negative probabilities summing to 1",
+            {"me": {"kind": "choice", "values": [1.0, 2.0], "probs": [0.5, -0.1]}},
+            r"uncertainty\.me\.probs: expected non-negative probabilities with a positive sum",
+        ),
+        (
+            {"me": {"kind": "choice", "values": [1.0, 2.0], "probs": [0.0, 0.0]}},
+            r"uncertainty\.me\.probs: expected non-negative probabilities with a positive sum",
         ),
         (
             {"de": {"kind": "choice", "values": [1.0, 2.0]}},
@@ -195,3 +214,62 @@ def test_split_and_noise_keys():
         split_samples(mc, 8, 3)
     with pytest.raises(ValueError, match=r"split_samples\.n_train: expected int >= 1"):
         split_samples(mc, 0, 3)
+
+
+POSITIVE = {n: Support(0.0) for n in ("m1", "m2", "l1", "I1", "me")}
+
+
+@pytest.mark.parametrize(
+    "spec, msg",
+    [
+        (
+            {"me": {"kind": "normal", "std": 5.0}},
+            r"uncertainty\.me\.kind: a normal distribution can leave me's support \(> 0\)",
+        ),
+        (
+            {"me": {"kind": "normal", "std": 5.0, "low": -1.0}},
+            r"uncertainty\.me\.low: expected a value > 0 \(me's support\), got -1",
+        ),
+        (
+            {"m2": {"kind": "uniform", "low": -1.0, "high": 1.0}},
+            r"uncertainty\.m2\.low: expected a value > 0 \(m2's support\), got -1",
+        ),
+        (
+            {"me": {"kind": "choice", "values": [1.0, 0.0]}},
+            r"uncertainty\.me\.values\.1: expected a value > 0",
+        ),
+        ({"me": {"kind": "fixed", "value": -2.0}}, r"uncertainty\.me\.value: expected a value > 0"),
+    ],
+)
+def test_support_rules(spec, msg):
+    with pytest.raises(ValueError, match=msg):
+        validate_spec(spec, NOM, POSITIVE)
+
+
+def test_support_aware_draws_stay_inside_and_probs_are_normalised():
+    """The issue-12 reproducers: a normal on a mass needs truncation (then no draw leaves the
+    support), and choice probabilities [1, 1] are normalised to [0.5, 0.5]."""
+    spec = {
+        "me": {"kind": "normal", "std": 5.0, "low": 0.5},
+        "m1": {"kind": "choice", "values": [1.5, 2.0], "probs": [1, 1]},
+    }
+    s = sample_params(NOM, spec, jax.random.key(4), 4000, POSITIVE)
+    assert float(s.me.min()) >= 0.5
+    assert abs(float(jnp.mean(s.m1 == 1.5)) - 0.5) < 0.04  # 4000 draws: 5 standard errors
+    d = validate_spec(spec, NOM, POSITIVE)["m1"]
+    np.testing.assert_allclose(d.fields["probs"], [0.5, 0.5], rtol=0, atol=1e-15)
+
+
+def test_supports_from_a_pydantic_model():
+    from pydantic import BaseModel, Field
+
+    class P(BaseModel):
+        mass: float = Field(1.0, gt=0)
+        damping: float = Field(0.0, ge=0, le=3)
+        angle: float = 0.0
+
+    sup = supports_of_model(P)
+    assert sup["mass"] == Support(0.0, math.inf, False, False)
+    assert sup["damping"] == Support(0.0, 3.0, True, True)
+    assert sup["angle"] == Support()
+    assert bool(sup["damping"].contains(3.0)) and not bool(sup["mass"].contains(0.0))

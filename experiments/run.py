@@ -1,0 +1,241 @@
+"""``npgmv run``: every controller of a study on its scenario, nominal and Monte-Carlo.
+
+Data flow: validated config -> :func:`experiments.build.build_study` (per plant variant) ->
+batched closed-loop rollouts -> per-sample statistics in display units -> findings
+(:mod:`experiments.findings`) -> report (:mod:`experiments.report`: ``metrics.json``, tables,
+figures, ``samples.csv``).
+
+The controllers in ``scenario.actuator.apply_to`` get the actuator limits at the plant input; the
+ones in ``limited_copies`` are run once more with them, as ``<key>_limited``. With
+``plant.variants`` every controller runs on every variant, keyed ``<key>@<variant>``.
+
+Monte-Carlo samples are evaluated in chunks of ``scenario.mc_chunk``; each finished chunk is
+written atomically under ``DIR/chunks/`` with a fingerprint of everything it depends on, so an
+interrupted run resumes (``resume=True``) from the chunks already done, and a resume with a changed
+config recomputes instead of mixing results.
+
+Entry point: :func:`run_study`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import io
+from experiments.build import build_study, closed_loop, draw_samples, sim_params_for
+from experiments.config import resolve
+
+__all__ = ["run_study", "sample_stats"]
+
+_VERSION = "run-2"
+
+
+def sample_stats(metrics, plant) -> dict[str, np.ndarray]:
+    """Per-sample statistics (leading axis S) of rollout metrics, in display units."""
+    out_scale = np.array([c.scale for c in plant.outputs])
+    in_scale = np.array([c.scale for c in plant.inputs])
+    clip = np.asarray(metrics.clip_fraction, float)
+    if clip.ndim == 1:  # a scalar per sample: the same for every input
+        clip = np.repeat(clip[:, None], plant.m, axis=1)
+    return {
+        "rms_error": np.asarray(metrics.rms_error, float) * np.abs(out_scale),
+        "std_control": np.asarray(metrics.u_std, float) * np.abs(in_scale),
+        "max_rate": np.asarray(metrics.max_rate, float) * np.abs(in_scale),
+        "clipped_fraction": clip,
+        "diverged": np.asarray(metrics.diverged, bool),
+        "diverged_at": np.asarray(metrics.diverged_at, int),
+        "max_violation": np.asarray(metrics.max_violation, float),
+        "qp_failures": np.asarray(metrics.qp_failures, int),
+    }
+
+
+def _fingerprint(obj: Any) -> str:
+    text = json.dumps(io.to_jsonable(obj, "string"), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _check_precision(config) -> None:
+    active = "float64" if jax.config.jax_enable_x64 else "float32"
+    if active != config.precision:
+        raise ValueError(
+            f"precision: the config asks for {config.precision} but JAX runs in {active}; set it "
+            "once at the entry point (experiments.execution.use_precision(config.precision)) "
+            "before anything is built"
+        )
+
+
+class _Chunks:
+    """Atomically written, fingerprinted chunk results under ``out/chunks/`` (resumable)."""
+
+    def __init__(self, out: Path | None, resume: bool):
+        self.dir = None if out is None else out / "chunks"
+        self.resume = resume
+
+    def path(self, name: str, i: int) -> Path | None:
+        return None if self.dir is None else self.dir / f"{name.replace('@', '_at_')}-{i:05d}.npz"
+
+    def load(self, name: str, i: int, fp: str):
+        p = self.path(name, i)
+        if not (self.resume and p is not None and p.is_file()):
+            return None
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                if str(z["_fingerprint"]) != fp:
+                    return None
+                return {k: z[k] for k in z.files if k != "_fingerprint"}
+        except (OSError, ValueError, KeyError):
+            return None  # unreadable: recompute
+
+    def save(self, name: str, i: int, fp: str, arrays: dict) -> None:
+        p = self.path(name, i)
+        if p is None:
+            return
+        import io as _pyio
+
+        buf = _pyio.BytesIO()
+        np.savez(buf, _fingerprint=np.asarray(fp), **arrays)
+        io.write_bytes(p, buf.getvalue())
+
+
+def _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar):
+    from experiments.execution import batched_rollout
+
+    plant = study.plant
+    loop = closed_loop(plant, b.ctrl, scn, study.steps, "metrics")
+    base = sim_params_for(plant, scn, study.theta_nom, limited)
+    axes = jax.tree_util.tree_map(lambda _: None, base)._replace(
+        theta=jax.tree_util.tree_map(lambda _: 0, base.theta)
+    )
+    f = batched_rollout(loop.rollout, (axes, None, None, 0), exe["shard"])
+    S, C = keys.shape[0], scn.mc_chunk
+    parts = []
+    ref = jnp.asarray(study.reference)
+    for i, s0 in enumerate(range(0, S, C)):
+        got = chunks.load(name, i, fp)
+        if got is None:
+            idx = np.arange(s0, s0 + C) % S  # pad the last chunk (one compiled shape)
+            sim_c = base._replace(theta=jax.tree_util.tree_map(lambda a, ix=idx: a[ix], thetas))
+            met = f(sim_c, b.params, ref, keys[idx]).metrics
+            n_real = min(C, S - s0)
+            got = {k: v[:n_real] for k, v in sample_stats(met, plant).items()}
+            chunks.save(name, i, fp, got)
+        parts.append(got)
+        bar.update(1)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def run_study(
+    config,
+    out_dir=None,
+    samples: int | None = None,
+    seed: int | None = None,
+    progress: bool = True,
+    resume: bool = False,
+) -> dict:
+    """Run the study; write its report to ``out_dir`` (None: nothing written). Returns the
+    report dictionary (``metrics.json``'s content). ``samples``/``seed`` default to the config's.
+    """
+    from tqdm.auto import tqdm
+
+    from experiments import report as rep
+    from experiments.execution import start
+    from experiments.findings import evaluate_findings
+
+    t_start = time.perf_counter()
+    exe = start(config.execution)
+    _check_precision(config)
+    out = None if out_dir is None else Path(out_dir)
+    scn = config.scenario
+    S = scn.samples if samples is None else int(samples)
+    seed = config.seed if seed is None else int(seed)
+    mc = S > 1
+    variants = list(config.plant.variants) or [None]
+    k_theta, k_noise = jax.random.split(jax.random.PRNGKey(seed))
+    nominal_key = jax.random.fold_in(k_noise, 0)
+    chunks = _Chunks(out, resume)
+    skip = ("output", "execution", "name", "description")
+    relevant = {k: d for k, d in resolve(config).items() if k not in skip}
+    results: dict[str, dict] = {}
+    trajectories: dict[str, dict] = {}
+    drawn_by_variant: dict[str, dict] = {}
+    compile_times: dict[str, float] = {}
+    info: dict[str, Any] = {}
+    studies = {v: build_study(config, v) for v in variants}
+    jobs = []
+    for v, study in studies.items():
+        suffix = "" if v is None else f"@{v}"
+        for key, b in study.controllers.items():
+            jobs.append((key + suffix, v, key, b, key in scn.actuator.apply_to))
+            if key in scn.actuator.limited_copies:
+                jobs.append((f"{key}_limited{suffix}", v, key, b, True))
+            if b.info:
+                info[key + suffix] = b.info
+    n_chunks = math.ceil(S / scn.mc_chunk) if mc else 0
+    bar = tqdm(total=len(jobs) * (1 + n_chunks), desc=config.name, disable=not progress, unit="batch")
+    mc_data = {}
+    if mc:
+        from tuning.uncertainty import noise_keys
+
+        keys = noise_keys(k_noise, S)
+        for v in variants:
+            drawn_samples, drawn = draw_samples(config, S, k_theta, v)
+            mc_data[v] = (drawn_samples.theta, drawn)
+            drawn_by_variant[v or ""] = drawn
+    for name, v, key, b, limited in jobs:
+        study = studies[v]
+        plant = study.plant
+        loop = closed_loop(plant, b.ctrl, scn, study.steps, "full")
+        t0 = time.perf_counter()
+        sim = sim_params_for(plant, scn, study.theta_nom, limited)
+        res = jax.jit(loop.rollout)(sim, b.params, jnp.asarray(study.reference), nominal_key)
+        jax.block_until_ready(res)
+        compile_times[name] = time.perf_counter() - t0
+        bar.update(1)
+        tr = res.trajectory
+        trajectories[name] = {"y": np.asarray(tr.y), "u": np.asarray(tr.u), "r": np.asarray(tr.r)}
+        nominal = sample_stats(jax.tree_util.tree_map(lambda a: a[None], res.metrics), plant)
+        if not mc:
+            results[name] = {"samples": nominal}
+            continue
+        thetas, _ = mc_data[v]
+        fp = _fingerprint({"v": _VERSION, "config": relevant, "S": S, "seed": seed, "name": name})
+        st = _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar)
+        results[name] = {"samples": st, "nominal": nominal}
+    bar.close()
+    plant0 = studies[variants[0]].plant
+    findings = {}
+    for v in variants:
+        stats = {}
+        for n, r in results.items():
+            base, _, var = n.partition("@")
+            if (var or None) == v:
+                stats[base] = r["samples"]
+        suffix = "" if v is None else f"@{v}"
+        f = evaluate_findings(config.findings, studies[v].plant, stats)
+        findings.update({k + suffix: val for k, val in f.items()})
+    wall = time.perf_counter() - t_start
+    steps = studies[variants[0]].steps
+    report = rep.study_report(
+        config, plant0, results, findings, info, compile_times, wall, S, seed, steps
+    )
+    report["execution"] = exe
+    analysis = {}
+    for v, study in studies.items():
+        if study.plant.analysis is not None:
+            analysis[v or "nominal"] = study.plant.analysis()
+    if analysis:
+        report["plant_analysis"] = analysis
+    if exe["process_id"] != 0 or out is None:
+        return report
+    rep.write_study(out, config, report, results, trajectories, studies, drawn_by_variant, mc)
+    rep.print_summary(report, out)
+    return report
