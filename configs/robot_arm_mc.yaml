@@ -25,7 +25,7 @@ scenario:
   Ts: 0.01               # sample time [s]
   duration: 8.0          # simulated time [s] (800 samples)
   substeps: 4            # RK4 substeps per sample for the true (continuous) arm
-  q0_deg: [0.0, 0.0]     # initial joint angles [deg], arm at rest
+  initial_output: [0.0, 0.0]     # initial joint angles [deg], arm at rest
   reference:
     # per joint: [time_s, angle_deg] waypoints; steps of tens of degrees on both joints, at
     # different times so the coupling between the joints shows.
@@ -34,20 +34,20 @@ scenario:
       - [[0.0, 0.0], [1.0, -40.0], [3.5, 20.0], [6.0, 0.0]]     # joint 2
     interpolation: step  # step: jump at each waypoint; linear: ramp between waypoints
     smoothing: 0.2       # first-order smoothing time constant of the reference [s]
-  torque_disturbance:
+  disturbance:
     std: [5.0, 2.0]      # stationary std of the torque disturbance per joint [N m]
     pole: 0.9            # colouring filter w+ = pole w + sqrt(1 - pole^2) std e; 0 = white
-  measurement_noise_deg: [0.05, 0.05]   # white noise std on the measured angles [deg]
+  measurement_noise: [0.05, 0.05]   # white noise std on the measured angles [deg]
   samples: 256           # Monte-Carlo samples of the uncertain arm below
   divergence:            # a rollout leaving these bounds (or non-finite) counts as diverged
-    max_abs_q_rad: 6.283 # [rad]
-    max_abs_tau: 10000.0 # [N m]
+    x_bound: [6.283, 6.283, 10000.0, 10000.0] # |q| [rad], |qdot| [rad/s]
+    u_bound: 10000.0 # [N m]
   io_delay: 1            # computation delay of the loop [samples]: tau computed at t acts from t+1
   actuator:              # limits at the plant input of the predictive controllers (as in the paper)
     rate_limit: [15.0, 15.0]     # |tau(t) - tau(t-1)| [N m per sample] (at 10 the clipped
                                  # unconstrained NPGMV diverges, the constrained one does not)
-    amplitude_limit: null        # |tau| [N m]
     apply_to: [npgmv, npgmv_constrained]
+    limited_copies: [pd]         # also run the PD with these limits, as pd_limited
     inform_controller: true      # predictive controllers are told the limited torque (anti-windup)
   mc_chunk: 64           # Monte-Carlo samples per batched call
 
@@ -82,8 +82,6 @@ controllers:
     kd: [20.0, 10.0]     # [N m s / rad]
     derivative: error    # differentiate e = r - q (or: measurement)
     derivative_filter: 0.0   # derivative filter time constant [s]; 0 = raw difference
-    rate_limit: null     # the PD's own output limits: none, as in the paper (the study also runs
-    amplitude_limit: null    # it with scenario.actuator limits, as pd_rate_limited)
 
   npgmv:                 # unconstrained NPGMV (the plant input is still rate limited: scenario.actuator)
     type: npgmv
@@ -106,7 +104,7 @@ controllers:
       lambda: 0.1        # move weights Lambda on Δtau: scalar, or one per move (14 here)
     noise:               # Kalman filter noise model; null = the scenario's values
       process_std: null          # [N m]
-      measurement_std_deg: null  # [deg]
+      measurement_std: null  # [deg]
     limits: {}           # no limits in the optimisation: unconstrained
     qp: {iters: 30, tol: 1.0e-8}
     solver: auto         # auto | special | cholesky | newton
@@ -127,7 +125,7 @@ controllers:
       pid_form: auto
       control: {F0: [0.0, 0.0], scale: 1.0, dynamic: null}
       lambda: 0.1
-    noise: {process_std: null, measurement_std_deg: null}
+    noise: {process_std: null, measurement_std: null}
     limits:
       u_min: null        # torque [N m]
       u_max: null

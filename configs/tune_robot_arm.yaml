@@ -82,7 +82,7 @@ scenario:
   Ts: 0.01               # sample time [s]
   duration: 3.0          # simulated time [s] (300 samples)
   substeps: 4            # RK4 substeps per sample for the true (continuous) arm
-  q0_deg: [0.0, 0.0]     # initial joint angles [deg], arm at rest
+  initial_output: [0.0, 0.0]     # initial joint angles [deg], arm at rest
   reference:
     # robot_arm.yaml's steps (tens of degrees on both joints, at different times), 1 s apart
     waypoints:
@@ -90,18 +90,17 @@ scenario:
       - [[0.0, 0.0], [0.5, -40.0], [1.5, 20.0], [2.5, 0.0]]     # joint 2
     interpolation: step
     smoothing: 0.2       # first-order smoothing time constant of the reference [s]
-  torque_disturbance:
+  disturbance:
     std: [5.0, 2.0]      # stationary std of the torque disturbance per joint [N m]
     pole: 0.9
-  measurement_noise_deg: [0.05, 0.05]
+  measurement_noise: [0.05, 0.05]
   samples: 32            # used by `npgmv run best.yaml` (the tune uses search.n_train/n_heldout)
   divergence:
-    max_abs_q_rad: 6.283
-    max_abs_tau: 10000.0
+    x_bound: [6.283, 6.283, 10000.0, 10000.0]
+    u_bound: 10000.0
   io_delay: 1            # tau computed at t acts from t+1
   actuator:              # torque rate limits at the plant input of the predictive controllers
     rate_limit: [20.0, 20.0]
-    amplitude_limit: null
     apply_to: [npgmv, npgmv_constrained]
     inform_controller: true
   mc_chunk: 32
@@ -134,8 +133,6 @@ controllers:             # robot_arm.yaml's controllers; only `npgmv` is tuned (
     kd: [20.0, 10.0]
     derivative: error
     derivative_filter: 0.0
-    rate_limit: null
-    amplitude_limit: null
 
   npgmv:                 # the start of the search: robot_arm.yaml's unconstrained NPGMV
     type: npgmv
@@ -155,7 +152,7 @@ controllers:             # robot_arm.yaml's controllers; only `npgmv` is tuned (
       pid_form: auto
       control: {F0: [0.0, 0.0], scale: 1.0, dynamic: null}
       lambda: 0.1
-    noise: {process_std: null, measurement_std_deg: null}
+    noise: {process_std: null, measurement_std: null}
     limits: {}
     qp: {iters: 30, tol: 1.0e-8}
     solver: auto
@@ -176,7 +173,7 @@ controllers:             # robot_arm.yaml's controllers; only `npgmv` is tuned (
       pid_form: auto
       control: {F0: [0.0, 0.0], scale: 1.0, dynamic: null}
       lambda: 0.1
-    noise: {process_std: null, measurement_std_deg: null}
+    noise: {process_std: null, measurement_std: null}
     limits:
       du_min: [-20.0, -20.0]
       du_max: [20.0, 20.0]

@@ -108,11 +108,7 @@ def to_model(channels, values, spread: bool = False) -> np.ndarray:
 
 def numeric_params(params: Mapping) -> dict:
     """The numeric parameters (the ones ``theta`` and the uncertainty act on)."""
-    return {
-        k: v
-        for k, v in params.items()
-        if not (isinstance(v, (bool, str)) or v is None)
-    }
+    return {k: v for k, v in params.items() if not (isinstance(v, (bool, str)) or v is None)}
 
 
 def theta_of(plant, params: Mapping, dtype=None) -> Any:
@@ -179,7 +175,12 @@ def _pid_entries(weights, r: int):
         return None
     entries = broadcast(entries, r)
     return tuple(
-        np.array([broadcast(getattr(e, f) if f != "td" else (e.td,), r)[j] for j, e in enumerate(entries)])
+        np.array(
+            [
+                broadcast(getattr(e, f) if f != "td" else (e.td,), r)[j]
+                for j, e in enumerate(entries)
+            ]
+        )
         for f in ("kp", "ki", "kd", "td")
     )
 
@@ -209,7 +210,9 @@ def control_weighting_of(control, m: int) -> ControlWeighting:
     F0 = np.asarray(broadcast(control.F0, m), float) * control.scale
     if control.dynamic is None:
         return control_weighting_static(F0, m=m)
-    dyn = broadcast(control.dynamic if isinstance(control.dynamic, tuple) else (control.dynamic,), m)
+    dyn = broadcast(
+        control.dynamic if isinstance(control.dynamic, tuple) else (control.dynamic,), m
+    )
     parts = []
     for j, tf in enumerate(dyn):
         num = control.scale * np.asarray(tf.num, float)
@@ -293,7 +296,11 @@ def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
     else:
         Pc = error_weighting_of(w, Ts, r)
         Fc = control_weighting_of(w.control, m)
-    sched = ccfg.scheduling if isinstance(ccfg.scheduling, str) else ("iterate", ccfg.scheduling.iterate)
+    sched = (
+        ccfg.scheduling
+        if isinstance(ccfg.scheduling, str)
+        else ("iterate", ccfg.scheduling.iterate)
+    )
     ctrl = make_npgmv(
         model,
         horizon=ccfg.horizon,
@@ -356,9 +363,7 @@ def weights_to_config(ccfg_data: dict, *, gains=None, F0=None, lam=None) -> dict
         w["control"]["F0"] = np.asarray(F0, float).tolist()
     if lam is not None:
         lam = np.asarray(lam, float)
-        w["lambda"] = (
-            float(lam.flat[0]) if np.all(lam == lam.flat[0]) else lam.tolist()
-        )
+        w["lambda"] = float(lam.flat[0]) if np.all(lam == lam.flat[0]) else lam.tolist()
     return data
 
 
@@ -422,14 +427,18 @@ def draw_samples(config: StudyConfig, n: int, key, variant: str | None = None):
 
     plant = plant_of(config, variant)
     dt = jnp.zeros(()).dtype
-    nominal = {k: jnp.asarray(v, dt) for k, v in numeric_params(_params_of(config, variant)).items()}
+    nominal = {
+        k: jnp.asarray(v, dt) for k, v in numeric_params(_params_of(config, variant)).items()
+    }
     spec = dict(config.plant.uncertainty)
     if spec:
         drawn = sample_params(nominal, spec, key, n, supports_of_model(config.plant.spec.params))
     else:
         drawn = {k: jnp.broadcast_to(v, (n, *v.shape)) for k, v in nominal.items()}
     theta = jax.vmap(plant.theta)(drawn)
-    return MonteCarloSamples(theta, noise_keys(key, n)), {k: np.asarray(v) for k, v in drawn.items()}
+    return MonteCarloSamples(theta, noise_keys(key, n)), {
+        k: np.asarray(v) for k, v in drawn.items()
+    }
 
 
 # ---------------------------------------------------------------------------------------------

@@ -554,7 +554,9 @@ def study_figures(out, config, report, results, trajectories, studies, mc) -> No
             formats=fmt,
             dpi=dpi,
         )
-        pred = {k: u for k, u in us.items() if getattr(study.controllers.get(k), "type", "") == "npgmv"}
+        pred = {
+            k: u for k, u in us.items() if getattr(study.controllers.get(k), "type", "") == "npgmv"
+        }
         if pred:
             plot_zoom(
                 t,

@@ -83,7 +83,9 @@ def _periodic(cfg, Ts, n_rows, r):
     out = np.zeros((n_rows, r))
     for j in range(r):
         phase = math.radians(ph[j])
-        out[:, j] = off[j] + ramp * amp[j] * (np.sin(2 * math.pi * t / per[j] + phase) - math.sin(phase))
+        out[:, j] = off[j] + ramp * amp[j] * (
+            np.sin(2 * math.pi * t / per[j] + phase) - math.sin(phase)
+        )
     return out
 
 

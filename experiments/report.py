@@ -29,9 +29,18 @@ def columns_of(plant) -> list[tuple[str, str, int, str]]:
     """``(column, statistic, channel index, label)`` of a study table for ``plant``."""
     cols = []
     for j, c in enumerate(plant.outputs):
-        cols.append((f"rms_error_{c.name}_{_unit_token(c.shown_unit)}", "rms_error", j, f"RMS err {c.label}"))
+        cols.append(
+            (
+                f"rms_error_{c.name}_{_unit_token(c.shown_unit)}",
+                "rms_error",
+                j,
+                f"RMS err {c.label}",
+            )
+        )
     for j, c in enumerate(plant.inputs):
-        cols.append((f"std_{c.name}_{_unit_token(c.shown_unit)}", "std_control", j, f"std {c.label}"))
+        cols.append(
+            (f"std_{c.name}_{_unit_token(c.shown_unit)}", "std_control", j, f"std {c.label}")
+        )
     return cols
 
 
@@ -59,7 +68,9 @@ def summary(st: dict, plant, mc: bool) -> dict:
                 c.name: _pct(good[:, j] if good.size else np.array([])) for j, c in enumerate(chans)
             }
     clip = st["clipped_fraction"].reshape(ok.size, -1)
-    out["clipped_fraction"] = {c.name: float(np.mean(clip[:, j])) for j, c in enumerate(plant.inputs)}
+    out["clipped_fraction"] = {
+        c.name: float(np.mean(clip[:, j])) for j, c in enumerate(plant.inputs)
+    }
     out["max_violation"] = float(np.max(st["max_violation"]))
     out["qp_failures"] = int(np.sum(st["qp_failures"]))
     return out
@@ -71,7 +82,9 @@ def _reference(plant):
     return REFERENCE_TABLES.get(plant.name)
 
 
-def study_report(config, plant, results, findings, info, compile_times, wall, S, seed, steps) -> dict:
+def study_report(
+    config, plant, results, findings, info, compile_times, wall, S, seed, steps
+) -> dict:
     """The report dictionary (``metrics.json`` plus the table rows and Markdown)."""
     mc = S > 1
     summaries = {}
@@ -92,7 +105,9 @@ def study_report(config, plant, results, findings, info, compile_times, wall, S,
             if div >= 1.0:
                 md[label] = "diverged"
             elif mc:
-                p = s[f"{stat}_percentiles"][plant.outputs[j].name if stat == "rms_error" else plant.inputs[j].name]
+                p = s[f"{stat}_percentiles"][
+                    plant.outputs[j].name if stat == "rms_error" else plant.inputs[j].name
+                ]
                 md[label] = f"{p['mean']:.2f} ± {p['std']:.2f}"
             else:
                 md[label] = f"{s[stat][j]:.2f}"
@@ -106,7 +121,9 @@ def study_report(config, plant, results, findings, info, compile_times, wall, S,
             vals = ref["rows"].get(base, (None,) * len(ref["columns"]))
             for label, v in zip(ref["columns"], vals, strict=True):
                 row[f"paper {label}"] = v
-            md["paper (same columns)"] = ", ".join(f"{v:.2f}" for v in vals) if vals[0] is not None else ""
+            md["paper (same columns)"] = (
+                ", ".join(f"{v:.2f}" for v in vals) if vals[0] is not None else ""
+            )
         rows.append(row)
         md_rows.append(md)
     report = {
@@ -142,7 +159,9 @@ def _findings_md(findings: dict, mc: bool) -> str:
     lines = []
     for f in findings.values():
         frac = f" in {100 * f['fraction_held']:.0f} % of {f['n_samples']} samples" if mc else ""
-        lines.append(f"- {f['statement']}: **{'held' if f['held'] else 'not held'}**{frac} ({f['evidence']})")
+        lines.append(
+            f"- {f['statement']}: **{'held' if f['held'] else 'not held'}**{frac} ({f['evidence']})"
+        )
     return "\n".join(lines) or "(no finding set for this plant)"
 
 
@@ -169,7 +188,10 @@ def _samples_rows(results, drawn_by_variant, plant):
 def write_study(out: Path, config, report, results, trajectories, studies, drawn_by_variant, mc):
     """Write ``metrics.json``, ``table.csv``, ``table.md``, ``samples.csv``, trajectories, figures."""
     plant = next(iter(studies.values())).plant
-    io.write_json(out / "metrics.json", {k: v for k, v in report.items() if k not in ("table_rows", "table_markdown")})
+    io.write_json(
+        out / "metrics.json",
+        {k: v for k, v in report.items() if k not in ("table_rows", "table_markdown")},
+    )
     io.write_csv(out / "table.csv", report["table_rows"])
     ref = report.get("reference_table")
     ref_text = f" The last column is {ref['source']}." if ref else ""

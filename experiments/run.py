@@ -180,7 +180,9 @@ def run_study(
             if b.info:
                 info[key + suffix] = b.info
     n_chunks = math.ceil(S / scn.mc_chunk) if mc else 0
-    bar = tqdm(total=len(jobs) * (1 + n_chunks), desc=config.name, disable=not progress, unit="batch")
+    bar = tqdm(
+        total=len(jobs) * (1 + n_chunks), desc=config.name, disable=not progress, unit="batch"
+    )
     mc_data = {}
     if mc:
         from tuning.uncertainty import noise_keys
@@ -190,7 +192,7 @@ def run_study(
             drawn_samples, drawn = draw_samples(config, S, k_theta, v)
             mc_data[v] = (drawn_samples.theta, drawn)
             drawn_by_variant[v or ""] = drawn
-    for name, v, key, b, limited in jobs:
+    for name, v, _key, b, limited in jobs:
         study = studies[v]
         plant = study.plant
         loop = closed_loop(plant, b.ctrl, scn, study.steps, "full")

@@ -48,6 +48,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import io
+from experiments.build import (
+    Weights,
+    build_controller,
+    closed_loop,
+    sim_params_for,
+    theta_of,
+)
 from experiments.config import (
     ConfigError,
     Problem,
@@ -55,19 +62,11 @@ from experiments.config import (
     SweepConfig,
     apply_overrides,
     parse_path,
+    plant_of,
     resolve,
 )
-from experiments.robot_arm import (
-    _loop_for,
-    _sim_for,
-    _uncertainty_spec,
-    arm_theta,
-    build_npgmv,
-    build_pd,
-    reference_signal,
-)
+from experiments.reference import reference_signal
 from experiments.tune import (
-    Weights,
     _sha,
     candidate_summary,
     draw_samples,
@@ -80,9 +79,12 @@ from tuning.uncertainty import MonteCarloSamples, noise_keys
 
 __all__ = ["Group", "build_groups", "evaluated_controllers", "grid_points", "run_sweep"]
 
-M = 2
-_VERSION = "sweep-1"
-TRACED = {"npgmv": ("weights",), "pd": ("kp", "kd", "derivative_filter")}
+_VERSION = "sweep-2"
+TRACED = {
+    "npgmv": ("weights",),
+    "pd": ("kp", "ki", "kd", "derivative_filter"),
+    "pid": ("kp", "ki", "kd", "derivative_filter"),
+}
 """Controller fields whose values are traced (stacked and vmapped), by controller type."""
 
 
@@ -128,8 +130,7 @@ def _samples_for(cfg: RunConfig) -> MonteCarloSamples:
     S = cfg.scenario.samples
     if S > 1:
         return draw_samples(cfg, S)
-    theta_nom = arm_theta(cfg.plant.params)
-    _, nom = _uncertainty_spec(cfg.plant, theta_nom)
+    nom = theta_of(plant_of(cfg), cfg.plant.params)
     theta = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], nom)
     return MonteCarloSamples(theta, noise_keys(jax.random.PRNGKey(cfg.seed), 1))
 
@@ -145,7 +146,7 @@ class Group:
     points: list[int] = field(default_factory=list)  # point indices
     member: list[int] = field(default_factory=list)  # per point: index into ``traced``
     traced: list[Any] = field(default_factory=list)  # unique traced parameter pytrees
-    build: tuple | None = None  # (loop, sim, ref, merge, samples) of the first point
+    build: tuple | None = None  # (loop, sim, ref, merge, samples, plant) of the first point
     hashes: dict = field(default_factory=dict)  # traced-parameter hash -> index into ``traced``
 
 
@@ -161,7 +162,8 @@ def build_groups(configs: list[RunConfig], controllers: list[str]) -> list[Group
     for i, cfg in enumerate(configs):
         data = resolve(cfg)
         scn = cfg.scenario
-        theta_nom = arm_theta(cfg.plant.params)
+        plant = plant_of(cfg)
+        theta_nom = theta_of(plant, cfg.plant.params)
         for key in controllers:
             ccfg = cfg.controllers[key]
             cdata = {
@@ -177,29 +179,28 @@ def build_groups(configs: list[RunConfig], controllers: list[str]) -> list[Group
                 "dtype": dtype,
                 "version": _VERSION,
             }
-            if ccfg.type == "npgmv":
-                ctrl, params, info = build_npgmv(ccfg, scn, theta_nom)
-                static["relative_degree"] = info["relative_degree"]
+            b = build_controller(key, ccfg, scn, plant, theta_nom)
+            ctrl, params = b.ctrl, b.params
+            if b.type == "npgmv":
+                static["relative_degree"] = b.info["relative_degree"]
                 traced = Weights(params.Pc, params.Fc, params.lam)
             else:
-                ctrl, params = build_pd(ccfg, scn)
                 traced = params
             gkey = _sha({"key": key, "static": static, "structure": _structure(traced)})
             g = groups.get(gkey)
             if g is None:
                 g = groups[gkey] = Group(len(groups), key, static, gkey)
-                steps = int(round(scn.duration / scn.Ts))
-                ref = reference_signal(scn, steps + getattr(ctrl, "preview_length", 1) + 1)
-                _, theta_true = _uncertainty_spec(cfg.plant, theta_nom)
-                loop = _loop_for(ctrl, scn, steps, "metrics", scn.actuator.inform_controller)
-                sim = _sim_for(scn, theta_true, limited)
-                if ccfg.type == "npgmv":
+                steps = scn.steps
+                ref = reference_signal(scn, plant, steps + getattr(ctrl, "preview_length", 1) + 1)
+                loop = closed_loop(plant, ctrl, scn, steps, "metrics")
+                sim = sim_params_for(plant, scn, theta_nom, limited)
+                if b.type == "npgmv":
                     merge = (lambda base: lambda w: base._replace(Pc=w.Pc, Fc=w.Fc, lam=w.lam))(
                         params
                     )
                 else:
                     merge = lambda p: p
-                g.build = (loop, sim, ref, merge, _samples_for(cfg))
+                g.build = (loop, sim, ref, merge, _samples_for(cfg), plant)
             h = _sha(jax.tree_util.tree_map(np.asarray, traced))
             if h not in g.hashes:
                 g.hashes[h] = len(g.traced)
@@ -236,7 +237,9 @@ def _value_key(v) -> str:
 def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool = True) -> dict:
     """Run ``npgmv sweep`` (see the module docstring); returns the metrics dictionary."""
     t_start = time.perf_counter()
-    jax.config.update("jax_enable_x64", config.precision == "float64")  # as run_study
+    from experiments.run import _check_precision
+
+    _check_precision(config)
     out = Path(out_dir)
     points = grid_points(config)
     paths = list(config.grid)
@@ -254,8 +257,11 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
     per_row: dict[tuple[int, str], dict] = {}
     group_info = []
     for g in groups:
-        loop, sim, ref, merge, samples = g.build
-        evaluate, counter = make_evaluate(loop, sim, ref, merge, cache_key="sweep-rollout:" + g.key)
+        loop, sim, ref, merge, samples, plant = g.build
+        scale = np.array([abs(c.scale) for c in plant.outputs])
+        evaluate, counter = make_evaluate(
+            loop, sim, ref, merge, cache_key="sweep-rollout:" + g.key, out_scale=scale
+        )
         traces0 = counter["traces"]
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *g.traced)
         C = len(g.traced)
@@ -272,7 +278,7 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
         )
         res["cost"] = rollout_cost(res, terms)
         wall = time.perf_counter() - t0
-        summaries = [candidate_summary(res, c, ocfg) for c in range(C)]
+        summaries = [candidate_summary(res, c, ocfg, plant.m) for c in range(C)]
         for i, c in zip(g.points, g.member, strict=True):
             per_row[(i, g.controller)] = {"group": g.id, **summaries[c]}
         group_info.append(
@@ -307,9 +313,9 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
                     "frac_diverged": s["n_diverged"] / s["n_samples"],
                 }
             )
-            for k in ("rms_error_deg", "u_std", "max_rate"):
-                for j in range(M):
-                    row[f"mean_{k}[{j}]"] = s[f"mean_{k}"][j]
+            for k in ("rms_error", "u_std", "max_rate"):
+                for j, v in enumerate(s[f"mean_{k}"]):
+                    row[f"mean_{k}[{j}]"] = v
             row["mean_cost"] = s["mean_cost"]
             rows.append(row)
     io.write_csv(out / "results.csv", rows)
@@ -418,8 +424,12 @@ def _figures(out: Path, config: SweepConfig, points, rows, controllers) -> None:
             formats=fmt,
             dpi=dpi,
         )
-    track = np.array([sum(r[f"mean_rms_error_deg[{j}]"] for j in range(M)) for r in rows])
-    effort = np.array([sum(r[f"mean_u_std[{j}]"] for j in range(M)) for r in rows])
+
+    def total(r, stat):
+        return sum(v for k, v in r.items() if k.startswith(f"mean_{stat}["))
+
+    track = np.array([total(r, "rms_error") for r in rows])
+    effort = np.array([total(r, "u_std") for r in rows])
     labels = [
         (f"{r['controller']} " if len(controllers) > 1 else "")
         + ", ".join(f"{_short(p)}={points[r['point']][p]}" for p in paths)
@@ -430,8 +440,8 @@ def _figures(out: Path, config: SweepConfig, points, rows, controllers) -> None:
         effort,
         labels,
         out / "pareto.png",
-        xlabel="tracking: sum of RMS errors [deg] (mean, non-diverged samples)",
-        ylabel="effort: sum of torque std [N m] (mean, non-diverged samples)",
+        xlabel="tracking: sum of RMS errors, display units (mean, non-diverged samples)",
+        ylabel="effort: sum of control std, display units (mean, non-diverged samples)",
         formats=fmt,
         dpi=dpi,
     )

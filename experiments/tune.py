@@ -29,8 +29,10 @@ config's ``seed``; the first ``n_train`` rank and refine, the others are only ev
 
 Per rollout cost (``search.objective.terms``)::
 
-    cost = tracking * sum_j RMS(r_j - q_j) [deg] + effort * sum_j std(tau_j) [N m]
-           + rate * sum_j max|Δtau_j| + violation * max constraint violation
+    cost = tracking * sum_j RMS(r_j - y_j) + effort * sum_j std(u_j)
+           + rate * sum_j max|Δu_j| + violation * max constraint violation
+
+(in the plant's display units: degrees and N m for the arm)
 
 and per candidate the robust objective over samples (``mean``, ``mean_std`` = mean + kappa std,
 ``cvar`` = mean of the worst ``alpha`` fraction, ``worst``), a diverged sample costing
@@ -83,6 +85,14 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from experiments import io
+from experiments.build import (
+    _pid_entries,
+    build_study,
+    closed_loop,
+    pid_form_of,
+    sim_params_for,
+)
+from experiments.build import draw_samples as _draw
 from experiments.config import (
     ConfigError,
     GridCandidates,
@@ -92,20 +102,10 @@ from experiments.config import (
     resolve,
     validate_config,
 )
-from experiments.robot_arm import (
-    _loop_for,
-    _pid_entries_per_joint,
-    _sim_for,
-    _uncertainty_spec,
-    arm_theta,
-    build_npgmv,
-    pid_form_of,
-    reference_signal,
-)
 from npgmv_jax.model import ControlWeighting, ErrorWeighting
 from tuning.objectives import robust_objective
 from tuning.search import rank_candidates, run_search, write_results_csv
-from tuning.uncertainty import MonteCarloSamples, make_samples, noise_keys, split_samples
+from tuning.uncertainty import MonteCarloSamples, split_samples
 
 __all__ = [
     "Candidate",
@@ -131,7 +131,6 @@ __all__ = [
     "weights_config",
 ]
 
-M = 2  # joints
 _VERSION = "tune-1"
 _TUNE_ONLY = ("tune", "search", "refine")
 GAIN_AXES = ("kp", "ki", "kd")
@@ -163,6 +162,7 @@ class TuneProblem:
 
     config: TuneConfig
     key: str  # the tuned controller's key
+    plant: Any  # npgmv_jax.plants.Plant
     ctrl: Any  # the NPGMV Controller (static options)
     base_params: Any  # NPGMVParams of the config's weights
     info: dict  # build_npgmv's derived choices (delay used, relative degree, F0)
@@ -181,12 +181,22 @@ class TuneProblem:
     static_key: str  # cache key of the compiled rollouts
     counters: dict = field(default_factory=dict)
 
+    @property
+    def m(self) -> int:
+        """Number of channels (inputs = outputs for the PID-derived weights)."""
+        return self.plant.m
+
+    @property
+    def out_scale(self) -> np.ndarray:
+        """Display scale of each output (RMS errors are reported in display units)."""
+        return np.array([abs(c.scale) for c in self.plant.outputs])
+
 
 # ---------------------------------------------------------------------------------------------
 # Small helpers
 
 
-def _chan(v, m: int = M) -> np.ndarray:
+def _chan(v, m: int) -> np.ndarray:
     return np.broadcast_to(np.asarray(v, float), (m,)).copy()
 
 
@@ -229,10 +239,10 @@ def objective_spec(ocfg) -> tuple[str, dict, float]:
     return kind, opts, float(ocfg.diverged_penalty)
 
 
-def _metrics_dict(met) -> dict:
-    """Rollout metrics as a flat dict (RMS error in degrees)."""
+def _metrics_dict(met, out_scale) -> dict:
+    """Rollout metrics as a flat dict (RMS error in the outputs' display units)."""
     return {
-        "rms_error_deg": jnp.degrees(met.rms_error),
+        "rms_error": met.rms_error * jnp.asarray(out_scale, met.rms_error.dtype),
         "u_std": met.u_std,
         "max_rate": met.max_rate,
         "max_violation": met.max_violation,
@@ -246,7 +256,7 @@ def rollout_cost(res: Mapping[str, Any], terms) -> Any:
     """Per-rollout cost (..., ) from metrics (..., 2): see the module docstring. Works on NumPy
     and traced arrays; non-finite where the rollout diverged (penalised by the objective)."""
     xp = jnp if any(isinstance(v, jax.Array) for v in res.values()) else np
-    cost = terms.tracking * xp.sum(res["rms_error_deg"], axis=-1)
+    cost = terms.tracking * xp.sum(res["rms_error"], axis=-1)
     if terms.effort:
         cost = cost + terms.effort * xp.sum(res["u_std"], axis=-1)
     if terms.rate:
@@ -269,15 +279,9 @@ def _objective_values(costs, diverged, ocfg) -> tuple[np.ndarray, np.ndarray]:
 
 
 def draw_samples(config, n: int) -> MonteCarloSamples:
-    """``n`` Monte-Carlo samples of the true arm (``plant.uncertainty``) and noise keys, from the
+    """``n`` Monte-Carlo samples of the true plant (``plant.uncertainty``) and noise keys, from the
     config's seed (the same config always gives the same samples)."""
-    theta_nom = arm_theta(config.plant.params)
-    spec, nom_true = _uncertainty_spec(config.plant, theta_nom)
-    key = jax.random.PRNGKey(config.seed)
-    if spec:
-        return make_samples(nom_true, spec, key, n)
-    thetas = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), nom_true)
-    return MonteCarloSamples(thetas, noise_keys(key, n))
+    return _draw(config, n, jax.random.PRNGKey(config.seed))[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,7 +303,9 @@ def _cached(key: str, make: Callable[[dict], Callable]) -> tuple[Callable, dict]
     return hit
 
 
-def make_evaluate(loop, sim, ref, merge: Callable[[Any], Any], cache_key: str | None = None):
+def make_evaluate(
+    loop, sim, ref, merge: Callable[[Any], Any], cache_key: str | None = None, out_scale=None
+):
     """``evaluate(traced_batch, samples) -> {metric: (C, S, ...)}``: one jitted
     ``vmap(candidates) o vmap(samples)`` of ``loop.rollout`` with ``merge(traced) -> ctrl params``.
 
@@ -308,6 +314,8 @@ def make_evaluate(loop, sim, ref, merge: Callable[[Any], Any], cache_key: str | 
     calls; the key must determine ``loop``, ``sim``, ``ref`` and ``merge`` completely.
     """
 
+    scale = np.ones(np.shape(ref)[-1]) if out_scale is None else np.asarray(out_scale)
+
     def make(counter):
         ref_j = jnp.asarray(ref)
 
@@ -315,7 +323,7 @@ def make_evaluate(loop, sim, ref, merge: Callable[[Any], Any], cache_key: str | 
             counter["traces"] += 1
             params = merge(traced)
             met = loop.rollout(sim._replace(theta=theta), params, ref_j, key).metrics
-            return _metrics_dict(met)
+            return _metrics_dict(met, scale)
 
         f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, None, None)))
         return lambda batch, samples: f(batch, samples.theta, samples.noise_key)
@@ -348,6 +356,7 @@ def evaluate_weights(
         problem.ref,
         _merge_weights(problem.base_params),
         problem.static_key,
+        problem.out_scale,
     )
     C = jax.tree_util.tree_leaves(weights)[0].shape[0]
     cs = C if chunk_size is None else min(int(chunk_size), C)
@@ -396,11 +405,10 @@ def apply_scales(w: Weights, scales: Mapping[str, Any], auto_f0: bool) -> Weight
     return Weights(Pc, Fc, lam)
 
 
-def _effective_gains(wcfg, auto_f0: bool) -> dict[str, np.ndarray]:
-    """Per-joint PID gains as ``npgmv run`` reads them from ``weights.error`` (a scalar gain
-    applies to every joint; a list gives one gain per joint)."""
-    del auto_f0  # both paths read the gains the same way
-    kp, ki, kd, td = _pid_entries_per_joint(wcfg)
+def _effective_gains(wcfg, r: int) -> dict[str, np.ndarray]:
+    """Per-output PID gains as ``npgmv run`` reads them from ``weights.error`` (a scalar gain
+    applies to every output; a list gives one gain per output)."""
+    kp, ki, kd, td = _pid_entries(wcfg, r)
     return {"kp": kp, "ki": ki, "kd": kd, "td": td}
 
 
@@ -410,8 +418,9 @@ def weights_config(
     """The tuned controller's ``weights`` mapping (plain data for YAML) realising ``cand`` with
     the further scales ``extra`` (refinement): per-joint error entries, ``F0`` and ``lambda``."""
     ccfg = problem.config.controllers[problem.key]
+    M = problem.m
     wd = copy.deepcopy(resolve(problem.config)["controllers"][problem.key]["weights"])
-    extra = {k: _chan(np.asarray(v, float)) for k, v in (extra or {}).items()}
+    extra = {k: _chan(np.asarray(v, float), M) for k, v in (extra or {}).items()}
     s = {k: np.asarray(cand.scales[k], float) * extra.get(k, 1.0) for k in SCALE_KEYS}
     e, c, lsc = s["error"], s["control"], s["lambda"]
     g = cand.gains
@@ -440,7 +449,7 @@ def weights_config(
             raise ValueError(f"weights_config: F0: auto has one scale, got per-joint {c.tolist()}")
         ctl["scale"] = float(ctl["scale"] * c[0])
     else:
-        f0 = _chan(ccfg.weights.control.F0)
+        f0 = _chan(ccfg.weights.control.F0, M)
         ctl["F0"] = [float(f0[j] * c[j]) for j in range(M)]
         dyn = ctl.get("dynamic")
         if dyn is not None:
@@ -449,13 +458,15 @@ def weights_config(
                 {"num": [float(x * c[j]) for x in d["num"]], "den": [float(x) for x in d["den"]]}
                 for j, d in enumerate(dyn)
             ]
-    lam = _lambda_array(ccfg.weights.lam, ctrl_nv(problem.base_params)) * lsc[None, :]
+    lam = _lambda_array(ccfg.weights.lam, ctrl_nv(problem.base_params), M) * lsc[None, :]
     wd["lambda"] = [[float(x) for x in row] for row in lam]
     return wd
 
 
-def _lambda_array(lam_cfg, nv: int) -> np.ndarray:
+def _lambda_array(lam_cfg, nv: int, M: int) -> np.ndarray:
     """``Lambda`` (nv, m) in float64 from the config value, broadcast as ``npgmv run`` does."""
+    if isinstance(lam_cfg, tuple) and any(isinstance(x, tuple) for x in lam_cfg):
+        return np.stack([np.broadcast_to(np.asarray(x, float), (M,)) for x in lam_cfg])
     lam = np.asarray(lam_cfg, float)
     if lam.ndim == 0:
         return np.full((nv, M), float(lam))
@@ -488,16 +499,16 @@ def best_run_config(
 # Candidates
 
 
-def _axis_rows(config: TuneConfig) -> tuple[list[dict[str, np.ndarray]], str]:
+def _axis_rows(config: TuneConfig, M: int) -> tuple[list[dict[str, np.ndarray]], str]:
     cands = config.search.candidates
     if isinstance(cands, GridCandidates):
         axes = list(cands.axes)
-        vals = [[_chan(v) for v in cands.axes[a]] for a in axes]
+        vals = [[_chan(v, M) for v in cands.axes[a]] for a in axes]
         return [dict(zip(axes, combo, strict=True)) for combo in itertools.product(*vals)], "grid"
     rows: list[dict[str, np.ndarray]] = [{} for _ in range(cands.n)]
     for axis, rng in cands.axes.items():
-        per_joint = isinstance(rng.low, tuple) or isinstance(rng.high, tuple)
-        lo, hi = _chan(rng.low), _chan(rng.high)
+        per_joint = len(rng.low) > 1 or len(rng.high) > 1
+        lo, hi = _chan(rng.low, M), _chan(rng.high, M)
         gen = np.random.default_rng([int(config.seed), zlib.crc32(axis.encode())])
         u = gen.random((cands.n, M if per_joint else 1))
         u = np.broadcast_to(u, (cands.n, M))
@@ -524,7 +535,7 @@ def _label(row: Mapping[str, np.ndarray]) -> str:
     return " ".join(f"{short[a]}={_fmt(v)}" for a, v in row.items()) or "start"
 
 
-def _check_axes(config: TuneConfig, auto_f0: bool, base_params) -> None:
+def _check_axes(config: TuneConfig, auto_f0: bool, base_params, M: int) -> None:
     """Candidate axes that cannot change anything, or that the config cannot express."""
     key = config.tune
     cands = config.search.candidates
@@ -540,10 +551,10 @@ def _check_axes(config: TuneConfig, auto_f0: bool, base_params) -> None:
             )
         if auto_f0:
             if isinstance(cands, GridCandidates):
-                per_joint = any(not np.all(_chan(v) == _chan(v)[0]) for v in axes["f0_scale"])
+                per_joint = any(not np.all(_chan(v, M) == _chan(v, M)[0]) for v in axes["f0_scale"])
             else:
                 rng = axes["f0_scale"]
-                per_joint = isinstance(rng.low, tuple) or isinstance(rng.high, tuple)
+                per_joint = len(rng.low) > 1 or len(rng.high) > 1
             if per_joint:
                 raise _problem(
                     where.format("f0_scale"),
@@ -587,6 +598,7 @@ class _PIDSetup:
     control_scale: float
     dtype: Any
     explicit_form: str = "absolute"  # Pc = K, or (1 - z^-1) K for pid_form "velocity" (explicit F0)
+    m: int = 1  # channels
 
     def weights(self, gains):
         """``PIDWeighting`` (auto) or ``ErrorWeighting`` (explicit F0) of one candidate."""
@@ -615,19 +627,18 @@ class _PIDSetup:
         )
 
 
-def _pid_setup(ccfg, scn, theta_nom, info, auto_f0, nv, cands, dtype) -> _PIDSetup:
+def _pid_setup(ccfg, scn, plant, theta_nom, info, auto_f0, nv, cands, dtype) -> _PIDSetup:
     E0, form = None, None
     if auto_f0:
-        from npgmv_jax.plants.arm import arm_model
         from npgmv_jax.transforms import expose_through_term
         from tuning.pid import nominal_through_term
 
-        model = arm_model(scn.Ts, ccfg.discretisation)
+        model = plant.controller_model(scn.Ts, info["discretisation"]).model
         d = int(info["relative_degree"])
         if d:
             model = expose_through_term(model, d, theta_nom)
         E0 = nominal_through_term(model, theta_nom)
-        form = pid_form_of(ccfg, auto_f0=True)
+        form = pid_form_of(ccfg.weights, True)
     ki = np.stack([c.gains["ki"] for c in cands])
     kd = np.stack([c.gains["kd"] for c in cands])
     return _PIDSetup(
@@ -642,7 +653,8 @@ def _pid_setup(ccfg, scn, theta_nom, info, auto_f0, nv, cands, dtype) -> _PIDSet
         bool(np.any(kd != 0)),
         float(ccfg.weights.control.scale),
         dtype,
-        pid_form_of(ccfg, auto_f0=False),
+        pid_form_of(ccfg.weights, False),
+        plant.m,
     )
 
 
@@ -654,6 +666,7 @@ def _gain_basis(setup: _PIDSetup, td: np.ndarray) -> GainBasis:
     Ap = Cp = None
     absolute = False
     for f in fields:
+        M = setup.m
         unit = {g: np.zeros(M) for g in ("kp", "ki", "kd")}
         unit[f] = np.ones(M)
         w = setup.weights(PIDGains(unit["kp"], unit["ki"], unit["kd"], np.asarray(td, float)))
@@ -732,23 +745,26 @@ def build_problem(config: TuneConfig) -> TuneProblem:
     key = config.tune
     ccfg = config.controllers[key]
     scn = config.scenario
-    theta_nom = arm_theta(config.plant.params)
-    ctrl, base_params, info = build_npgmv(ccfg, scn, theta_nom)
-    auto_f0 = isinstance(ccfg.weights.control.F0, str)
-    _check_axes(config, auto_f0, base_params)
-    steps = int(round(scn.duration / scn.Ts))
-    ref = reference_signal(scn, steps + ctrl.preview_length + 1)
+    study = build_study(config, keys=[key])
+    plant, theta_nom = study.plant, study.theta_nom
+    b = study.controllers[key]
+    ctrl, base_params, info = b.ctrl, b.params, b.info
+    M = plant.m
+    auto_f0 = ccfg.weights.control.F0 == "auto"
+    _check_axes(config, auto_f0, base_params, M)
+    steps = study.steps
+    ref = study.reference
     limited = key in scn.actuator.apply_to
-    loop = _loop_for(ctrl, scn, steps, "metrics", scn.actuator.inform_controller)
-    spec, theta_true = _uncertainty_spec(config.plant, theta_nom)
-    sim = _sim_for(scn, theta_true, limited)
+    loop = closed_loop(plant, ctrl, scn, steps, "metrics")
+    theta_true = theta_nom
+    sim = sim_params_for(plant, scn, theta_true, limited)
 
     # candidates: the config's weights first, then the declared family. A PID error weighting
     # is carried as gains (the error scale folded into them), anything else as scales.
     err = ccfg.weights.error
     is_pid = all(hasattr(e, "kp") for e in (err if isinstance(err, tuple) else (err,)))
-    rows, source = _axis_rows(config)
-    base_gains = _effective_gains(ccfg.weights, auto_f0) if is_pid else None
+    rows, source = _axis_rows(config, M)
+    base_gains = _effective_gains(ccfg.weights, plant.r) if is_pid else None
     ones = {k: np.ones(M) for k in SCALE_KEYS}
     cands = [Candidate("start", "start", base_gains, dict(ones))]
     for row in rows:
@@ -769,7 +785,8 @@ def build_problem(config: TuneConfig) -> TuneProblem:
     dt = base_params.lam.dtype
     setup = basis = None
     if is_pid:
-        setup = _pid_setup(ccfg, scn, theta_nom, info, auto_f0, ctrl_nv(base_params), cands, dt)
+        nv = ctrl_nv(base_params)
+        setup = _pid_setup(ccfg, scn, plant, theta_nom, info, auto_f0, nv, cands, dt)
         basis = _gain_basis(setup, base_gains["td"])
     weights = _candidate_weights(setup, base_params, auto_f0, cands)
 
@@ -804,6 +821,7 @@ def build_problem(config: TuneConfig) -> TuneProblem:
     return TuneProblem(
         config,
         key,
+        plant,
         ctrl,
         base_params,
         info,
@@ -848,6 +866,7 @@ def search(
             problem.ref,
             _merge_weights(problem.base_params),
             problem.static_key,
+            problem.out_scale,
         )
         problem.counters["search"] = counter
     cs = problem.config.search.chunk_size if chunk_size is None else chunk_size
@@ -894,7 +913,7 @@ def stability_screen(problem: TuneProblem, chunk: int = 16) -> dict[str, np.ndar
     def make(counter):
         def one(w):
             counter["traces"] += 1
-            return linearise_closed_loop(loop, merge(w), theta)
+            return linearise_closed_loop(loop, merge(w), theta, x_plant=problem.sim.x_init)
 
         return jax.jit(jax.vmap(one))
 
@@ -1003,12 +1022,12 @@ def make_losses(problem: TuneProblem, index: int) -> tuple[Callable, Callable | 
         met = jax.vmap(lambda th, k: loop.rollout(sim._replace(theta=th), p, ref, k).metrics)(
             samples.theta, samples.noise_key
         )
-        res = _metrics_dict(met)
+        res = _metrics_dict(met, problem.out_scale)
         cost = rollout_cost(res, terms)
         return robust_objective(cost, res["diverged"], kind, penalty=penalty, **opts).value
 
     params0 = {
-        k: (jnp.ones((), dt) if (k == "control" and problem.auto_f0) else jnp.ones(M, dt))
+        k: (jnp.ones((), dt) if (k == "control" and problem.auto_f0) else jnp.ones(problem.m, dt))
         for k in refine_keys(problem, index)
     }
     train, heldout = problem.train, problem.heldout
@@ -1090,12 +1109,12 @@ def _refine_one(problem: TuneProblem, index: int, path: Path | None, resume: boo
 # The command
 
 
-def candidate_summary(res: Mapping[str, np.ndarray], i: int, ocfg) -> dict:
+def candidate_summary(res: Mapping[str, np.ndarray], i: int, ocfg, M: int) -> dict:
     """Objective and mean metrics of candidate row ``i`` of an evaluation."""
     value, n_div = _objective_values(res["cost"][i : i + 1], res["diverged"][i : i + 1], ocfg)
     ok = ~np.asarray(res["diverged"][i], bool)
     out = {"objective": float(value[0]), "n_diverged": int(n_div[0]), "n_samples": int(ok.size)}
-    for k in ("rms_error_deg", "u_std", "max_rate"):
+    for k in ("rms_error", "u_std", "max_rate"):
         a = np.asarray(res[k][i], float)
         out[f"mean_{k}"] = a[ok].mean(axis=0).tolist() if ok.any() else [math.nan] * M
     out["mean_cost"] = float(np.asarray(res["cost"][i])[ok].mean()) if ok.any() else math.nan
@@ -1110,7 +1129,9 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     ``refine/``). Returns the metrics dictionary.
     """
     t_start = time.perf_counter()
-    jax.config.update("jax_enable_x64", config.precision == "float64")  # as run_study
+    from experiments.run import _check_precision
+
+    _check_precision(config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -1138,7 +1159,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
         diverged_key="diverged",
         penalty=penalty,
         candidates=desc,
-        summary_keys=("rms_error_deg", "u_std", "max_rate", "cost"),
+        summary_keys=("rms_error", "u_std", "max_rate", "cost"),
         **opts,
     )
     order = [r["index"] for r in rows]
@@ -1218,8 +1239,10 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     summary = {}
     for i, n in enumerate(names):
         summary[n] = {
-            "train": candidate_summary(rep_train, i, ocfg),
-            "heldout": candidate_summary(rep_ho, i, ocfg) if rep_ho is not None else None,
+            "train": candidate_summary(rep_train, i, ocfg, problem.m),
+            "heldout": candidate_summary(rep_ho, i, ocfg, problem.m)
+            if rep_ho is not None
+            else None,
         }
     # the final choice: lowest train objective (never the held-out one)
     final = min(names[1:], key=lambda n: (summary[n]["train"]["objective"], names.index(n)))
@@ -1273,6 +1296,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
         ),
     )
     io.write_yaml(out / "best.yaml", resolve(best_cfg))
+    wcfg = resolve(best_cfg)["controllers"][problem.key]["weights"]  # as validated (normalised)
     from experiments.config import load_config
 
     load_config(out / "best.yaml", kind="run")  # what `npgmv run` will read
@@ -1374,6 +1398,7 @@ def _figures(out: Path, config, problem: TuneProblem, rows, refined, ref_k: int)
     fmt = [f for f in config.output.formats if f != "png"]
     dpi = config.output.dpi
     C = len(problem.candidates)
+    M = problem.m
     by_idx = {r["index"]: r for r in rows}
     scores = np.array([by_idx[i]["objective"] for i in range(C)])
     labels = [f"{i}: {problem.candidates[i].label}" for i in range(C)]
@@ -1387,7 +1412,7 @@ def _figures(out: Path, config, problem: TuneProblem, rows, refined, ref_k: int)
         dpi=dpi,
     )
     track = np.array(
-        [sum(by_idx[i].get(f"mean_rms_error_deg[{j}]", np.nan) for j in range(M)) for i in range(C)]
+        [sum(by_idx[i].get(f"mean_rms_error[{j}]", np.nan) for j in range(M)) for i in range(C)]
     )
     effort = np.array(
         [sum(by_idx[i].get(f"mean_u_std[{j}]", np.nan) for j in range(M)) for i in range(C)]
@@ -1397,8 +1422,12 @@ def _figures(out: Path, config, problem: TuneProblem, rows, refined, ref_k: int)
         effort,
         [str(i) for i in range(C)],
         out / "pareto.png",
-        xlabel="tracking: sum of RMS errors [deg] (mean, non-diverged samples)",
-        ylabel="effort: sum of torque std [N m] (mean, non-diverged samples)",
+        xlabel="tracking: sum of RMS errors ["
+        + ", ".join(c.shown_unit for c in problem.plant.outputs)
+        + "] (mean, non-diverged samples)",
+        ylabel="effort: sum of control std ["
+        + ", ".join(c.shown_unit for c in problem.plant.inputs)
+        + "] (mean, non-diverged samples)",
         formats=fmt,
         dpi=dpi,
     )

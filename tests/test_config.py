@@ -30,20 +30,20 @@ from experiments.config import (
     load_config,
     load_yaml,
     parse_path,
-    per_channel,
+    broadcast,
     resolve,
     validate_config,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-SHIPPED = ["robot_arm.yaml", "robot_arm_mc.yaml"]
+SHIPPED = sorted(p.name for p in CONFIGS.glob("*.yaml"))
 
 
 @pytest.fixture
 def base() -> dict:
     """The default study as plain data (fresh copy per test)."""
-    data = yaml.safe_load((CONFIGS / "robot_arm.yaml").read_text())
+    data = yaml.safe_load((CONFIGS / "robot_arm_smooth.yaml").read_text())
     # the tests below were written for a horizon of 10 with a move every sample
     for key in ("npgmv", "npgmv_constrained"):
         data["controllers"][key]["horizon"] = 10
@@ -67,43 +67,45 @@ def bad(data, message, kind="run") -> ConfigError:
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_configs_load_and_round_trip(name):
-    config = load_config(CONFIGS / name)
-    assert isinstance(config, RunConfig)
-    assert set(config.controllers) == {"pd", "npgmv", "npgmv_constrained"}
-    assert config.scenario.Ts == 0.01 and 6.0 <= config.scenario.duration <= 10.0
-    npgmv, constrained = config.controllers["npgmv"], config.controllers["npgmv_constrained"]
-    assert isinstance(npgmv, NPGMVConfig) and not npgmv.limits.active
-    assert constrained.limits.active and per_channel(constrained.limits.du_max) == (15.0, 15.0)
-    assert (npgmv.horizon, npgmv.delay, npgmv.beta) == (40, 1, 1)
+    config = load_config(CONFIGS / name, kind="auto")
+    assert config.kind == yaml.safe_load((CONFIGS / name).read_text()).get("kind", "run")
     # resolve -> validate gives the same (frozen) config back, and plain YAML-able data
     data = resolve(config)
-    assert validate_config(data) == config
-    assert validate_config(yaml.safe_load(yaml.safe_dump(data))) == config
+    assert validate_config(data, config.kind) == config
+    assert validate_config(yaml.safe_load(yaml.safe_dump(data)), config.kind) == config
+
+
+def test_the_arm_study_config():
+    config = load_config(CONFIGS / "robot_arm_smooth.yaml")
+    assert isinstance(config, RunConfig)
+    assert set(config.controllers) == {"pd", "npgmv", "npgmv_constrained"}
+    npgmv, constrained = config.controllers["npgmv"], config.controllers["npgmv_constrained"]
+    assert isinstance(npgmv, NPGMVConfig) and not npgmv.limits.active
+    assert constrained.limits.active and broadcast(constrained.limits.du_max, 2) == (15.0, 15.0)
+    assert (npgmv.horizon, npgmv.delay, npgmv.beta) == (40, 1, 1)
 
 
 def test_mc_config_has_uncertainty():
     config = load_config(CONFIGS / "robot_arm_mc.yaml")
     assert config.scenario.samples == 256
     unc = config.plant.uncertainty
-    assert {k: unc[k].frac for k in ("m1", "me", "I1", "Ie")} == dict.fromkeys(
+    assert {k: unc[k]["frac"] for k in ("m1", "me", "I1", "Ie")} == dict.fromkeys(
         ("m1", "me", "I1", "Ie"), 0.2
     )
-    assert (unc["d1"].low, unc["d1"].high) == (0.0, 2.0)
+    assert (unc["d1"]["low"], unc["d1"]["high"]) == (0.0, 2.0)
 
 
 def test_defaults_are_filled_and_config_is_frozen(base):
-    minimal = {
-        "plant": {"params": base["plant"]["params"]},
-        "controllers": {"c": {"type": "npgmv"}},
-    }
+    minimal = {"plant": {"kind": "two_link_arm"}, "controllers": {"c": {"type": "npgmv"}}}
     config = validate_config(minimal)
     data = resolve(config)
     assert data["scenario"]["Ts"] == 0.01 and data["controllers"]["c"]["horizon"] == 10
-    assert data["controllers"]["c"]["limits"]["du_max"] == math.inf
-    assert isinstance(config.controllers["c"].weights.error, PIDWeight)
+    assert data["controllers"]["c"]["limits"]["du_max"] == [math.inf]
+    assert data["plant"]["params"] == base["plant"]["params"]  # Slotine & Li's data by default
+    assert isinstance(config.controllers["c"].weights.error, TFWeight)
     with pytest.raises(ValidationError):
         config.seed = 3
-    assert per_channel(2.0) == (2.0, 2.0) and per_channel((1.0,)) == (1.0, 1.0)
+    assert broadcast(2.0, 2) == (2.0, 2.0) and broadcast((1.0,), 2) == (1.0, 1.0)
 
 
 # --- one message per problem ---------------------------------------------------------------
@@ -132,13 +134,15 @@ def test_out_of_range(base):
     base["controllers"]["npgmv"]["beta"] = 2
     bad(base, "controllers.npgmv.beta: expected 0 or 1, got 2")
     base["controllers"]["npgmv"]["beta"] = 1
-    base["scenario"]["torque_disturbance"]["pole"] = 1.0
-    bad(base, "scenario.torque_disturbance.pole: expected float in [0, 1), got 1.0")
+    base["scenario"]["disturbance"]["pole"] = 1.0
+    bad(base, "scenario.disturbance.pole: expected float in [0, 1), got 1.0")
 
 
 def test_missing_field(base):
-    del base["plant"]["params"]["m1"]
-    bad(base, "plant.params.m1: field required")
+    base["plant"] = {"kind": "python"}
+    bad(base, "plant.factory: field required for kind: python")
+    base["plant"] = {"kind": "two_link_arm", "params": {"m1": -1.0}}
+    bad(base, "plant.params.m1: expected float > 0, got -1.0")
     del base["controllers"]["pd"]["type"]
     bad(base, "controllers.pd.type: field required")
 
@@ -151,7 +155,7 @@ def test_discriminated_paths_name_the_user_fields(base):
     err = bad(base, "controllers.npgmv.weights.error[1].num[1]: expected finite float, got 'x'")
     lines = str(err)
     assert "controllers.npgmv.scheduling.iterate: expected int >= 1, got 0" in lines
-    assert "controllers.lqr.type: expected one of 'pd', 'npgmv', got 'lqr'" in lines
+    assert "controllers.lqr.type: expected one of 'pid', 'pd', 'npgmv', got 'lqr'" in lines
     npgmv["weights"]["error"] = [{"kp": 1.0}, {"num": [1.0, -0.5], "den": [1.0, -1.0]}]
     npgmv["scheduling"] = {"iterate": 2}
     del base["controllers"]["lqr"]
@@ -164,7 +168,7 @@ def test_all_problems_reported_together_with_lines(tmp_path, base):
     base["scenario"]["Ts"] = "abc"
     base["controllers"]["npgmv"]["horizon"] = -3
     base["controllers"]["npgmv"]["foo"] = 1
-    del base["plant"]["params"]["m1"]
+    base["plant"]["params"]["m1"] = -1.0
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(base, sort_keys=False))
     with pytest.raises(ConfigError) as info:
@@ -175,7 +179,7 @@ def test_all_problems_reported_together_with_lines(tmp_path, base):
     assert len(lines) == 4 and all(line.startswith(f"{path}:") for line in lines)
     text = path.read_text().splitlines()
     for p in err.problems:  # each line number points at the offending (or enclosing) key
-        key = p.loc[-1] if p.path != "plant.params.m1" else "params"
+        key = p.loc[-1]
         assert text[p.line - 1].lstrip().startswith(f"{key}:"), (p, text[p.line - 1])
 
 
@@ -203,12 +207,12 @@ def test_lower_limit_above_upper(base):
     bad(base, "controllers.npgmv_constrained.limits.u_min: expected <= u_max (5), got 10.0")
     limits["u_min"], limits["u_max"] = None, ".inf"
     lim = validate_config(base).controllers["npgmv_constrained"].limits
-    assert lim.u_min == -math.inf and lim.u_max == math.inf
+    assert lim.u_min == (-math.inf,) and lim.u_max == (math.inf,)
 
 
 def test_per_joint_lengths_and_cross_field_checks(base):
     base["controllers"]["pd"]["kp"] = [1.0, 2.0, 3.0]
-    bad(base, "controllers.pd.kp: expected a scalar or 2 values (one per joint), got 3")
+    bad(base, "controllers.pd.kp: expected a scalar or 2 values (one per input: tau1, tau2), got 3")
     base["controllers"]["pd"]["kp"] = 200.0
     base["scenario"]["reference"]["waypoints"][1][3] = [60.0, 0.0]
     bad(base, "scenario.reference.waypoints[1][3][0]: expected time <= duration (8 s), got 60.0")
@@ -230,15 +234,25 @@ def test_per_joint_lengths_and_cross_field_checks(base):
 
 def test_uncertainty_specs(base):
     base["plant"]["uncertainty"] = {"zz": {"kind": "uniform", "low": 0.0, "high": 1.0}}
-    bad(base, "plant.uncertainty.zz: invalid key: expected an arm parameter: m1, l1")
+    bad(base, "plant.uncertainty.zz: invalid key: expected a numeric parameter of two_link_arm: m1")
     base["plant"]["uncertainty"] = {"me": {"kind": "unif"}}
-    bad(base, "plant.uncertainty.me.kind: expected one of 'uniform_frac', 'uniform'")
+    bad(base, "plant.uncertainty.me.kind: expected one of ['uniform_frac', 'uniform'")
     base["plant"]["uncertainty"] = {"I1": {"kind": "uniform", "low": -1.0, "high": 1.0}}
-    bad(base, "plant.uncertainty.I1.low: expected > 0 (I1 is positive), got -1")
+    bad(base, "plant.uncertainty.I1.low: expected a value > 0 (I1's support), got -1")
     base["plant"]["uncertainty"] = {"d1": {"kind": "uniform_frac", "frac": 0.2}}
     bad(base, "plant.uncertainty.d1: uniform_frac of a zero nominal value has no effect")
     base["plant"]["uncertainty"] = {"m1": {"kind": "uniform", "low": 2.0, "high": 1.0}}
-    bad(base, "plant.uncertainty.m1.high: expected >= low (2), got 1")
+    bad(base, "plant.uncertainty.m1.high: expected high > low, got low=2.0, high=1.0")
+    # the issue-12 reproducers: refused at check time now, with the sampler's own rules
+    base["plant"]["uncertainty"] = {"d1": {"kind": "uniform", "low": 1.0, "high": 1.0}}
+    bad(
+        base,
+        "plant.uncertainty.d1.high: expected high > low, got low=1.0, high=1.0 (use kind: fixed",
+    )
+    base["plant"]["uncertainty"] = {"me": {"kind": "normal", "std": 5.0}}
+    bad(base, "plant.uncertainty.me.kind: a normal distribution can leave me's support (> 0)")
+    base["plant"]["uncertainty"] = {"me": {"kind": "choice", "values": [1.5, 2.0], "probs": [1, 1]}}
+    assert validate_config(base).plant.uncertainty["me"]["probs"] == [1, 1]  # normalised when drawn
 
 
 def test_kind_mismatch_and_top_level(base):
@@ -400,21 +414,21 @@ def test_cli_missing_file_invalid_yaml_and_bad_override(tmp_path, capsys):
 
 
 def test_cli_missing_module_exits_1(monkeypatch, capsys, tmp_path):
-    monkeypatch.setitem(sys.modules, "experiments.robot_arm", None)
+    monkeypatch.setitem(sys.modules, "experiments.run", None)
     code, _, err = run_cli(
         ["run", str(CONFIGS / "robot_arm.yaml"), "--out", str(tmp_path / "o")], capsys
     )
-    assert code == 1 and "needs experiments.robot_arm, which is not available" in err
+    assert code == 1 and "needs experiments.run, which is not available" in err
     assert "Traceback" not in err and not (tmp_path / "o").exists()
 
 
 def test_cli_dispatches_validated_overrides(monkeypatch, capsys, tmp_path):
     calls = []
-    fake = types.ModuleType("experiments.robot_arm")
+    fake = types.ModuleType("experiments.run")
     fake.run_study = lambda config, out, samples, seed: calls.append(
         (config, Path(out), samples, seed)
     )
-    monkeypatch.setitem(sys.modules, "experiments.robot_arm", fake)
+    monkeypatch.setitem(sys.modules, "experiments.run", fake)
     out = tmp_path / "out"
     argv = [
         "run",

@@ -20,14 +20,7 @@ import yaml
 import experiments.sweep as sweep_mod
 from experiments.cli import main
 from experiments.config import ConfigError, apply_overrides, validate_config
-from experiments.robot_arm import (
-    _loop_for,
-    _sim_for,
-    _uncertainty_spec,
-    arm_theta,
-    build_npgmv,
-    reference_signal,
-)
+from experiments.build import build_study, closed_loop, sim_params_for
 from experiments.sweep import grid_points, run_sweep
 from experiments.tune import draw_samples, objective_spec, rollout_cost
 from tuning.objectives import robust_objective
@@ -83,19 +76,17 @@ def test_point_equals_direct_simulation(swept):
     }
     cfg = apply_overrides(config.base(), grid_points(config)[i])
     scn = cfg.scenario
-    theta = arm_theta(cfg.plant.params)
-    ctrl, params, _ = build_npgmv(cfg.controllers["npgmv"], scn, theta)
-    steps = int(round(scn.duration / scn.Ts))
-    loop = _loop_for(ctrl, scn, steps, "metrics", scn.actuator.inform_controller)
-    _, nom = _uncertainty_spec(cfg.plant, theta)
-    sim = _sim_for(scn, nom, True)
-    ref = jnp.asarray(reference_signal(scn, steps + ctrl.preview_length + 1))
+    study = build_study(cfg, keys=["npgmv"])
+    ctrl, params = study.controllers["npgmv"].ctrl, study.controllers["npgmv"].params
+    loop = closed_loop(study.plant, ctrl, scn, study.steps, "metrics")
+    sim = sim_params_for(study.plant, scn, study.theta_nom, True)
+    ref = jnp.asarray(study.reference)
     smp = draw_samples(cfg, scn.samples)
     f = jax.jit(lambda th, k: loop.rollout(sim._replace(theta=th), params, ref, k).metrics)
-    res = {"rms_error_deg": [], "u_std": [], "max_rate": [], "diverged": []}
+    res = {"rms_error": [], "u_std": [], "max_rate": [], "diverged": []}
     for s in range(scn.samples):
         met = f(jax.tree_util.tree_map(lambda a, s=s: a[s], smp.theta), smp.noise_key[s])
-        res["rms_error_deg"].append(np.degrees(np.asarray(met.rms_error)))
+        res["rms_error"].append(np.degrees(np.asarray(met.rms_error)))
         res["u_std"].append(np.asarray(met.u_std))
         res["max_rate"].append(np.asarray(met.max_rate))
         res["diverged"].append(bool(met.diverged))

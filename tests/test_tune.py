@@ -23,7 +23,8 @@ import yaml
 from experiments import io
 from experiments.cli import main
 from experiments.config import apply_overrides, load_config, resolve, validate_config
-from experiments.robot_arm import arm_theta, build_npgmv
+from experiments.build import build_controller, theta_of
+from experiments.config import plant_of
 from experiments.tune import (
     Weights,
     best_run_config,
@@ -128,7 +129,7 @@ def test_batched_search_equals_looped(problem):
     res = search(problem, None, chunk_size=C, progress=False)
     ref, div = single_rollouts(problem, problem.train)
     for k_res, k_ref in (
-        ("rms_error_deg", "rms_error"),
+        ("rms_error", "rms_error"),
         ("u_std", "u_std"),
         ("max_rate", "max_rate"),
     ):
@@ -145,7 +146,7 @@ def test_chunked_equals_unchunked_and_resume(problem, tmp_path):
     C = len(problem.candidates)
     full = search(problem, None, chunk_size=C, progress=False)
     chunked = search(problem, tmp_path / "a", chunk_size=2, progress=False)
-    for k in ("rms_error_deg", "u_std", "max_rate", "cost"):
+    for k in ("rms_error", "u_std", "max_rate", "cost"):
         assert close(chunked[k], full[k], 1e-10), k
 
     from experiments.tune import _merge_weights, make_evaluate
@@ -176,7 +177,7 @@ def test_chunked_equals_unchunked_and_resume(problem, tmp_path):
     for k in chunked:
         np.testing.assert_array_equal(resumed[k], chunked[k])
     # a resume with a changed scenario is refused (the config is in the fingerprint's tag)
-    other = build_problem(apply_overrides(problem.config, {"scenario.measurement_noise_deg": 0.1}))
+    other = build_problem(apply_overrides(problem.config, {"scenario.measurement_noise": 0.1}))
     with pytest.raises(ValueError, match="changed: .*tag"):
         search(other, tmp_path / "b", True, chunk_size=2, progress=False)
 
@@ -257,7 +258,7 @@ def test_candidates_written_back_rebuild_the_same_weights(variant, tmp_path):
     data["search"]["candidates"] = {"kind": "random", "n": 1, "axes": axes}
     config = validate_config(data, "tune")
     problem = build_problem(config)
-    theta = arm_theta(config.plant.params)
+    theta = theta_of(plant_of(config), config.plant.params)
     gains = {"error"} if variant == "tf" else {"kp", "ki", "kd"}
     for i, cand in enumerate(problem.candidates):
         keys = refine_keys(problem, i)
@@ -270,7 +271,10 @@ def test_candidates_written_back_rebuild_the_same_weights(variant, tmp_path):
         io.write_yaml(path, resolve(run))
         loaded = load_config(path, kind="run")
         assert loaded == run
-        _, params, info = build_npgmv(loaded.controllers["npgmv"], loaded.scenario, theta)
+        b = build_controller(
+            "npgmv", loaded.controllers["npgmv"], loaded.scenario, plant_of(loaded), theta
+        )
+        params, info = b.params, b.info
         assert info["delay_used"] == problem.info["delay_used"]
         assert_same_weights(Weights(params.Pc, params.Fc, params.lam), want)
     # the start candidate is the config's own weighting, as `npgmv run` builds it
@@ -352,8 +356,6 @@ def test_single_pid_entry_with_per_joint_gains_builds_per_joint_pc(pid_form):
     (not joint 1's for both), as an independent transfer function ``kp + ki Ts/(1 - z^-1) +
     kd (1 - z^-1)/(Ts + td (1 - z^-1))`` evaluated on the unit circle (rel. 1e-9), times
     ``(1 - z^-1)`` for ``pid_form: velocity``; the tune start candidate is the same weighting."""
-    from npgmv_jax.plants.arm import arm_nominal
-
     data = tiny_data()
     w = data["controllers"]["npgmv"]["weights"]
     kp, ki, kd, td = [150.0, 80.0], [5.0, 2.0], [5.0, 2.0], 0.02
@@ -365,7 +367,8 @@ def test_single_pid_entry_with_per_joint_gains_builds_per_joint_pc(pid_form):
     config = validate_config(data, "tune")
     ccfg = config.controllers["npgmv"]
     Ts = config.scenario.Ts
-    _, params, _ = build_npgmv(ccfg, config.scenario, arm_nominal())
+    theta = theta_of(plant_of(config), config.plant.params)
+    params = build_controller("npgmv", ccfg, config.scenario, plant_of(config), theta).params
     got = rational(*params.Pc, Z)  # (len(Z), 2, 2)
     zi = 1.0 / Z
     for j in range(2):

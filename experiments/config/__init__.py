@@ -101,7 +101,11 @@ __all__ = [
     "validate_config",
 ]
 
-_CLASSES: dict[str, type[StudyConfig]] = {"run": RunConfig, "tune": TuneConfig, "sweep": SweepConfig}
+_CLASSES: dict[str, type[StudyConfig]] = {
+    "run": RunConfig,
+    "tune": TuneConfig,
+    "sweep": SweepConfig,
+}
 _PLANTS: dict[str, Any] = {}
 
 
@@ -265,7 +269,9 @@ def apply_overrides_data(
     ctx = None
     if context is not None and not any(str(p).startswith("plant") for p in overrides):
         ctx = context
-    return _validate(cls, new, ctx if ctx is not None else _context(new, (context or {}).get("base_dir")))
+    return _validate(
+        cls, new, ctx if ctx is not None else _context(new, (context or {}).get("base_dir"))
+    )
 
 
 def apply_overrides(config: StudyConfig, overrides: Mapping[str, Any]) -> StudyConfig:

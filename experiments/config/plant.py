@@ -57,8 +57,9 @@ def _load_module(ref: str, base_dir: Path | None):
         return importlib.import_module(ref)
     except ModuleNotFoundError as e:
         raise PlantLookupError(
-            "factory", f"cannot import module {ref!r} ({e}); expected 'package.module:function' "
-            "importable from the working directory, or 'path/to/file.py:function'"
+            "factory",
+            f"cannot import module {ref!r} ({e}); expected 'package.module:function' "
+            "importable from the working directory, or 'path/to/file.py:function'",
         ) from None
     except Exception as e:
         raise PlantLookupError(
@@ -83,15 +84,14 @@ def _from_factory(factory: str, base_dir: Path | None) -> PlantSpec:
     fn = getattr(module, fn_name, None)
     if fn is None or not callable(fn):
         raise PlantLookupError(
-            "factory", f"module {mod_ref!r} has no function {fn_name!r}"
-            + ("" if fn is None else f" (it is a {type(fn).__name__})")
+            "factory",
+            f"module {mod_ref!r} has no function {fn_name!r}"
+            + ("" if fn is None else f" (it is a {type(fn).__name__})"),
         )
     try:
         spec = fn()
     except Exception as e:
-        raise PlantLookupError(
-            "factory", f"{factory} raised {type(e).__name__}: {e}"
-        ) from None
+        raise PlantLookupError("factory", f"{factory} raised {type(e).__name__}: {e}") from None
     if not isinstance(spec, PlantSpec):
         raise PlantLookupError(
             "factory",

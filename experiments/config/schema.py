@@ -241,7 +241,9 @@ class Scenario(Model):
     def _check(self):
         problems = []
         if self.duration < self.Ts:
-            problems.append(("duration", f"expected >= Ts ({num(self.Ts)}), got {show(self.duration)}"))
+            problems.append(
+                ("duration", f"expected >= Ts ({num(self.Ts)}), got {show(self.duration)}")
+            )
         field = "waypoints" if self.reference.kind == "waypoints" else "points"
         for j, i, t in self.reference.times():
             if t > self.duration:
@@ -382,8 +384,13 @@ class PIDConfig(Model):
         ins, outs = channels_of(info, "inputs"), channels_of(info, "outputs")
         if ins is not None and outs is not None and len(ins) != len(outs):
             raise cross(
-                [("type", f"a decentralised PID needs as many inputs as outputs, got "
-                  f"{len(ins)} inputs and {len(outs)} outputs")]
+                [
+                    (
+                        "type",
+                        f"a decentralised PID needs as many inputs as outputs, got "
+                        f"{len(ins)} inputs and {len(outs)} outputs",
+                    )
+                ]
             )
         return _limits_ordered(self, (("u", "u_min", "u_max"),))
 
@@ -491,7 +498,9 @@ class ControlWeight(Model):
 
     F0: F0Type = Field("auto", description="'auto' (PID-derived) or the constant weight per input")
     scale: PosFloat = Field(1.0, description="multiplier of F0 and F1")
-    dynamic: DynamicWeights = Field(None, description="F1(z^-1) per input (num[0] = 0); null = none")
+    dynamic: DynamicWeights = Field(
+        None, description="F1(z^-1) per input (num[0] = 0); null = none"
+    )
 
     @model_validator(mode="after")
     def _check(self):
@@ -499,9 +508,14 @@ class ControlWeight(Model):
         entries = self.dynamic if isinstance(self.dynamic, tuple) else (self.dynamic,)
         for i, tf in enumerate(entries):
             if tf is not None and tf.num[0] != 0:
-                where = f"dynamic[{i}].num[0]" if isinstance(self.dynamic, tuple) else "dynamic.num[0]"
+                where = (
+                    f"dynamic[{i}].num[0]" if isinstance(self.dynamic, tuple) else "dynamic.num[0]"
+                )
                 problems.append(
-                    (where, f"expected 0 (F1 must contain at least one unit delay), got {show(tf.num[0])}")
+                    (
+                        where,
+                        f"expected 0 (F1 must contain at least one unit delay), got {show(tf.num[0])}",
+                    )
                 )
         if problems:
             raise cross(problems)
@@ -576,7 +590,7 @@ class FilterNoise(Model):
 
 def _limits_ordered(obj, triples):
     problems = []
-    for sig, lo_name, hi_name in triples:
+    for _sig, lo_name, hi_name in triples:
         lo, hi = getattr(obj, lo_name), getattr(obj, hi_name)
         n = max(len(lo), len(hi))
         try:
@@ -639,6 +653,31 @@ Scheduling = Annotated[
 ]
 
 
+def _profile(v):
+    """A control profile ``[[interval_length, repetitions], ...]`` (paper §4.1) or null."""
+    if v is None:
+        return None
+    from npgmv_jax.profiles import validate_profile
+
+    if not isinstance(v, (list, tuple)):
+        raise expected("a list of [interval_length, repetitions] pairs, or null")
+    try:
+        return validate_profile(v, None, field="profile")
+    except ValueError as e:
+        where, _, msg = str(e).partition(": ")
+        rel = where[len("profile") :] if where.startswith("profile") else ""
+        raise PydanticCustomError(
+            "config_message", "{message}", {"message": msg, "relpath": rel}
+        ) from None
+
+
+ProfileType = Annotated[
+    tuple[tuple[int, int], ...] | None,
+    PlainValidator(_profile),
+    WithJsonSchema({"type": ["array", "null"]}),
+]
+
+
 def _delay(v):
     return "auto" if v == "auto" else "int"
 
@@ -658,9 +697,10 @@ class NPGMVConfig(Model):
         "auto", description="model delay k [samples]; 'auto' = the plant's delay + io_delay"
     )
     beta: choice(0, 1) = Field(1, description="0: absolute control, 1: incremental (Δu)")
-    profile: tuple[tuple[PosInt, PosInt], ...] | None = Field(
-        None, description="control profile [[length, reps], ...] covering N+1 samples; null = a "
-        "move every sample"
+    profile: ProfileType = Field(
+        None,
+        description="control profile [[length, reps], ...] covering N+1 samples; null = a "
+        "move every sample",
     )
     scheduling: Scheduling = Field(
         "previous",
@@ -771,7 +811,10 @@ class DistributedConfig(Model):
         problems = []
         if self.process_id >= self.num_processes:
             problems.append(
-                ("process_id", f"expected < num_processes ({self.num_processes}), got {self.process_id}")
+                (
+                    "process_id",
+                    f"expected < num_processes ({self.num_processes}), got {self.process_id}",
+                )
             )
         host, _, port = self.coordinator.rpartition(":")
         if not host or not port.isdigit():

@@ -49,9 +49,7 @@ AXES = {
 the error weighting ``Pc``, of the control weighting (``F0`` with its dynamic part) and of
 ``Lambda``."""
 
-AxisName = Annotated[
-    choice(*AXES), Field(description="a candidate axis")
-]
+AxisName = Annotated[choice(*AXES), Field(description="a candidate axis")]
 
 
 class AxisRange(Model):
@@ -166,7 +164,12 @@ class TuneConfig(StudyConfig):
         ctrl = self.controllers.get(self.tune)
         if ctrl is None:
             raise cross(
-                [("tune", f"expected one of the controllers ({', '.join(self.controllers)}), got {self.tune!r}")]
+                [
+                    (
+                        "tune",
+                        f"expected one of the controllers ({', '.join(self.controllers)}), got {self.tune!r}",
+                    )
+                ]
             )
         if not isinstance(ctrl, NPGMVConfig):
             raise cross(
@@ -179,7 +182,10 @@ class TuneConfig(StudyConfig):
         for axis in cands.axes:
             if axis in ("kp", "ki", "kd") and not is_pid:
                 problems.append(
-                    (f"search.candidates.axes.{axis}", f"needs a PID error weighting on controllers.{self.tune}")
+                    (
+                        f"search.candidates.axes.{axis}",
+                        f"needs a PID error weighting on controllers.{self.tune}",
+                    )
                 )
             names = channels_of(info, AXES[axis])
             if names is None:
@@ -192,7 +198,10 @@ class TuneConfig(StudyConfig):
                         f"[{i}]" if isinstance(cands, GridCandidates) else f".{('low', 'high')[i]}"
                     )
                     problems.append(
-                        (where, f"expected a scalar or {len(names)} values (one per {AXES[axis][:-1]}), got {len(v)}")
+                        (
+                            where,
+                            f"expected a scalar or {len(names)} values (one per {AXES[axis][:-1]}), got {len(v)}",
+                        )
                     )
         if problems:
             raise cross(problems)
@@ -206,9 +215,9 @@ class SweepConfig(StudyConfig):
     """``npgmv sweep``: re-run the study over a grid of field values (dotted paths)."""
 
     kind: _kind_type("sweep") = Field("sweep", description="must be 'sweep'")
-    grid: Annotated[dict[Str, Annotated[tuple[Any, ...], Field(min_length=1)]], Field(min_length=1)] = Field(
-        description="dotted field path (e.g. controllers.npgmv.horizon) -> list of values"
-    )
+    grid: Annotated[
+        dict[Str, Annotated[tuple[Any, ...], Field(min_length=1)]], Field(min_length=1)
+    ] = Field(description="dotted field path (e.g. controllers.npgmv.horizon) -> list of values")
     mode: choice("product", "zip") = Field("product", description="combine the paths' values")
     objective: ObjectiveConfig = Field(default_factory=ObjectiveConfig, description="objective")
     evaluate: tuple[Key, ...] | None = Field(
@@ -241,7 +250,9 @@ class SweepConfig(StudyConfig):
                 problems.append((where, str(e)))
                 continue
             if not loc or loc[0] in _SWEEP_ONLY:
-                problems.append((where, f"expected a path into the study (not {_SWEEP_ONLY}), got {path!r}"))
+                problems.append(
+                    (where, f"expected a path into the study (not {_SWEEP_ONLY}), got {path!r}")
+                )
                 continue
             for i, value in enumerate(values):
                 try:
@@ -255,10 +266,18 @@ class SweepConfig(StudyConfig):
         for i, key in enumerate(self.evaluate or ()):
             if key not in self.controllers:
                 problems.append(
-                    (f"evaluate[{i}]", f"expected one of the controllers ({', '.join(self.controllers)}), got {key!r}")
+                    (
+                        f"evaluate[{i}]",
+                        f"expected one of the controllers ({', '.join(self.controllers)}), got {key!r}",
+                    )
                 )
         if self.mode == "zip" and len(lengths) > 1:
-            problems.append(("grid", f"expected lists of equal length for mode: zip, got lengths {sorted(lengths)}"))
+            problems.append(
+                (
+                    "grid",
+                    f"expected lists of equal length for mode: zip, got lengths {sorted(lengths)}",
+                )
+            )
         if problems:
             raise cross(problems)
         return self

@@ -111,8 +111,14 @@ def _no_nan(v: float) -> float:
     return v
 
 
+_INF_WORDS = {"inf": math.inf, "+inf": math.inf, ".inf": math.inf, "-inf": -math.inf}
+_INF_WORDS["-.inf"] = -math.inf
+
+
 def _limit(default: float):
     def before(v):
+        if isinstance(v, str) and v.strip().lower() in _INF_WORDS:
+            return _INF_WORDS[v.strip().lower()]
         return default if v is None else v
 
     return Annotated[
