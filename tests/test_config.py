@@ -685,3 +685,13 @@ def test_log_axis_choice_for_ranking_sweep_and_refinement_plots(tmp_path):
     out = plots.plot_ranking([5.0, 4.8, 1000.0], ["a", "b", "c"], tmp_path / "rank.png")
     out += plots.plot_sweep([1, 2, 3], [5.0, 1000.0, 4.0], tmp_path / "sweep.png")
     assert all(is_png(p) for p in out)
+
+
+def test_generated_schema_reference_is_up_to_date():
+    """docs/config.md is generated from the models (``npgmv schema``), never written by hand."""
+    from experiments.config.docs import schema_markdown
+
+    text = schema_markdown()
+    assert (ROOT / "docs" / "config.md").read_text() == text, "run: npgmv schema > docs/config.md"
+    for field in ("`measurement_noise`", "`limited_copies`", "`relative_degree`", "`dpi`"):
+        assert field in text

@@ -34,7 +34,6 @@ from pydantic import ValidationError
 
 from .errors import ConfigError, Problem, format_path, parse_path, problems_from, show, with_lines
 from .loader import load_yaml
-from .plant import resolve_spec
 from .schema import (
     Actuator,
     ControlWeight,
@@ -114,9 +113,9 @@ def _build_plant(pc: PlantConfig, variant: str | None = None):
     params = dict(pc.params)
     if variant is not None:
         params.update(pc.variants[variant])
-    key = json.dumps([pc.kind, pc.factory, params], sort_keys=True, default=str)
+    spec = pc.spec
+    key = json.dumps([id(spec), pc.kind, pc.factory, params], sort_keys=True, default=str)
     if key not in _PLANTS:
-        spec = resolve_spec(pc.kind, pc.factory, None)
         _PLANTS[key] = spec.build(spec.params.model_validate(params))
     return _PLANTS[key]
 

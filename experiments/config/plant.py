@@ -30,15 +30,24 @@ class PlantLookupError(ValueError):
         super().__init__(f"plant.{field}: {message}")
 
 
+def _is_file_ref(ref: str) -> bool:
+    return ref.endswith(".py") or "/" in ref or "\\" in ref
+
+
+def _file_of(ref: str, base_dir: Path | None) -> Path:
+    candidates = [Path(ref)] if Path(ref).is_absolute() else []
+    if not candidates:
+        candidates = [d / ref for d in (base_dir, Path.cwd()) if d is not None]
+    path = next((c for c in candidates if c.is_file()), None)
+    if path is None:
+        tried = ", ".join(str(c) for c in candidates)
+        raise PlantLookupError("factory", f"no such file {ref!r} (looked at {tried})")
+    return path.resolve()
+
+
 def _load_module(ref: str, base_dir: Path | None):
-    if ref.endswith(".py") or "/" in ref or "\\" in ref:
-        candidates = [Path(ref)] if Path(ref).is_absolute() else []
-        if not candidates:
-            candidates = [d / ref for d in (base_dir, Path.cwd()) if d is not None]
-        path = next((c for c in candidates if c.is_file()), None)
-        if path is None:
-            tried = ", ".join(str(c) for c in candidates)
-            raise PlantLookupError("factory", f"no such file {ref!r} (looked at {tried})")
+    if _is_file_ref(ref):
+        path = _file_of(ref, base_dir)
         name = "npgmv_user_plant_" + str(abs(hash(str(path.resolve()))))
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
@@ -77,7 +86,11 @@ def _from_factory(factory: str, base_dir: Path | None) -> PlantSpec:
         raise PlantLookupError(
             "factory", f"expected 'package.module:function' or 'file.py:function', got {factory!r}"
         )
-    key = factory
+    if _is_file_ref(mod_ref):
+        path = _file_of(mod_ref, base_dir)
+        key = f"{path}:{path.stat().st_mtime_ns}:{fn_name}"
+    else:
+        key = factory
     if key in _FACTORIES:
         return _FACTORIES[key]
     module = _load_module(mod_ref, base_dir)
