@@ -210,9 +210,38 @@ def error_weighting_tf(nums, dens, r: int, dtype=None) -> ErrorWeighting:
     return ErrorWeighting(*(jnp.asarray(M, dtype) for M in (A, B, C, D)))
 
 
-def error_weighting_static(Ep, dtype=None) -> ErrorWeighting:
-    """Static error weighting ``ep = Ep e`` (no state). ``Ep``: (re, r)."""
-    Ep = jnp.atleast_2d(jnp.asarray(Ep, dtype))
+def error_weighting_static(Ep, r: int | None = None, dtype=None) -> ErrorWeighting:
+    """Static error weighting ``ep = Ep e`` (no state).
+
+    Args:
+      Ep: (re, r) matrix, or a scalar / (r,) vector made diagonal, like
+        :func:`control_weighting_static` (a scalar without ``r`` gives a (1, 1) weighting).
+      r: number of controlled outputs: the size of the diagonal made from a scalar ``Ep``;
+        checked against a vector's length or a matrix's columns.
+      dtype: float dtype (default: JAX's default float). For backward compatibility a dtype
+        given as the second positional argument (``error_weighting_static(Ep, jnp.float32)``)
+        is accepted.
+
+    Returns:
+      :class:`ErrorWeighting` with ``np = 0``, ``Ep`` of shape (re, r).
+    """
+    if r is not None and (isinstance(r, bool) or not isinstance(r, (int, np.integer))):
+        if dtype is not None:
+            raise ValueError(f"r: expected an int >= 1 or None, got {r!r}")
+        r, dtype = None, r  # the old positional signature error_weighting_static(Ep, dtype)
+    if r is not None and r < 1:
+        raise ValueError(f"r: expected an int >= 1 or None, got {r!r}")
+    Ep = jnp.asarray(Ep, dtype)
+    if Ep.ndim == 0:  # without r: a (1, 1) weighting, as before r existed
+        Ep = jnp.eye(1 if r is None else r, dtype=Ep.dtype) * Ep
+    elif Ep.ndim == 1:
+        if r is not None and Ep.shape[0] != r:
+            raise ValueError(f"Ep: expected {r} diagonal entries for r = {r}, got {Ep.shape[0]}")
+        Ep = jnp.diag(Ep)
+    elif Ep.ndim != 2:
+        raise ValueError(f"Ep: expected a scalar, a vector or a matrix, got shape {Ep.shape}")
+    elif r is not None and Ep.shape[1] != r:
+        raise ValueError(f"Ep: expected {r} columns for r = {r}, got shape {Ep.shape}")
     re, r = Ep.shape
     return ErrorWeighting(
         jnp.zeros((0, 0), dtype), jnp.zeros((0, r), dtype), jnp.zeros((re, 0), dtype), Ep

@@ -253,3 +253,96 @@ __all__ = [
     "mimo_through_term_model",
     "mimo_through_term_nominal",
 ]
+
+
+# ---------------------------------------------------------------------------------------------
+# Registry entry (``plant.kind: lagged_pendulum``)
+
+import math  # noqa: E402
+
+from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
+
+from npgmv_jax.plants.base import (  # noqa: E402
+    Channel,
+    ControllerModel,
+    Plant,
+    PlantSpec,
+    register_plant,
+)
+from npgmv_jax.transforms import relative_degree  # noqa: E402
+
+
+class LaggedPendulumConfigParams(BaseModel):
+    """The lagged pendulum's data as a config writes them (the defaults are
+    :func:`pendulum_nominal`'s) and its transport delay (samples; the example is meant for
+    ``delay >= 2``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    w2: float = Field(4.0, gt=0, description="g / l [1/s^2] (> 0: upright position unstable)")
+    c: float = Field(0.5, ge=0, description="viscous damping [1/s]")
+    b: float = Field(1.0, gt=0, description="input gain [rad/s^2 per unit u0]")
+    a: float = Field(0.6, ge=0, lt=1, description="actuator-lag pole of W1")
+    u_max: float = Field(2.0, gt=0, description="smooth saturation level of W1")
+    delay: int = Field(2, ge=0, description="transport delay [samples]")
+
+
+def pendulum_theta_from_config(values) -> PendulumParams:
+    """Config values -> :class:`PendulumParams` (jnp, vmappable; no unit conversion)."""
+    d = dict(values)
+    return PendulumParams(**{k: jnp.asarray(d[k]) for k in PendulumParams._fields})
+
+
+def build_lagged_pendulum(params: LaggedPendulumConfigParams) -> Plant:
+    """The lagged pendulum as a :class:`~npgmv_jax.plants.base.Plant`.
+
+    True plant: :func:`lagged_pendulum_plant` with ``delay=0`` (pendulum behind ``W1``, state
+    ``[x0; s_w]``); the transport delay is ``Plant.delay`` (the loop's delay line: ``W1`` is
+    time-invariant, so delaying its input or its output is the same). Controller model:
+    :func:`pendulum_model` (exact for the Euler-sampled true plant at the same ``Ts``, hence the
+    single discretisation ``"exact"``) with ``W1 =`` :func:`lag_saturation`; its relative degree
+    (computed: 2, ``C0 B0 = 0``, ``C0 A0 B0 = Ts^2 b``). Angle shown in degrees.
+    """
+    nominal = {k: float(getattr(params, k)) for k in PendulumParams._fields}
+
+    def controller_model(Ts, discretisation):
+        if discretisation != "exact":
+            raise ValueError(f"discretisation: expected one of ('exact',), got {discretisation!r}")
+        model = pendulum_model(Ts)
+        z = jnp.zeros(2)
+        mats = model.matrices(z, z[:1], z[:0], pendulum_theta_from_config(nominal))
+        return ControllerModel(model, lag_saturation(1), relative_degree(mats))
+
+    return Plant(
+        name="lagged_pendulum",
+        inputs=(Channel("u", ""),),
+        outputs=(Channel("angle", "rad", "deg", scale=180.0 / math.pi),),
+        disturbances=(Channel("w", "rad/s^2"),),
+        theta=pendulum_theta_from_config,
+        nominal=nominal,
+        true_plant=lambda Ts: lagged_pendulum_plant(Ts, delay=0),
+        controller_model=controller_model,
+        discretisations=("exact",),
+        initial_state=lambda y0: np.array([float(np.asarray(y0).reshape(-1)[0]), 0.0, 0.0]),
+        x_bound=(math.pi, 1e3, 1e3),
+        u_bound=1e4,
+        delay=params.delay,
+        description="inverted pendulum behind a lag + saturation actuator with a transport delay",
+    )
+
+
+LAGGED_PENDULUM_SPEC = register_plant(
+    PlantSpec(
+        name="lagged_pendulum",
+        params=LaggedPendulumConfigParams,
+        build=build_lagged_pendulum,
+        description="SISO inverted pendulum behind a nonlinear actuator with memory (W1) and a "
+        "transport delay",
+    )
+)
+
+__all__ += [
+    "LaggedPendulumConfigParams",
+    "build_lagged_pendulum",
+    "pendulum_theta_from_config",
+]
