@@ -92,18 +92,19 @@ def test_factorisation_vs_hand_written_arm_form():
     ``Ac(x) x + Bc(x) tau`` both reproduce the arm ODE (1e-12) but differ as matrices (by more
     than 1e-2 at random states); at the origin both are the Jacobian (1e-12)."""
     fac = jax.jit(exact_factorisation(_arm_f, 24))
+    sd_hand, f_arm = jax.jit(arm_sd_continuous), jax.jit(_arm_f)
     rng = np.random.default_rng(2)
     for _ in range(10):
         x = jnp.asarray(rng.uniform(-1.5, 1.5, 4))
         tau = jnp.asarray(rng.uniform(-5, 5, 2))
         A, B = fac(jnp.zeros(4), jnp.zeros(2), x, tau, ARM)
-        Ah, Bh = arm_sd_continuous(x, ARM)
-        f = _arm_f(x, tau, ARM)
+        Ah, Bh = sd_hand(x, ARM)
+        f = f_arm(x, tau, ARM)
         assert float(jnp.max(jnp.abs(A @ x + B @ tau - f))) < 1e-12 * float(jnp.max(jnp.abs(f)))
         assert float(jnp.max(jnp.abs(Ah @ x + Bh @ tau - f))) < 1e-12 * float(jnp.max(jnp.abs(f)))
         assert float(jnp.max(jnp.abs(A - Ah))) > 1e-2
     A0, B0 = fac(jnp.zeros(4), jnp.zeros(2), jnp.zeros(4), jnp.zeros(2), ARM)
-    Ah0, Bh0 = arm_sd_continuous(jnp.zeros(4), ARM)
+    Ah0, Bh0 = sd_hand(jnp.zeros(4), ARM)
     Jx, Ju = jax.jacfwd(_arm_f, argnums=(0, 1))(jnp.zeros(4), jnp.zeros(2), ARM)
     for a, b in ((A0, Jx), (Ah0, Jx), (B0, Ju), (Bh0, Ju)):
         assert float(jnp.max(jnp.abs(a - b))) < 1e-12
@@ -140,7 +141,7 @@ def test_model_discretisation_vs_scipy(disc):
     np.testing.assert_array_equal(M.C0m, M.C0)
     np.testing.assert_array_equal(M.E0, [[0.0]])
     # the matrices depend on the delayed input deviation (B contains (1 + x1^2) u)
-    M2 = model.matrices(x0, du + 1.0, jnp.zeros(0), 4.0)
+    M2 = jax.jit(model.matrices)(x0, du + 1.0, jnp.zeros(0), 4.0)
     assert float(jnp.max(jnp.abs(M2.A0 - M.A0))) > 1e-4
     assert model_relative_degree(model, 4.0) == (1 if disc == "zoh" else 2)
 
@@ -162,7 +163,7 @@ def test_drift_ignore_and_state():
     st = from_ode(_pendulum_f, x_eq, u_eq, Ts=0.05, drift="state")
     assert (st.n0, st.nx) == (3, 2)
     np.testing.assert_array_equal(st.initial_state(dx), [0.1, -0.2, 1.0])
-    M = st.matrices(jnp.asarray(st.initial_state(dx)), du, jnp.zeros(0), 4.0)
+    M = jax.jit(st.matrices)(jnp.asarray(st.initial_state(dx)), du, jnp.zeros(0), 4.0)
     A, B = np.asarray(A), np.asarray(B)
     blk = np.zeros((4, 4))
     blk[:2, :2], blk[:2, 2], blk[:2, 3:] = np.asarray(A), f0, B
@@ -182,7 +183,7 @@ def test_nonlinear_output_and_disturbance_matrix():
     model = from_ode(_pendulum_f, x_eq, u_eq, Ts=0.1, output=h, measured=None, disturbance=G)
     assert (model.r, model.rm, model.nw0) == (1, 1, 2)
     dx = jnp.array([0.4, -0.3])
-    M = model.matrices(dx, jnp.zeros(1), jnp.zeros(0), 4.0)
+    M = jax.jit(model.matrices)(dx, jnp.zeros(1), jnp.zeros(0), 4.0)
     assert abs(float((M.C0 @ dx)[0] - (h(dx, None) - h(jnp.zeros(2), None))[0])) < 1e-12
     A, B = (np.asarray(x) for x in model.continuous(dx, jnp.zeros(1), 4.0))
     blk = np.zeros((5, 5))
@@ -201,10 +202,12 @@ def test_float32_jit_vmap_and_grad():
         X, jnp.zeros(1, jnp.float32), jnp.zeros(0, jnp.float32), jnp.float32(4.0)
     )
     assert M.A0.dtype == jnp.float32 and M.A0.shape == (5, 2, 2)
-    loss = lambda th: jnp.sum(
-        model.matrices(X[0], jnp.zeros(1, jnp.float32), jnp.zeros(0, jnp.float32), th).A0
+    loss = jax.jit(
+        lambda th: jnp.sum(
+            model.matrices(X[0], jnp.zeros(1, jnp.float32), jnp.zeros(0, jnp.float32), th).A0
+        )
     )
-    g = float(jax.grad(loss)(jnp.float32(4.0)))
+    g = float(jax.jit(jax.grad(loss))(jnp.float32(4.0)))
     fd = (float(loss(jnp.float32(4.01))) - float(loss(jnp.float32(3.99)))) / 0.02
     assert np.isfinite(g) and abs(g - fd) < 2e-2 * abs(fd)
 
@@ -224,4 +227,6 @@ def test_validation_messages():
     with pytest.raises(ValueError, match="x_eq"):
         from_ode(f, [np.nan, 0.0], np.zeros(1), Ts=0.1)
     with pytest.raises(ValueError, match="vanishes"):
-        model_relative_degree(from_ode(f, np.zeros(2), np.zeros(1), Ts=0.1, output=[[0.0, 0.0]]), 4.0)
+        model_relative_degree(
+            from_ode(f, np.zeros(2), np.zeros(1), Ts=0.1, output=[[0.0, 0.0]]), 4.0
+        )

@@ -429,3 +429,47 @@ def test_through_term_examples():
         assert float(jnp.max(jnp.abs(jnp.linalg.eigvals(mats.A0)))) < 0.95
         assert float(jnp.min(jnp.abs(jnp.linalg.svd(mats.E0, compute_uv=False)))) > 0.1
         assert abs(float(jnp.linalg.det(jnp.eye(md.m) + mats.E0))) > 0.1
+
+
+def test_registry_lists_the_builtin_plants():
+    """The four built-ins are registered at first use, each spec's defaults build a Plant whose
+    nominal values map to a theta the controller model accepts."""
+    from npgmv_jax.plants import get_plant, plant_names
+
+    names = plant_names()
+    for name in ("two_link_arm", "lagged_pendulum", "lti", "quadruple_tank"):
+        assert name in names
+    with pytest.raises(ValueError, match="lagged_pendulum"):
+        get_plant("lagged_pendulm")
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_registered_lagged_pendulum_equals_the_lagged_plant(k):
+    """plant.kind lagged_pendulum: the true plant (pendulum behind W1, no delay) fed through the
+    loop's k-sample delay line (Plant.delay) gives the same output as lagged_pendulum_plant(Ts, k)
+    for a random input (1e-15); the controller model is pendulum_model with W1 = lag_saturation,
+    relative degree 2; theta from the config equals pendulum_nominal()."""
+    from npgmv_jax.plants import get_plant
+
+    spec = get_plant("lagged_pendulum")
+    plant = spec.build(spec.params(delay=k))
+    assert plant.delay == k and (plant.m, plant.r, plant.nw) == (1, 1, 1)
+    th = plant.theta(plant.nominal)
+    for a, b in zip(th, ex.pendulum_nominal(), strict=True):
+        assert float(a) == float(b)
+    cm = plant.controller_model(0.1, "exact")
+    assert cm.relative_degree == 2 and cm.input_subsystem.name == ex.lag_saturation().name
+    assert cm.model.name == ex.pendulum_model(0.1).name
+    with pytest.raises(ValueError, match="discretisation"):
+        plant.controller_model(0.1, "zoh")
+    tp, ref = plant.true_plant(0.1), ex.lagged_pendulum_plant(0.1, delay=k)
+    x, xr = jnp.asarray(plant.x_init([0.05])), jnp.zeros(ref.nx).at[0].set(0.05)
+    buf = [jnp.zeros(1)] * k
+    rng = np.random.default_rng(4)
+    for _ in range(15):
+        u = jnp.asarray(rng.normal(size=1))
+        w = jnp.asarray(0.1 * rng.normal(size=1))
+        np.testing.assert_allclose(tp.output(x, th), ref.output(xr, th), atol=1e-15)
+        buf.append(u)
+        x, xr = tp.step(x, buf.pop(0), w, th), ref.step(xr, u, w, th)
+    assert plant.outputs[0].to_display(np.pi) == pytest.approx(180.0)

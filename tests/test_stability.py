@@ -255,3 +255,134 @@ def test_diverged_fraction():
     np.testing.assert_allclose(diverged_fraction(met), [0.5, 0.5], rtol=0, atol=0)
     assert float(diverged_fraction(met, axis=None)) == 0.5
     assert float(diverged_fraction(jnp.array([True, False, False, False]))) == 0.25
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's §6 stable-inverse condition: zeros of Fck D_beta + (Ep E0)' Pc W'
+
+
+def _growth_rate(ctrl, params, mats, T=60):
+    """|x(T)| / |x(T-1)| of the noise-free N = 0 loop from x = 1 (state feedback, k = 1)."""
+
+    def body(c, _):
+        x, buf, cs = c
+        u, cs, _ = ctrl.step(params, cs, x, jnp.zeros((ctrl.preview_length, 1)))
+        x = mats.A0 @ x + mats.B0 @ buf[0]
+        return (x, jnp.concatenate([buf[1:], u[None]], axis=0), cs), x[0]
+
+    c0 = (jnp.ones(1), jnp.zeros((1, 1)), ctrl.init(params))
+    xs = np.asarray(jax.jit(lambda: jax.lax.scan(body, c0, None, length=T)[1])())
+    return abs(xs[-1] / xs[-2])
+
+
+@pytest.mark.parametrize(("F0", "root"), [(0.0, 2.3), (0.5, 1.8), (2.0, 1.3), (5.0, 1.05)])
+def test_inverse_condition_predicts_growth_rate(F0, root):
+    """SISO, beta = 0, k = 1, W' = (z - 2.3)/(z - 0.8) (x+ = 0.8 x + u(t-1), y = -1.5 x + u(t-1)),
+    Pc = 1: the predicted root (0.8 F0 + 2.3)/(F0 + 1) = 2.3 / 1.8 / 1.3 / 1.05 equals the growth
+    rate of the simulated make_npgmv loop at N = 0 to 4 digits (rtol 1e-4), and the plant's own
+    transmission zero is 2.3 (1e-12)."""
+    from npgmv_jax.stability import controller_inverse_condition, transmission_zeros
+
+    mats = _scalar(0.8, 1.0, -1.5, 1.0, d0=1.0)
+    z = transmission_zeros(mats.A0, mats.B0, mats.C0, mats.E0)
+    assert abs(z[0] - 2.3) < 1e-12
+    ctrl = make_npgmv(lti_model(1, 1, 1, 1, 1), horizon=0, delay=1, beta=0, estimator="state")
+    params = ctrl.make_params(mats, Fc=control_weighting_static(F0, m=1))
+    cond = controller_inverse_condition(ctrl, params)
+    assert cond.zeros.size == 1 and abs(cond.zeros[0] - root) < 1e-12
+    assert cond.stable is False and abs(cond.radius - root) < 1e-12
+    assert abs(_growth_rate(ctrl, params, mats) - root) < 1e-4 * root
+
+
+def _nonzero(ev, tol=1e-3):
+    ev = np.asarray(ev)
+    return np.sort_complex(ev[np.abs(ev) > tol])
+
+
+def test_inverse_condition_equals_frozen_loop_spectrum_dynamic_weights():
+    """SISO through-term plant, beta = 1, integrating Pc = (1 - 0.5 z^-1)/(1 - z^-1) and dynamic
+    Fc = 0.3/(1 - 0.6 z^-1), move weight lam = 0.4: the predicted roots are exactly the non-zero
+    eigenvalues of the linearised N = 0 loop (state feedback, k = 2), 1e-8; beta = 0 likewise."""
+    from npgmv_jax.model import control_weighting_tf, error_weighting_tf
+    from npgmv_jax.stability import controller_inverse_condition
+
+    model, theta = siso_through_term_model(), siso_through_term_nominal()
+    Pc = error_weighting_tf([1.0, -0.5], [1.0, -1.0], r=1)
+    Fc = control_weighting_tf([0.3], [1.0, -0.6], m=1)
+    for beta in (0, 1):
+        ctrl = make_npgmv(model, horizon=0, delay=2, beta=beta, estimator="state")
+        params = ctrl.make_params(theta, Pc=Pc, Fc=Fc, lam=0.4)
+        cond = controller_inverse_condition(ctrl, params)
+        ev = _nonzero(loop_eigenvalues(linearise_loop(ctrl, params, theta), "all"))
+        zs = _nonzero(cond.zeros)
+        assert zs.size == ev.size, (zs, ev)
+        np.testing.assert_allclose(zs, ev, atol=1e-8)
+        assert cond.stable == (spectral_radius(linearise_loop(ctrl, params, theta)) < 1)
+
+
+def _tank_exposed(op, Ts=5.0):
+    """The quadruple tank's ZOH model at its operating point with the through term exposed
+    (d = 1): W' = (A0, B0, C0 A0, C0 B0), delay k + 1 = 1."""
+    from npgmv_jax.plants import get_plant
+    from npgmv_jax.transforms import expose_through_term
+
+    spec = get_plant("quadruple_tank")
+    plant = spec.build(spec.params(operating_point=op))
+    theta = plant.theta(plant.nominal)
+    model = expose_through_term(plant.controller_model(Ts, "zoh").model, 1, theta)
+    mats = jax.jit(model.matrices)(jnp.zeros(4), jnp.zeros(2), jnp.zeros(0), theta)
+    return lti_model(4, 2, 2, 2, 2), mats, plant.analysis(Ts=Ts)
+
+
+def test_inverse_condition_quadruple_tank():
+    """Quadruple tank (Ts = 5 s, N = 0, Pc = I, Fc = rho I): at P+ the zero weighting fails (the
+    non-minimum-phase discrete zero, 1.066 ~ exp(0.0128 * 5), is a closed-loop root) and rho = 1 passes;
+    at P- rho = 0 passes. beta = 0 and beta = 1: the predicted roots are the frozen loop's
+    non-zero eigenvalues (1e-8). With integral action (beta = 1) and a static diagonal Fc, P+
+    fails for every rho in 1e-3 .. 1e3 (a root above 1 tends to 1 from above: det(C0 B0) and
+    det W(1) have opposite signs), while an Fc aligned with the DC gain passes for large rho."""
+    from npgmv_jax.model import ControlWeighting
+    from npgmv_jax.stability import inverse_condition
+
+    Pc = error_weighting_static(1.0, r=2)
+    model, mats, an = _tank_exposed("P+")
+    c0 = inverse_condition(mats, Pc, control_weighting_static(0.0, m=2))
+    # at Fc = 0 the roots are the plant's discrete zeros (~ exp(s_z Ts)) and two at 0
+    np.testing.assert_allclose(_nonzero(c0.zeros).real, np.sort(an["zeros_discrete"]), atol=1e-10)
+    assert not c0.stable and abs(c0.radius - max(an["zeros_discrete"])) < 1e-10
+    assert inverse_condition(mats, Pc, control_weighting_static(1.0, m=2)).stable
+    for beta, rho in ((0, 0.0), (0, 1.0), (1, 1.0)):
+        ctrl = make_npgmv(model, horizon=0, delay=1, beta=beta, estimator="state")
+        params = ctrl.make_params(mats, Pc=Pc, Fc=control_weighting_static(rho, m=2))
+        ev = _nonzero(loop_eigenvalues(linearise_loop(ctrl, params, mats), "all"))
+        zs = _nonzero(inverse_condition(mats, Pc, params.Fc, beta=beta).zeros)
+        np.testing.assert_allclose(zs, ev, atol=1e-8)
+    radii = [
+        inverse_condition(mats, Pc, control_weighting_static(r, m=2), beta=1).radius
+        for r in np.logspace(-3, 3, 13)
+    ]
+    assert min(radii) > 1.0
+    A0, B0, C0 = (np.asarray(x) for x in (mats.A0, mats.B0, mats.C0))
+    W1 = C0 @ np.linalg.solve(np.eye(4) - A0, B0) + np.asarray(mats.E0)  # W'(1)
+    assert np.linalg.det(np.asarray(mats.E0)) * np.linalg.det(W1) < 0
+    KG = np.asarray(mats.E0).T @ W1
+    Fc = ControlWeighting(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((2, 0)), 100.0 * KG)
+    assert inverse_condition(mats, Pc, Fc, beta=1).stable
+    _, mats_m, _ = _tank_exposed("P-")
+    assert inverse_condition(mats_m, Pc, control_weighting_static(0.0, m=2)).stable
+
+
+def test_inverse_condition_validation():
+    """N > 0 and a nonlinear W1 are refused with messages naming the controller."""
+    from npgmv_jax.plants.examples import lag_saturation, pendulum_model, pendulum_nominal
+    from npgmv_jax.stability import controller_inverse_condition
+
+    model, theta = siso_through_term_model(), siso_through_term_nominal()
+    ctrl = make_npgmv(model, horizon=2, delay=1, beta=1)
+    with pytest.raises(ValueError, match="horizon"):
+        controller_inverse_condition(ctrl, ctrl.make_params(theta))
+    ctrl = make_npgmv(
+        pendulum_model(), horizon=0, delay=2, beta=0, input_subsystem=lag_saturation()
+    )
+    with pytest.raises(ValueError, match="W1"):
+        controller_inverse_condition(ctrl, ctrl.make_params(pendulum_nominal()))

@@ -209,6 +209,13 @@ def _tf_element(num, den, where):
     )
 
 
+def _depth(x) -> int:
+    """Nesting depth of a (possibly ragged) list: 0 for a scalar, 1 for a coefficient list."""
+    if isinstance(x, (list, tuple)) or (isinstance(x, np.ndarray) and x.ndim > 0):
+        return 1 + (_depth(x[0]) if len(x) else 0)
+    return 0
+
+
 def lti_tf(
     num,
     den,
@@ -234,7 +241,7 @@ def lti_tf(
       The MIMO realisation stacks one controllable-form realisation per element (exact but not
       minimal: ``n0`` = the sum of the element orders).
     """
-    siso = np.ndim(num) <= 1 and (len(num) == 0 or np.ndim(num[0]) == 0)
+    siso = _depth(num) <= 1
     nums = [[num]] if siso else num
     dens = [[den]] if siso else den
     r = len(nums)
