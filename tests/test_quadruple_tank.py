@@ -1,5 +1,5 @@
 """The quadruple-tank process (npgmv_jax/plants/quadruple_tank.py): the ODE against an independent
-NumPy transcription of Johansson's eq. (1), the state-dependent form against the ODE, the
+NumPy transcription of Johansson's nonlinear model, the state-dependent form against the ODE, the
 linearisation's zeros and time constants against the published analysis, mass balance and
 positivity of the levels, the registry entry."""
 
@@ -27,7 +27,7 @@ PLANTS = {op: SPEC.build(SPEC.params(operating_point=op)) for op in ("P-", "P+")
 
 
 def _np_rhs(h, v, d):
-    """Johansson (2000) eq. (1), written out per tank from the config dict ``d``."""
+    """Johansson (2000)'s nonlinear model, written out per tank from the config dict ``d``."""
     s = lambda i: np.sqrt(2 * d["g"] * max(h[i], 0.0))
     g1, g2, k1, k2 = d["gamma1"], d["gamma2"], d["k1"], d["k2"]
     return np.array(

@@ -140,19 +140,75 @@ class ODEModel(StateDependentModel):
         return np.concatenate([dx, [1.0]]) if self.drift == "state" else dx
 
 
-def _linear_or_fn(name, out, nx):
-    """(r, matrix or None, function or None) for an output spec."""
-    if out is None:
-        return nx, np.eye(nx), None
-    if callable(out):
-        return None, None, out
-    C = np.asarray(out, float)
-    if C.ndim != 2 or C.shape[1] != nx or not np.all(np.isfinite(C)):
+def _shape_of(fn, theta, *args) -> tuple:
+    try:
+        return tuple(jax.eval_shape(fn, *args).shape)
+    except Exception as e:  # the function needs a theta to know its size
         raise ValueError(
-            f"{name}: expected None, a finite (r, {nx}) matrix or a function h(x, theta), "
-            f"got shape {C.shape}"
+            f"theta: the size of an output / disturbance function could not be inferred with "
+            f"theta={'None' if theta is None else 'the theta given'} ({e}); pass a nominal "
+            "theta to from_ode"
+        ) from None
+
+
+def _output(key, spec, x_eq, n_nodes, n_drift, theta):
+    """``(r, fn(dx, theta) -> (r, nx + n_drift))`` for an output spec (None, matrix, function)."""
+    nx = x_eq.size
+    if callable(spec):
+        shp = _shape_of(lambda x: spec(x, theta), theta, jnp.zeros(nx))
+        if len(shp) != 1:
+            raise ValueError(f"{key}: expected h(x, theta) of shape (r,), got {shp}")
+        hfac, r = _output_factor(spec, n_nodes), shp[0]
+    else:
+        C = np.eye(nx) if spec is None else np.asarray(spec, float)
+        if C.ndim != 2 or C.shape[1] != nx or not np.all(np.isfinite(C)):
+            raise ValueError(
+                f"{key}: expected None, a finite (r, {nx}) matrix or a function h(x, theta), "
+                f"got shape {C.shape}"
+            )
+        hfac, r = None, C.shape[0]
+
+    def matrix(dx, th):
+        M = jnp.asarray(C, dx.dtype) if hfac is None else hfac(x_eq, dx, th)
+        if not n_drift:
+            return M
+        return jnp.concatenate([M, jnp.zeros((M.shape[0], n_drift), dx.dtype)], axis=1)
+
+    return r, matrix
+
+
+def _disturbance(disturbance, nx, m, theta):
+    """``(nw0, G_of(theta, dtype) -> (nx, nw0) or None)``."""
+    if disturbance is None:
+        return m, lambda th, dt: None
+    if callable(disturbance):
+        shape = _shape_of(lambda: jnp.asarray(disturbance(theta)), theta)
+    else:
+        shape = np.shape(disturbance)
+    if len(shape) != 2 or shape[0] != nx:
+        raise ValueError(f"disturbance: expected an ({nx}, nw0) matrix, got shape {shape}")
+    G_of = lambda th, dt: jnp.asarray(disturbance(th) if callable(disturbance) else disturbance, dt)
+    return shape[1], G_of
+
+
+def _check_point(f, x_eq, u_eq, Ts, discretisation, drift):
+    if not callable(f):
+        raise ValueError(f"f: expected a callable f(x, u, theta), got {f!r}")
+    x_eq = np.asarray(x_eq, float).reshape(-1)
+    u_eq = np.asarray(u_eq, float).reshape(-1)
+    if not (x_eq.size and u_eq.size and np.all(np.isfinite(x_eq)) and np.all(np.isfinite(u_eq))):
+        raise ValueError(
+            f"x_eq/u_eq: expected finite non-empty vectors, got {x_eq.tolist()} / {u_eq.tolist()}"
         )
-    return C.shape[0], C, None
+    if isinstance(Ts, bool) or not isinstance(Ts, (int, float, np.floating, np.integer)) or Ts <= 0:
+        raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
+    if discretisation not in DISCRETISATIONS:
+        raise ValueError(
+            f"discretisation: expected one of {DISCRETISATIONS}, got {discretisation!r}"
+        )
+    if drift not in DRIFT:
+        raise ValueError(f"drift: expected one of {DRIFT}, got {drift!r}")
+    return x_eq, u_eq, float(Ts)
 
 
 def from_ode(
@@ -196,110 +252,50 @@ def from_ode(
       ``Ax, Bu`` at ``(δx, δu) = (x0[:nx], u0_delayed)`` and discretises them; ``E0 = E0m = 0``.
       Sizes: ``n0 = nx`` (+1 for ``drift="state"``), ``m``, ``r``, ``rm``, ``nw0``, ``n_p = 0``.
     """
-    if not callable(f):
-        raise ValueError(f"f: expected a callable f(x, u, theta), got {f!r}")
-    x_eq = np.asarray(x_eq, float).reshape(-1)
-    u_eq = np.asarray(u_eq, float).reshape(-1)
-    if (
-        x_eq.size < 1
-        or u_eq.size < 1
-        or not (np.all(np.isfinite(x_eq)) and np.all(np.isfinite(u_eq)))
-    ):
-        raise ValueError(
-            f"x_eq/u_eq: expected finite non-empty vectors, got {x_eq.tolist()} / {u_eq.tolist()}"
-        )
-    if isinstance(Ts, bool) or not isinstance(Ts, (int, float, np.floating, np.integer)) or Ts <= 0:
-        raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
-    if discretisation not in DISCRETISATIONS:
-        raise ValueError(
-            f"discretisation: expected one of {DISCRETISATIONS}, got {discretisation!r}"
-        )
-    if drift not in DRIFT:
-        raise ValueError(f"drift: expected one of {DRIFT}, got {drift!r}")
-    Ts, nx, m = float(Ts), x_eq.size, u_eq.size
+    x_eq, u_eq, Ts = _check_point(f, x_eq, u_eq, Ts, discretisation, drift)
+    nx, m, nd = x_eq.size, u_eq.size, int(drift == "state")
     fac = exact_factorisation(f, n_nodes)
-    outs = {}
-    for key, spec in (("output", output), ("measured", output if measured is None else measured)):
-        r, C, h = _linear_or_fn(key, spec, nx)
-        outs[key] = (r, C, None if h is None else _output_factor(h, n_nodes), h)
-    nd = 1 if drift == "state" else 0
+    r, C_y = _output("output", output, x_eq, n_nodes, nd, theta)
+    meas = output if measured is None else measured
+    rm, C_m = _output("measured", meas, x_eq, n_nodes, nd, theta)
+    nw0, G_of = _disturbance(disturbance, nx, m, theta)
 
-    def out_matrix(key, dx, theta):
-        _, C, hfac, _ = outs[key]
-        M = jnp.asarray(C, dx.dtype) if hfac is None else hfac(x_eq, dx, theta)
-        return jnp.concatenate([M, jnp.zeros((M.shape[0], nd), dx.dtype)], axis=1) if nd else M
+    def at_point(dt, th):
+        return f(jnp.asarray(x_eq, dt), jnp.asarray(u_eq, dt), th)
 
-    def f0(theta):
-        dt = jnp.zeros(()).dtype
-        return f(jnp.asarray(x_eq, dt), jnp.asarray(u_eq, dt), theta)
+    def continuous(dx, du, th):
+        return fac(x_eq, u_eq, dx, du, th)
 
-    def continuous(dx, du, theta):
-        return fac(x_eq, u_eq, dx, du, theta)
-
-    def deviation_rhs(dx, du, theta):
+    def deviation_rhs(dx, du, th):
         dt = jnp.result_type(dx, du)
-        xdot = f(jnp.asarray(x_eq, dt) + dx, jnp.asarray(u_eq, dt) + du, theta)
-        return (
-            xdot
-            if drift == "state"
-            else xdot - f(jnp.asarray(x_eq, dt), jnp.asarray(u_eq, dt), theta)
-        )
+        xdot = f(jnp.asarray(x_eq, dt) + dx, jnp.asarray(u_eq, dt) + du, th)
+        return xdot if nd else xdot - at_point(dt, th)
 
-    def G_of(theta, dt):
-        if disturbance is None:
-            return None
-        G = disturbance(theta) if callable(disturbance) else disturbance
-        return jnp.asarray(G, dt)
-
-    def matrices(x0, u0_delayed, p, theta):
+    def matrices(x0, u0_delayed, p, th):
         del p
         dt = jnp.result_type(x0, u0_delayed)
         dx, du = x0[:nx], jnp.asarray(u0_delayed, dt)
-        Ax, Bu = continuous(dx, du, theta)
-        G = G_of(theta, dt)
-        cols = Bu if G is None else jnp.concatenate([Bu, G], axis=1)
-        if nd:
-            fx = f(jnp.asarray(x_eq, dt), jnp.asarray(u_eq, dt), theta).astype(dt)
-            Ax = jnp.block([[Ax, fx[:, None]], [jnp.zeros((1, nx + 1), dt)]])
+        Ax, cols = continuous(dx, du, th)
+        G = G_of(th, dt)
+        if G is not None:
+            cols = jnp.concatenate([cols, G], axis=1)
+        if nd:  # the constant state c = 1 carries the drift f0
+            f0 = at_point(dt, th).astype(dt)
+            Ax = jnp.block([[Ax, f0[:, None]], [jnp.zeros((1, nx + 1), dt)]])
             cols = jnp.concatenate([cols, jnp.zeros((1, cols.shape[1]), dt)], axis=0)
         A0, BG = c2d(Ax, cols, Ts, discretisation, max_squarings=max_squarings)
         B0 = BG[:, :m]
-        D0 = B0 if G is None else BG[:, m:]
-        C0, C0m = out_matrix("output", dx, theta), out_matrix("measured", dx, theta)
-        E0, E0m = jnp.zeros((C0.shape[0], m), dt), jnp.zeros((C0m.shape[0], m), dt)
-        return SDMatrices(A0=A0, B0=B0, C0=C0, E0=E0, C0m=C0m, E0m=E0m, D0=D0)
-
-    def shape_of(fn, *args):
-        try:
-            return jax.eval_shape(fn, *args).shape
-        except Exception as e:  # the function needs a theta to know its size
-            raise ValueError(
-                f"theta: sizes of the output / disturbance functions could not be inferred "
-                f"with theta={'None' if theta is None else 'the theta given'} ({e}); pass a "
-                "nominal theta to from_ode"
-            ) from None
-
-    def size_of(key):
-        r, _, _, h = outs[key]
-        if r is not None:
-            return r
-        shp = shape_of(lambda x: h(x, theta), jnp.zeros(nx))
-        if len(shp) != 1:
-            raise ValueError(f"{key}: expected h(x, theta) of shape (r,), got {shp}")
-        return int(shp[0])
-
-    r, rm = size_of("output"), size_of("measured")
-    if disturbance is None:
-        nw0 = m
-    else:
-        G_shape = (
-            shape_of(lambda: jnp.asarray(disturbance(theta)))
-            if callable(disturbance)
-            else np.shape(disturbance)
+        C0, C0m = C_y(dx, th), C_m(dx, th)
+        return SDMatrices(
+            A0=A0,
+            B0=B0,
+            C0=C0,
+            E0=jnp.zeros((r, m), dt),
+            C0m=C0m,
+            E0m=jnp.zeros((rm, m), dt),
+            D0=B0 if G is None else BG[:, m:],
         )
-        if len(G_shape) != 2 or G_shape[0] != nx:
-            raise ValueError(f"disturbance: expected an ({nx}, nw0) matrix, got shape {G_shape}")
-        nw0 = G_shape[1]
+
     return ODEModel(
         n0=nx + nd,
         m=m,
@@ -316,7 +312,7 @@ def from_ode(
         drift=drift,
         continuous=continuous,
         deviation_rhs=deviation_rhs,
-        f0=f0,
+        f0=lambda th: at_point(jnp.zeros(()).dtype, th),
     )
 
 

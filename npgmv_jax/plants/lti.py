@@ -18,6 +18,7 @@ transfer functions, and the registered ``lti`` plant (``plant.kind: lti``).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -356,73 +357,78 @@ def _lti_theta(values) -> LTIMatrices:
     return LTIMatrices(**{k: jnp.asarray(d[k]) for k in LTIMatrices._fields})
 
 
+def _lti_Ts(params: LTIConfigParams, Ts) -> float:
+    if isinstance(Ts, bool) or not (
+        isinstance(Ts, (int, float, np.floating, np.integer)) and Ts > 0
+    ):
+        raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
+    given = params.sample_time
+    if not params.continuous and abs(float(Ts) - given) > 1e-12 * given:
+        raise ValueError(
+            f"Ts: the lti plant's matrices are discrete at sample_time = {given:g} s; expected "
+            f"that sample time, got {Ts!r}"
+        )
+    return float(Ts)
+
+
+def _lti_true_plant(params: LTIConfigParams, sizes, Ts):
+    n, m, r, nw = sizes
+    _lti_Ts(params, Ts)
+    f = lambda x, u, w, th: th.A @ x + th.B @ u + th.G @ w
+    out = lambda x, th: th.C @ x
+    if params.continuous:
+        return ContinuousPlant(nx=n, m=m, ny=r, rhs=f, output=out, nw=nw)
+    return DiscretePlant(nx=n, m=m, ny=r, step=f, output=out, nw=nw)
+
+
+def _lti_controller_model(params: LTIConfigParams, nom, Ts, discretisation) -> ControllerModel:
+    Ts = _lti_Ts(params, Ts)
+    discs = C2D_METHODS if params.continuous else ("exact",)
+    if discretisation not in discs:
+        raise ValueError(f"discretisation: expected one of {discs}, got {discretisation!r}")
+    n, m = nom["B"].shape
+    r, nw = nom["C"].shape[0], nom["G"].shape[1]
+
+    def matrices(x0, u0_delayed, p, th):
+        del x0, u0_delayed, p
+        A0, BG = th.A, jnp.concatenate([th.B, th.G], axis=1)
+        if params.continuous:
+            A0, BG = c2d(th.A, BG, Ts, discretisation)
+        return SDMatrices(A0, BG[:, :m], th.C, th.D, th.C, th.D, BG[:, m:])
+
+    model = StateDependentModel(
+        n0=n, m=m, r=r, rm=r, nw0=nw, matrices=matrices, name=f"lti ({discretisation})"
+    )
+    dt = jnp.zeros(()).dtype
+    mats = matrices(jnp.zeros(n, dt), jnp.zeros(m, dt), jnp.zeros(0, dt), _lti_theta(nom))
+    rd = relative_degree(mats)
+    if rd is None:
+        raise ValueError("lti: the transfer from u to y is zero (all Markov parameters vanish)")
+    return ControllerModel(model, None, rd)
+
+
+def _lti_analysis(params: LTIConfigParams, nom) -> dict:
+    from npgmv_jax.stability import transmission_zeros
+
+    z = transmission_zeros(nom["A"], nom["B"], nom["C"], nom["D"])
+    inside = (lambda s: s.real < 0) if params.continuous else (lambda s: abs(s) < 1)
+    return dict(
+        continuous=params.continuous,
+        poles=roots_json(np.linalg.eigvals(nom["A"])),
+        transmission_zeros=roots_json(z),
+        minimum_phase=bool(all(inside(s) for s in z)),
+    )
+
+
 def build_lti(params: LTIConfigParams) -> Plant:
-    """The ``lti`` plant: true plant and controller model from the config's matrices."""
+    """The ``lti`` plant: true plant and controller model from the config's matrices.
+
+    ``analysis()`` gives the poles, the transmission zeros (square plants) and whether the plant
+    is minimum phase (zeros in the open left half plane / inside the unit circle).
+    """
     nom = params.matrices()
     n, m = nom["B"].shape
     r, nw = nom["C"].shape[0], nom["G"].shape[1]
-    Ts_given = params.sample_time
-
-    def check_Ts(Ts):
-        if not (isinstance(Ts, (int, float, np.floating, np.integer)) and Ts > 0):
-            raise ValueError(f"Ts: expected a float > 0, got {Ts!r}")
-        if not params.continuous and abs(float(Ts) - Ts_given) > 1e-12 * Ts_given:
-            raise ValueError(
-                f"Ts: the lti plant's matrices are discrete at sample_time = {Ts_given:g} s; "
-                f"expected that sample time, got {Ts!r}"
-            )
-        return float(Ts)
-
-    def output(x, th):
-        return th.C @ x
-
-    def true_plant(Ts):
-        Ts = check_Ts(Ts)
-        if params.continuous:
-            rhs = lambda x, u, w, th: th.A @ x + th.B @ u + th.G @ w
-            return ContinuousPlant(nx=n, m=m, ny=r, rhs=rhs, output=output, nw=nw)
-        step = lambda x, u, w, th: th.A @ x + th.B @ u + th.G @ w
-        return DiscretePlant(nx=n, m=m, ny=r, step=step, output=output, nw=nw)
-
-    discs = C2D_METHODS if params.continuous else ("exact",)
-
-    def controller_model(Ts, discretisation):
-        Ts = check_Ts(Ts)
-        if discretisation not in discs:
-            raise ValueError(f"discretisation: expected one of {discs}, got {discretisation!r}")
-
-        def matrices(x0, u0_delayed, p, th):
-            del x0, u0_delayed, p
-            A0, BG = th.A, jnp.concatenate([th.B, th.G], axis=1)
-            if params.continuous:
-                A0, BG = c2d(th.A, BG, Ts, discretisation)
-            return SDMatrices(A0, BG[:, :m], th.C, th.D, th.C, th.D, BG[:, m:])
-
-        model = StateDependentModel(
-            n0=n, m=m, r=r, rm=r, nw0=nw, matrices=matrices, name=f"lti ({discretisation})"
-        )
-        theta = _lti_theta(nom)
-        dt = jnp.zeros(()).dtype
-        mats = matrices(jnp.zeros(n, dt), jnp.zeros(m, dt), jnp.zeros(0, dt), theta)
-        rd = relative_degree(mats)
-        if rd is None:
-            raise ValueError("lti: the transfer from u to y is zero (all Markov parameters vanish)")
-        return ControllerModel(model, None, rd)
-
-    def analysis():
-        from npgmv_jax.stability import transmission_zeros
-
-        A, B, C, D = (nom[k] for k in "ABCD")
-        z = transmission_zeros(A, B, C, D)
-        poles = np.linalg.eigvals(A)
-        stable_zero = (lambda s: s.real < 0) if params.continuous else (lambda s: abs(s) < 1)
-        return dict(
-            continuous=params.continuous,
-            poles=roots_json(poles),
-            transmission_zeros=roots_json(z),
-            minimum_phase=bool(all(stable_zero(s) for s in z)),
-        )
-
     names_u = params.input_names or [f"u{i + 1}" for i in range(m)]
     names_y = params.output_names or [f"y{i + 1}" for i in range(r)]
     return Plant(
@@ -431,15 +437,15 @@ def build_lti(params: LTIConfigParams) -> Plant:
         outputs=tuple(Channel(s, params.output_unit) for s in names_y),
         disturbances=tuple(Channel(f"w{i + 1}") for i in range(nw)),
         theta=_lti_theta,
-        nominal={k: v for k, v in nom.items()},
-        true_plant=true_plant,
-        controller_model=controller_model,
-        discretisations=discs,
+        nominal=dict(nom),
+        true_plant=functools.partial(_lti_true_plant, params, (n, m, r, nw)),
+        controller_model=functools.partial(_lti_controller_model, params, nom),
+        discretisations=C2D_METHODS if params.continuous else ("exact",),
         x_bound=params.x_bound,
         u_bound=params.u_bound,
         delay=params.delay,
         description=f"LTI plant from the config ({n} states, {m} inputs, {r} outputs)",
-        analysis=analysis,
+        analysis=functools.partial(_lti_analysis, params, nom) if m == r else None,
     )
 
 

@@ -6,7 +6,7 @@ adjustable zero", IEEE Transactions on Control Systems Technology 8(3):456-465, 
 Four tanks, two pumps. Pump ``i`` (voltage ``v_i``, flow ``k_i v_i``) feeds lower tank ``i`` with
 the fraction ``γ_i`` and the upper tank diagonally opposite (pump 1 -> tank 4, pump 2 -> tank 3)
 with ``1 - γ_i``; tanks 3 and 4 drain into tanks 1 and 2, tanks 1 and 2 into the sump. Mass
-balance with Torricelli outflows ``q_i = a_i sqrt(2 g h_i)`` (the paper's eq. (1))::
+balance with Torricelli outflows ``q_i = a_i sqrt(2 g h_i)`` (the paper's nonlinear model)::
 
     A1 h1' = -q1 + q3 + γ1 k1 v1          A3 h3' = -q3 + (1 - γ2) k2 v2
     A2 h2' = -q2 + q4 + γ2 k2 v2          A4 h4' = -q4 + (1 - γ1) k1 v1
@@ -29,7 +29,7 @@ Operating point used here: the model's exact equilibrium at the published voltag
 (:func:`equilibrium_levels`). The published levels are measurements of the laboratory process
 and not an exact equilibrium of the model with the published constants (``h3`` differs by 0.17
 cm at P-); at the model's equilibrium the computed zeros match the published ones to their
-two digits (:meth:`analysis`).
+two digits (``Plant.analysis()``).
 
 Signals in the loop are deviations from the operating point: states ``δh`` (cm), inputs ``δv``
 (V), outputs ``δh1, δh2`` (cm); the channels' display maps add the operating levels and voltages
@@ -39,7 +39,19 @@ levels stay >= 0 up to the integrator's error), the pumps saturated to ``[v_min,
 V`` at the plant input (the disturbance ``w`` (V) adds to the commanded voltage before the
 saturation). Controller model: :func:`~npgmv_jax.plants.from_ode.from_ode` of the same ODE
 (no saturation) around the operating point; the pump saturation is the input subsystem ``W1``
-(:func:`pump_saturation`); the optional transport delay of the pipes is ``Plant.delay``.
+(:func:`pump_saturation`); the optional transport delay of the pipes is ``Plant.delay``. With the
+default 8 Gauss-Legendre nodes the state-dependent form reproduces the ODE to ~1e-14 for level
+deviations up to half the operating levels and to ~1e-6 cm/s at 90 % drained (the square root is
+singular at an empty tank; more nodes, ``n_nodes``, help there).
+
+At N = 0 the sampled model has no through term (``E0 = 0``); the NPGMV law then needs the
+relative-degree re-parametrisation (relative degree 1,
+:func:`~npgmv_jax.transforms.expose_through_term`). At P+ the zero weighting is unstable at
+N = 0 (the non-minimum-phase zero is a closed-loop root) and a static ``Fc = rho I`` with
+``v = u`` (``beta = 0``) is stable for rho above a threshold; with integral action (``beta = 1``,
+or an integrating ``Pc``) and static diagonal weights it is unstable for every rho, because
+``det(C0 B0)`` and ``det W(1)`` have opposite signs there
+(:func:`~npgmv_jax.stability.inverse_condition`).
 """
 
 from __future__ import annotations
@@ -164,8 +176,8 @@ def equilibrium_voltages(h12, theta: TankParams):
 
 
 def linearisation(h0, theta: TankParams):
-    """``(Ac (4,4), Bc (4,2), C (2,4))`` of the levels model at levels ``h0`` (the paper's (2)-(3)
-    with ``y = h1, h2`` in cm: multiply ``C`` by ``kc`` for the paper's volts)."""
+    """``(Ac (4,4), Bc (4,2), C (2,4))`` of the levels model at levels ``h0``, written out as in the
+    paper's linearised model (``y = h1, h2`` in cm: multiply ``C`` by ``kc`` for its volts)."""
     A, a = np.asarray(theta.A, float), np.asarray(theta.a, float)
     g1, g2 = (float(x) for x in theta.gamma)
     k1, k2 = (float(x) for x in theta.k)
