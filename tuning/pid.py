@@ -1,4 +1,4 @@
-"""PID-derived cost weightings (spec §9, paper §6.2 eq (91)).
+"""PID-derived cost weightings (paper §6.2, eq (91)).
 
 For ``N = 0``, ``Lambda = 0``, ``W1 = I`` and ``T_u = I`` the NPGMV optimality condition is
 ``Fc v(t) + Y0' ep_hat(t+k|t) = 0`` with the through term ``Y0 = -Ep E0`` from ``Δu0(t)`` to
@@ -11,8 +11,8 @@ predictor):
 ``beta``      ``form``                              ``Pc``                      ``Fc``
 ============  ====================================  ==========================  ===============
 0             (absolute control)                    ``K``                       ``F0``
-1             ``"velocity"`` (default)              ``(1 - z^-1) K``            ``F0``
-1             ``"absolute"``                        ``K``                       ``F0/(1 - z^-1)``
+1             ``"absolute"`` (default)              ``K``                       ``F0/(1 - z^-1)``
+1             ``"velocity"``                        ``(1 - z^-1) K``            ``F0``
 ============  ====================================  ==========================  ===============
 
 with ``F0 = (Ep E0)'`` and ``Ep`` the direct term of ``Pc`` (the same for both beta = 1 forms).
@@ -29,33 +29,51 @@ With ``form="absolute"`` the state of ``Fc`` is the integral of ``v`` (= ``u(t-1
 zero, so a loop that starts with ``u(-1) != 0`` must set ``state.xf`` to it
 (:func:`absolute_form_state`).
 
-Which beta = 1 form: both are exact under the §9 start-up condition (zero error for ``t < k``).
-Without it they differ. The velocity form applies ``u(t) = sum_{tau<=t} Δu(tau)`` with
-``Δu(tau) = [(1 - z^-1) K e](tau + k)``; the sum telescopes to ``[K e](t+k) - [K e](k-1)``, so
-the PID's output from the errors at ``t < k`` is lost for good, and only integral action slowly
-makes up for it. The absolute form keeps it (``u(t) = [K e](t+k)``). On the ZOH arm
-(re-parametrised with d = 1, so ``k + d = 1``) with a reference of 0.144 rad on q2 already at
-t = 0, the velocity form tracked q2 with an RMS error of 0.36 rad against about 0.077 for
-``beta = 0`` and for ``form="absolute"``; with a reference starting from rest the two forms agree
-(0.0064 vs 0.0060 rad). Prefer ``form="absolute"`` when the loop may start with a non-zero error.
-Off the nominal model the two forms are different controllers (the filter's corrections enter
-them differently): on the SISO example with the Kalman filter, k = 1 and the same PID, the
-small-gain margin (:func:`npgmv_jax.stability.small_gain_margin`) was 1.52 for the velocity form
-and 0.93 for the absolute one.
+Which beta = 1 form (the default is ``"absolute"``; ``"velocity"`` on request): both are exact
+under the §9 start-up condition (zero error for ``t < k``) on the nominal model. Otherwise they
+differ. The velocity form applies ``u(t) = sum_{tau<=t} Δu(tau)`` with
+``Δu(tau) = [(1 - z^-1) K e](tau + k)``: it weights only the *change* of the PID output, so the
+absolute level of ``u`` is unweighted; model mismatch, noise or a non-zero start error (the sum
+telescopes to ``[K e](t+k) - [K e](k-1)``) shift it for good, and only integral action, if any,
+makes up for it. The absolute form keeps position action (``u(t) = [K e](t+k)``). On the ZOH arm
+(through term exposed, d = 1) with a reference of 0.144 rad on q2 already at t = 0 the velocity
+form tracked q2 with an RMS error of 0.36 rad against about 0.077 for ``beta = 0`` and the
+absolute form; with the PD's own gains, no limits and the Kalman filter on the RK4 arm the velocity
+form drifted (q2 to about 150 deg) while the absolute form tracked better than the PD itself.
+Off the nominal model the two forms are different controllers: on the SISO example with the
+Kalman filter, k = 1 and the same PID, the small-gain margin
+(:func:`npgmv_jax.stability.small_gain_margin`) was 1.52 for the velocity form and 0.93 for the
+absolute one.
 
-Horizons ``N > 0`` (a starting point, not an identity): :func:`pid_weights` with ``horizon=N`` and
-``scaling="spread"`` divides ``Pc`` (its output rows ``Cp, Ep``) by ``sqrt(N + 1)`` and keeps
-``Fc``. The error cost becomes the *average* of the ``N + 1`` squared weighted errors. Reason: the
-first move's optimality condition is ``sum_i Y_{i,0}' ep(t+k+i) + F0 v(t) = 0``; if the predicted
-errors and sensitivities were the same over the horizon, the sum would be ``(N + 1)`` times the
-``N = 0`` term, and the ``1/(N+1)`` from the squared scaling cancels it, giving back the PID move.
-``scaling="none"`` keeps ``Pc`` as it is. ``control="lambda"`` instead moves the control weight to
-the move penalty, ``Lambda^2 = F0`` (``Fc = 0``): for a SISO plant with ``Ep E0 > 0`` this is the
-same N = 0 law (``Y0'Y0 + Lambda^2 = Y0'Y0 + F0``, a symmetric matrix, so even GPC can use it); for
-MIMO only the diagonal of the symmetric part of ``F0`` is kept (``Lambda`` is per channel), an
-approximation. It is not available with ``form="absolute"`` (``Fc`` there is dynamic).
+Horizons ``N > 0`` (a starting point, not an identity), ``scaling``: the rows of ``Fc`` are
+multiplied by a per-channel ``c`` (``Pc`` is kept, so ``ep`` stays the PID's output) computed from
+the frozen model's horizon sensitivities ``Y_P`` at the operating point
+(:mod:`tuning.weights`, equations there; needs ``plant=`` and the ``profile``):
 
-Families (spec §10 candidates): :func:`pid_grid` (Cartesian product), :func:`pid_random`
+- ``"gain"`` (:func:`pid_start_weights`' default): ``c`` such that the first move's response to a
+  constant predicted weighted error, ``v = G_N d``, has the N = 0 law's diagonal gain
+  ``(I + Ep E0)^-1``. On the arm (N = 40, profile [[1,5],[4,9]]) ``c`` is about 1e2-3e2 and the
+  control costing acts (torque spread about a third of the GPC-like law's);
+- ``"hessian"``: ``c`` keeps the first move's Hessian-diagonal ratio
+  ``[T' Toeplitz_F T]_jj / [T' Y_P' Y_P T]_jj`` at its N = 0 value ``F0_jj / ||Y0 e_j||^2``. On
+  the arm ``c`` is about 5e5 (the sensitivities grow like ``(i+1)^2``, so ``c ~ N^5/5``) and the
+  law is far too sluggish (RMS error ~30/41 deg on the study's reference, PD ~6/8);
+- ``"spread"`` (the default of :func:`pid_weights`, kept for compatibility): ``Pc / sqrt(N+1)``,
+  the same law as ``c = N + 1``: the Hessian rule for flat sensitivities ``Y_i = Y0``;
+- ``"none"`` keeps the N = 0 weights.
+
+``control="lambda"`` instead moves the control weight to the move penalty, ``Lambda^2 = F0``
+(``Fc = 0``): for a SISO plant with ``Ep E0 > 0`` this is the same N = 0 law (a symmetric
+matrix, so even GPC can use it); for MIMO only the diagonal of the symmetric part of ``F0`` is
+kept (``Lambda`` is per channel), an approximation. Not available with ``form="absolute"``.
+
+State-dependent ``F0`` (:func:`state_dependent_f0`): ``F0`` frozen at one point makes the realised
+law ``u = -F0^-1 Y0(x)' ep_hat``, off the PID by ``Y0(x0)^-T Y0(x)'`` (on the arm
+``H(q0) H(q)^-1``). The wrapper re-evaluates ``F0(t) = diag(c) (Ep E0(xhat(t+k|t)))'`` inside
+every step, so that at N = 0 ``Y0(t)' (ep_hat - u) = 0``, i.e. ``u(t) = ep_hat(t+k|t)`` at every
+state.
+
+Families (candidates of the robust search, paper §6.2): :func:`pid_grid` (Cartesian product), :func:`pid_random`
 (log-uniform or uniform draws from a seed) and :class:`PIDGains` lists all give stacked gains
 ``(C, m)``; :func:`pid_family` turns them into one stacked :class:`PIDWeighting` (leading axis ``C``
 on every leaf, same shapes for every candidate), so ``jax.vmap`` over candidates just works with
@@ -81,28 +99,35 @@ import numpy as np
 from npgmv_jax.model import (
     ControlWeighting,
     ErrorWeighting,
+    SDMatrices,
     StateDependentModel,
-    _block_diag,
     tf_to_ss,
 )
+from npgmv_jax.profiles import validate_profile
+from tuning.state_f0 import state_dependent_f0
+from tuning.weights import control_scale, horizon_sensitivity
 
 __all__ = [
     "PIDGains",
     "PIDWeighting",
     "absolute_form_state",
     "apply_weights",
+    "frozen_matrices",
     "nominal_through_term",
     "pid_error_weighting",
     "pid_family",
     "pid_gains",
     "pid_grid",
     "pid_random",
+    "pid_row_scale",
+    "pid_start_weights",
     "pid_weights",
     "stack_gains",
+    "state_dependent_f0",
 ]
 
 FORMS = ("velocity", "absolute")
-SCALINGS = ("spread", "none")
+SCALINGS = ("gain", "hessian", "spread", "none")
 CONTROLS = ("fc", "lambda")
 
 
@@ -196,26 +221,41 @@ def pid_random(
 ) -> PIDGains:
     """``n`` random candidates from ``jax.random.PRNGKey(seed)`` (reproducible).
 
-    Each of ``kp, ki, kd, tf`` is a fixed value or a ``(lo, hi)`` range drawn log-uniformly
-    (``log=True``, needs ``0 < lo <= hi``) or uniformly. ``per_channel=True`` draws every channel
-    independently; otherwise one value per candidate is used on all channels.
+    Each of ``kp, ki, kd, tf`` is a fixed value (a scalar, or an (m,) ``np.ndarray``) or a
+    ``(lo, hi)`` pair (any length-2 sequence) drawn
+    log-uniformly (``log=True``, needs ``0 < lo <= hi``) or uniformly; ``lo`` and ``hi`` may each be
+    a scalar or an (m,) per-channel bound. ``per_channel=True`` (or per-channel bounds) draws every
+    channel independently; otherwise one uniform number per candidate is used on all channels.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: expected an int >= 1, got {n!r}")
     keys = jax.random.split(jax.random.PRNGKey(seed), 4)
     cols = {}
     for key, name, spec in zip(keys, ("kp", "ki", "kd", "tf"), (kp, ki, kd, tf), strict=True):
-        if np.ndim(spec) == 0:
-            cols[name] = np.full((n, m), float(spec))
+        if isinstance(spec, (int, float, np.integer, np.floating, np.ndarray)):
+            try:
+                cols[name] = np.broadcast_to(np.asarray(spec, float), (n, m)).copy()
+            except ValueError:
+                raise ValueError(
+                    f"pid_random.{name}: expected a scalar or ({m},) fixed value, got {spec!r}"
+                ) from None
             continue
-        if len(spec) != 2:
+        if not isinstance(spec, Sequence) or len(spec) != 2:
             raise ValueError(f"pid_random.{name}: expected a value or (lo, hi), got {spec!r}")
-        lo, hi = float(spec[0]), float(spec[1])
-        if not lo <= hi or (log and lo <= 0):
+        try:
+            lo = np.broadcast_to(np.asarray(spec[0], float), (m,))
+            hi = np.broadcast_to(np.asarray(spec[1], float), (m,))
+        except ValueError:
             raise ValueError(
-                f"pid_random.{name}: expected {'0 < ' if log else ''}lo <= hi, got ({lo}, {hi})"
+                f"pid_random.{name}: expected scalar or ({m},) bounds, got {spec!r}"
+            ) from None
+        if not np.all(lo <= hi) or (log and np.any(lo <= 0)):
+            raise ValueError(
+                f"pid_random.{name}: expected {'0 < ' if log else ''}lo <= hi, "
+                f"got ({lo.tolist()}, {hi.tolist()})"
             )
-        shape = (n, m) if per_channel else (n, 1)
+        indep = per_channel or np.ndim(spec[0]) > 0 or np.ndim(spec[1]) > 0
+        shape = (n, m) if indep else (n, 1)
         uni = np.asarray(jax.random.uniform(key, shape), float)
         vals = np.exp(np.log(lo) + uni * (np.log(hi) - np.log(lo))) if log else lo + uni * (hi - lo)
         cols[name] = np.broadcast_to(vals, (n, m)).copy()
@@ -324,7 +364,16 @@ def pid_error_weighting(
         )
     ]
     dt = dtype or jnp.zeros(()).dtype
-    return ErrorWeighting(*(jnp.asarray(_block_diag([p[i] for p in parts]), dt) for i in range(4)))
+    return ErrorWeighting(*(jnp.asarray(_blockdiag([p[i] for p in parts]), dt) for i in range(4)))
+
+
+def _blockdiag(mats) -> np.ndarray:
+    out = np.zeros((sum(M.shape[0] for M in mats), sum(M.shape[1] for M in mats)))
+    i = j = 0
+    for M in mats:
+        out[i : i + M.shape[0], j : j + M.shape[1]] = M
+        i, j = i + M.shape[0], j + M.shape[1]
+    return out
 
 
 def nominal_through_term(model: StateDependentModel, theta, x0=None, u0=None, p=None) -> np.ndarray:
@@ -365,37 +414,46 @@ def pid_weights(
     gains: PIDGains,
     *,
     Ts: float,
-    E0,
+    E0=None,
     beta: int,
     form: str | None = None,
     horizon: int = 0,
     nv: int | None = None,
     scaling: str = "spread",
     control: str = "fc",
+    plant=None,
+    profile=None,
     integral: bool | None = None,
     derivative: bool | None = None,
     tol: float = 1e-10,
     dtype=None,
 ) -> PIDWeighting:
-    """PID-derived ``Pc``, ``Fc`` and ``Lambda`` (spec §9; table in the module docstring).
+    """PID-derived ``Pc``, ``Fc`` and ``Lambda`` (paper §6.2; table in the module docstring).
 
     Args:
       gains: one candidate (:func:`pid_gains`), each field (m,).
       Ts: sample time of the PID.
-      E0: (r, m) through term of the controlled output at the nominal operating point
-        (:func:`nominal_through_term`), so ``Y0 = -Ep E0``.
+      E0: (r, m) through term of the controlled output at the operating point
+        (:func:`nominal_through_term`), so ``Y0 = -Ep E0``; default ``plant.E0``.
       beta: 0 (absolute control) or 1 (incremental).
-      form: for ``beta = 1``: ``"velocity"`` (default; ``Pc = (1 - z^-1) K``, ``Fc = F0``) or
-        ``"absolute"`` (``Pc = K``, ``Fc = F0/(1 - z^-1)``); must be None/"absolute" for beta = 0.
+      form: for ``beta = 1``: ``"absolute"`` (default; ``Pc = K``, ``Fc = F0/(1 - z^-1)``) or
+        ``"velocity"`` (``Pc = (1 - z^-1) K``, ``Fc = F0``); must be None/"absolute" for beta = 0.
       horizon: N. ``N = 0`` gives the exact PID weights; ``N > 0`` the scaled starting point.
-      nv: number of moves (rows of ``lam``; default ``N + 1``, i.e. no profile).
-      scaling: ``"spread"`` (``Pc / sqrt(N+1)``) or ``"none"``.
+      nv: number of moves (rows of ``lam``; default: the profile's, ``N + 1`` without one).
+      scaling: for ``N > 0``: ``"gain"`` (rows of ``Fc`` times the ``c`` that gives the N = 0
+        first-move gain, from the horizon sensitivities at ``plant``), ``"hessian"`` (``c`` that
+        keeps the first move's Hessian-diagonal ratio), ``"spread"`` (``Pc / sqrt(N+1)``, the
+        flat-sensitivity approximation; the default only for compatibility) or ``"none"``.
       control: ``"fc"`` (weight in ``Fc``) or ``"lambda"`` (``Lambda^2 = F0``, ``Fc = 0``).
+      plant: ``SDMatrices`` of the controller's model at the operating point
+        (:func:`frozen_matrices`), for ``scaling="gain"``/``"hessian"`` (and ``E0``).
+      profile: the controller's control profile (for the scaling and ``nv``).
       integral, derivative: force the realisation's structure (families: see :func:`pid_family`).
       tol: relative tolerance of the invertibility checks.
 
     Raises:
-      ValueError: bad option, ``dim ep != m``, ``Y0`` singular, ``det(I + Ep E0) = 0``, or
+      ValueError: bad option, ``dim ep != m``, ``Y0`` singular, ``det(I + Ep E0) = 0``,
+        a horizon-aware scaling without ``plant`` (or without a solution), or
         ``control="lambda"`` with a non-positive diagonal of ``F0``.
     """
     Ts = _check_Ts(Ts)
@@ -406,20 +464,30 @@ def pid_weights(
             raise ValueError(f"form: beta = 0 has only the absolute form (Pc = K), got {form!r}")
         form = "absolute"
     else:
-        form = "velocity" if form is None else form
+        form = "absolute" if form is None else form
         if form not in FORMS:
             raise ValueError(f"form: expected one of {FORMS}, got {form!r}")
     if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
         raise ValueError(f"horizon: expected an int >= 0, got {horizon!r}")
-    nv = horizon + 1 if nv is None else nv
+    prof = validate_profile(profile, horizon)
+    nv = sum(r for _, r in prof) if nv is None else nv
     if isinstance(nv, bool) or not isinstance(nv, (int, np.integer)) or not 1 <= nv <= horizon + 1:
         raise ValueError(f"nv: expected an int in 1..{horizon + 1}, got {nv!r}")
     if scaling not in SCALINGS:
         raise ValueError(f"scaling: expected one of {SCALINGS}, got {scaling!r}")
+    if scaling in ("gain", "hessian") and horizon > 0 and plant is None:
+        raise ValueError(
+            f"plant: scaling={scaling!r} needs the model's SDMatrices at the operating point "
+            "(tuning.pid.frozen_matrices), got None"
+        )
     if control not in CONTROLS:
         raise ValueError(f"control: expected one of {CONTROLS}, got {control!r}")
     if control == "lambda" and beta == 1 and form == "absolute":
         raise ValueError("control: 'lambda' needs a static Fc; form='absolute' has a dynamic one")
+    if E0 is None:
+        if plant is None:
+            raise ValueError("E0: expected an (r, m) through term (or plant=), got None")
+        E0 = plant.E0
     E0 = np.atleast_2d(np.asarray(E0, float))
     m = E0.shape[1]
     gains = pid_gains(*gains, m=np.atleast_1d(np.asarray(gains.kp)).shape[0])
@@ -431,9 +499,13 @@ def pid_weights(
     Pc = pid_error_weighting(
         gains, Ts, form=form, integral=integral, derivative=derivative, dtype=dt
     )
+    absolute = beta == 1 and form == "absolute"
     if scaling == "spread" and horizon > 0:
         s = 1.0 / np.sqrt(horizon + 1.0)
         Pc = Pc._replace(Cp=Pc.Cp * s, Ep=Pc.Ep * s)
+    elif scaling in ("gain", "hessian") and horizon > 0:
+        shape = "move" if control == "lambda" else ("integral" if absolute else "static")
+        F0 = _row_scale(Pc, F0, plant._replace(E0=E0), beta, horizon, prof, shape, scaling) * F0
     lam = np.zeros((nv, m))
     if control == "lambda":
         d = np.diag(0.5 * (F0 + F0.T))
@@ -445,13 +517,86 @@ def pid_weights(
         Fc = ControlWeighting(
             np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.zeros((m, m))
         )
-    elif beta == 1 and form == "absolute":
+    elif absolute:
         # f(t) = F0 sum_{j<=t} v(j): xf(t+1) = xf(t) + v(t), f = F0 xf + F0 v
         Fc = ControlWeighting(np.eye(m), np.eye(m), F0, F0)
     else:
         Fc = ControlWeighting(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), F0)
     Fc = ControlWeighting(*(jnp.asarray(x, dt) for x in Fc))
     return PIDWeighting(Pc, Fc, jnp.asarray(lam, dt))
+
+
+def _row_scale(Pc, F0, mats, beta, horizon, prof, shape, method) -> np.ndarray:
+    hs = horizon_sensitivity(
+        mats,
+        ErrorWeighting(*(np.asarray(x, float) for x in Pc)),
+        beta=beta,
+        horizon=horizon,
+        profile=prof,
+    )
+    return control_scale(hs, F0, method=method, weight=shape)[:, None]
+
+
+def pid_row_scale(gains: PIDGains, *, Ts: float, plant, beta: int, horizon: int, **kw):
+    """The row scale ``c`` (m,) that :func:`pid_weights` applies to ``Fc`` for ``N > 0`` with a
+    horizon-aware ``scaling`` (default ``"gain"``); ``plant`` the ``SDMatrices`` at the operating
+    point, other keywords (``profile``, ``form``, ``control``, ``integral``, ``derivative``) as
+    :func:`pid_weights`. Use it with :func:`state_dependent_f0`."""
+    kw.setdefault("scaling", "gain")
+    w = pid_weights(gains, Ts=Ts, beta=beta, horizon=horizon, plant=plant, **kw)
+    kw["scaling"] = "none"
+    w0 = pid_weights(gains, Ts=Ts, beta=beta, horizon=horizon, plant=plant, **kw)
+    F, F_0 = np.asarray(w.Fc.F0, float), np.asarray(w0.Fc.F0, float)
+    if kw.get("control") == "lambda":
+        F, F_0 = np.asarray(w.lam, float)[0] ** 2, np.asarray(w0.lam, float)[0] ** 2
+        return F / F_0
+    j = np.argmax(np.abs(F_0), axis=1)
+    return F[np.arange(F.shape[0]), j] / F_0[np.arange(F.shape[0]), j]
+
+
+def frozen_matrices(model: StateDependentModel, theta, x0=None, u0=None, p=None) -> SDMatrices:
+    """``model.matrices`` at one operating point (default zeros) as float64 NumPy arrays."""
+    dt = jnp.zeros(()).dtype
+    x0 = jnp.zeros(model.n0, dt) if x0 is None else jnp.asarray(x0, dt)
+    u0 = jnp.zeros(model.m, dt) if u0 is None else jnp.asarray(u0, dt)
+    p = jnp.zeros(model.n_p, dt) if p is None else jnp.asarray(p, dt)
+    M = jax.jit(model.matrices)(x0, u0, p, theta)
+    return SDMatrices(*(np.asarray(x, float) for x in M))
+
+
+def pid_start_weights(
+    model: StateDependentModel,
+    theta,
+    gains: PIDGains,
+    *,
+    Ts: float,
+    beta: int,
+    horizon: int = 0,
+    profile=None,
+    form: str | None = None,
+    x0=None,
+    u0=None,
+    p=None,
+    scaling: str = "gain",
+    **kw,
+) -> PIDWeighting:
+    """The PID-derived NPGMV weights of ``gains`` for a controller built on ``model``
+    (through term exposed where needed) with horizon ``N`` and ``profile``: ``E0`` and, for
+    ``N > 0``, the horizon-sensitivity scaling evaluated at the operating point ``(x0, u0, p)``
+    (default zeros). Other keyword arguments as :func:`pid_weights`."""
+    mats = frozen_matrices(model, theta, x0, u0, p)
+    return pid_weights(
+        gains,
+        Ts=Ts,
+        E0=mats.E0,
+        beta=beta,
+        form=form,
+        horizon=horizon,
+        profile=profile,
+        scaling=scaling,
+        plant=mats,
+        **kw,
+    )
 
 
 def pid_family(gains, *, Ts: float, E0, beta: int, m: int | None = None, **kw) -> PIDWeighting:

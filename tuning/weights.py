@@ -1,0 +1,329 @@
+"""Cost-weighting maths shared by the tuning layer: stacked weights, per-channel scalings, the
+gain basis of a PID error weighting, and the horizon sensitivities that carry the PID-derived
+control costing from ``N = 0`` to ``N > 0``.
+
+Weights
+-------
+:class:`Weights` ``(Pc, Fc, lam)`` is the part of ``NPGMVParams`` a tuner varies; a family is the
+same pytree with a leading candidate axis ``C`` on every leaf (``jax.vmap`` over it).
+:func:`apply_scales` multiplies it per channel (traceable). :class:`GainBasis` writes a PID error
+weighting (and its PID-derived ``F0``) as a linear function of the gains, for gradient refinement.
+
+Horizon sensitivities (paper §6.2, eq (91); the PID-derived start for ``N > 0``)
+---------------------------------------------------------------------------------
+At a frozen operating point the prediction ``E_P = Dt + Y_P ΔU0`` has the block-Toeplitz
+sensitivity ``Y_P[i, j] = Y_{i-j}``, the Markov parameters of the error-weighted plant from the
+controller output to ``ep``::
+
+    Y_i = - sum_{l=0..i} P_l s_{i-l}                        (i = 0..N)
+    P_0 = Ep,  P_l = Cp Ap^(l-1) Bp                          (Pc's Markov parameters)
+    s_i = g_i (beta = 0)  or  sum_{l<=i} g_l (beta = 1),   g_0 = E0, g_l = C0 A0^(l-1) B0
+
+(the response of ``y(t+k+i)`` to a unit ``Δu0(t)``: an impulse of ``u0`` for ``beta = 0``, a
+step for ``beta = 1``; the delay ``k`` does not enter at a frozen point). With the profile's
+connection matrix ``T_u`` the solve is ``(T'(Y'Y + Toeplitz_F)T + Λ²) V = -T'(Y'Dt + f_free)``.
+
+The PID-derived control costing is carried to ``N > 0`` by a per-channel row scale
+``Fc -> diag(c) Fc``; two rules (:func:`control_scale`):
+
+*First-move gain* (``method="gain"``, the default). With ``Dt = 1 (x) d`` (the same predicted
+weighted error ``d`` at every sample of the horizon, ``f_free = 0``) the first move is
+``v = G d`` with::
+
+    G_N(c) = -[(T'Y_P'Y_P T + T' Toeplitz_F(c) T)^-1 T'Y_P' (1 (x) I)]_{first m rows}
+    G_0    = -(Y0'Y0 + F0)^-1 Y0' = (I + Ep E0)^-1          (N = 0, F0 = -Y0')
+
+(:func:`first_move_gain`), and ``c`` solves ``diag G_N(c) = diag G_0`` (:func:`gain_scale`):
+the ``N > 0`` law answers a steady predicted error with the same first move as the PID acting on
+the predicted error. ``c = 1`` at ``N = 0``.
+
+*Hessian diagonal* (``method="hessian"``). The control costing's share of the first move's
+equation, the ratio of the diagonal entries of its two Hessian blocks, is kept::
+
+    rho_j(N) = [T' Toeplitz_F T]_jj / [T' Y_P' Y_P T]_jj = tau_j c_j F0_jj / ||y_j||^2
+    rho_j(0) = F0_jj / ||Y0 e_j||^2
+    c_j      = ||y_j||^2 / (tau_j ||Y0 e_j||^2),    y_j = (Y_P T)[:, j]
+
+with ``tau_j = [T' Toeplitz_F T]_jj / F0_jj`` fixed by the costing's shape (1 for ``beta = 1``,
+whose first move is one increment; the first interval's length for a static ``Fc`` and
+``beta = 0``) (:func:`hessian_ratio`). For flat sensitivities (``Y_i = Y0``, ``beta = 1``)
+``c_j = N + 1``: the old ``"spread"`` rule (``Pc / sqrt(N+1)`` is the same law as ``Fc (N+1)``).
+
+Why the gain rule is the default. At ``N = 0`` the PID-derived costing is large against the error
+term (``F0 = (Ep E0)'`` versus ``Y0'Y0 = (Ep E0)'(Ep E0)``, a ratio ``1/(Ep E0) ~ 10`` on the arm):
+the law is a signal balance ``Y0' ep + F0 u = 0``, linear in ``F0``, not a quadratic trade-off, so a
+quadratic measure such as the Hessian ratio is not what the PID relies on. On the ZOH arm with the
+exposed through term ``y_j`` grows like ``(i+1)^2`` and the Hessian rule gives ``c ~ N^5/5``
+(5e5 at N = 40): the loop barely moves (RMS error ~30/41 deg on the study's reference against
+~6/8 for the PD). The gain rule gives ``c`` ~ 1e2-3e2 there and tracks better than the PD with a
+control costing that acts. Matching a "gain" needs an assumed shape of ``Dt`` (the first move
+depends on the whole predicted free response); a constant one is the simplest, does not depend on
+the gains, and is the steady-offset response of the law. Both rules are starting points, not
+identities: the ``N > 0`` law is not the PID.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from npgmv_jax.model import ControlWeighting, ErrorWeighting
+from npgmv_jax.profiles import connection_matrix, validate_profile
+
+__all__ = [
+    "GainBasis",
+    "HorizonSensitivity",
+    "Weights",
+    "apply_scales",
+    "control_scale",
+    "first_move_gain",
+    "gain_scale",
+    "gain_weights",
+    "hessian_ratio",
+    "horizon_sensitivity",
+    "weighted_plant_markov",
+]
+
+
+class Weights(NamedTuple):
+    """The tuned part of ``NPGMVParams``; a family has a leading axis ``C`` on every leaf."""
+
+    Pc: ErrorWeighting  # error weighting
+    Fc: ControlWeighting  # control weighting
+    lam: Any  # (nv, m) move weights Lambda
+
+
+# ----------------------------------------------------------------------------------------------
+# Scalings (traceable)
+# ----------------------------------------------------------------------------------------------
+
+
+def apply_scales(w, scales: Mapping[str, Any], auto_f0: bool):
+    """Weights with per-channel scales applied (traceable; one candidate, no leading axis).
+
+    ``scales["error"]`` (m,) multiplies output row j of ``Pc`` (with ``auto_f0``, i.e. a
+    PID-derived ``F0 = (Ep E0)'`` that scales with the gains, also column j of ``F0`` and, for the
+    absolute form ``Fc = F0/(1 - z^-1)``, of ``Cf``); ``scales["control"]`` (m,) or () multiplies
+    row j of ``Fc`` (``F0`` and ``Cf``); ``scales["lambda"]`` (m,) column j of ``Lambda``. Missing
+    keys leave that weighting unchanged. Returns the same type as ``w`` (any ``(Pc, Fc, lam)``
+    named tuple).
+    """
+    Pc, Fc, lam = w
+    m = Fc.F0.shape[-1]
+    e = scales.get("error")
+    if e is not None:
+        e = jnp.broadcast_to(jnp.asarray(e, Pc.Ep.dtype), (m,))
+        Pc = Pc._replace(Cp=Pc.Cp * e[:, None], Ep=Pc.Ep * e[:, None])
+        if auto_f0:
+            Cf = Fc.Cf * e[None, :] if Fc.Cf.shape[-1] == m else Fc.Cf  # Cf = F0 (absolute form)
+            Fc = Fc._replace(Cf=Cf, F0=Fc.F0 * e[None, :])
+    c = scales.get("control")
+    if c is not None:
+        c = jnp.broadcast_to(jnp.asarray(c, Fc.F0.dtype), (m,))
+        Fc = Fc._replace(Cf=Fc.Cf * c[:, None], F0=Fc.F0 * c[:, None])
+    lam_s = scales.get("lambda")
+    if lam_s is not None:
+        lam = lam * jnp.broadcast_to(jnp.asarray(lam_s, lam.dtype), (m,))[None, :]
+    return type(w)(Pc, Fc, lam)
+
+
+class GainBasis(NamedTuple):
+    """A PID error weighting (and, with a PID-derived ``F0``, ``F0``) is linear in the gains for
+    a fixed structure and filter constant: ``Bp(g) = sum_f Bp_f diag(g_f)``,
+    ``Ep(g) = sum_f Ep_f diag(g_f)``, ``F0(g) = sum_f F0_f diag(g_f)`` (``f`` in kp, ki, kd; ``*_f``
+    at unit gain f on every channel). With the horizon-sensitivity scaling the row scale ``c``
+    depends on the gains' ratios; a basis holds it fixed (``F0_f`` built with the start's ``c``)."""
+
+    Ap: Any  # (np, np)
+    Cp: Any  # (m, np)
+    Bp: dict  # gain -> (np, m)
+    Ep: dict  # gain -> (m, m)
+    F0: dict | None  # gain -> (m, m) (PID-derived F0), else None
+    absolute: bool  # PID-derived Fc = F0 / (1 - z^-1) (then Cf = F0)
+
+
+def gain_weights(
+    basis: GainBasis, gains: Mapping[str, Any], Fc: ControlWeighting, control_scale=1.0
+) -> tuple[ErrorWeighting, ControlWeighting]:
+    """``Pc`` (and, with a PID-derived basis, ``Fc`` times ``control_scale``) at per-channel
+    ``gains`` ``{"kp": (m,), ...}`` (traceable); ``Fc`` is returned unchanged when
+    ``basis.F0 is None``."""
+    Bp = sum(basis.Bp[f] * jnp.asarray(gains[f])[None, :] for f in basis.Bp)
+    Ep = sum(basis.Ep[f] * jnp.asarray(gains[f])[None, :] for f in basis.Ep)
+    Pc = ErrorWeighting(basis.Ap, Bp, basis.Cp, Ep)
+    if basis.F0 is not None:
+        F0 = sum(basis.F0[f] * jnp.asarray(gains[f])[None, :] for f in basis.F0) * control_scale
+        Fc = Fc._replace(F0=F0, Cf=F0 if basis.absolute else Fc.Cf)
+    return Pc, Fc
+
+
+# ----------------------------------------------------------------------------------------------
+# Horizon sensitivities at a frozen point (NumPy, float64)
+# ----------------------------------------------------------------------------------------------
+
+
+class HorizonSensitivity(NamedTuple):
+    """Horizon sensitivities of the error-weighted plant at a frozen point (module docstring)."""
+
+    Y: np.ndarray  # (N+1, re, m) Markov blocks Y_0 .. Y_N (Y_P[i, j] = Y_{i-j})
+    YT: np.ndarray  # ((N+1) re, nv m) Y_P T_u
+    T: np.ndarray  # ((N+1) m, nv m) connection matrix T_u
+    beta: int
+    profile: tuple  # the validated profile
+
+
+def _markov(A, B, C, D, count: int) -> np.ndarray:
+    """``[D, C B, C A B, ...]`` (count, p, q) of a state space (NumPy)."""
+    out = [np.asarray(D, float)]
+    G = np.asarray(B, float)
+    A, C = np.asarray(A, float), np.asarray(C, float)
+    for _ in range(1, count):
+        out.append(C @ G if G.size else np.zeros_like(out[0]))
+        G = A @ G
+    return np.stack(out)
+
+
+def weighted_plant_markov(mats, Pc: ErrorWeighting, *, beta: int, count: int) -> np.ndarray:
+    """``Y_0 .. Y_{count-1}`` (count, re, m): response of ``ep(t+k+i)`` to a unit ``Δu0(t)``
+    (impulse of ``u0`` for ``beta = 0``, step for ``beta = 1``) of the frozen plant ``mats``
+    (an ``SDMatrices``: ``A0, B0, C0, E0``) weighted by ``Pc`` (module docstring)."""
+    if beta not in (0, 1) or isinstance(beta, bool):
+        raise ValueError(f"beta: expected 0 or 1, got {beta!r}")
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count: expected an int >= 1, got {count!r}")
+    g = _markov(mats.A0, mats.B0, mats.C0, mats.E0, count)  # (count, r, m)
+    s = np.cumsum(g, axis=0) if beta else g
+    P = _markov(*(np.asarray(x, float) for x in Pc), count)  # (count, re, r)
+    return -np.stack([sum(P[lag] @ s[i - lag] for lag in range(i + 1)) for i in range(count)])
+
+
+WEIGHT_SHAPES = ("static", "integral", "move")
+SCALE_METHODS = ("gain", "hessian")
+
+
+def horizon_sensitivity(mats, Pc: ErrorWeighting, *, beta: int, horizon: int, profile=None):
+    """:class:`HorizonSensitivity` of the frozen model ``mats`` (``SDMatrices`` of the
+    controller's model at the operating point, through term exposed where the plant has none)
+    weighted by ``Pc`` (e.g. the PID ``K`` or ``(1 - z^-1) K``) for horizon ``N`` and ``profile``
+    (None: a move every sample)."""
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
+        raise ValueError(f"horizon: expected an int >= 0, got {horizon!r}")
+    prof = validate_profile(profile, horizon)
+    m = np.shape(mats.B0)[1]
+    Y = weighted_plant_markov(mats, Pc, beta=beta, count=horizon + 1)  # (N+1, re, m)
+    N1, re = horizon + 1, Y.shape[1]
+    YP = np.zeros((N1 * re, N1 * m))
+    for i in range(N1):
+        for j in range(i + 1):
+            YP[i * re : (i + 1) * re, j * m : (j + 1) * m] = Y[i - j]
+    T = connection_matrix(prof, m, incremental=bool(beta))
+    return HorizonSensitivity(Y, YP @ T, T, int(beta), prof)
+
+
+def _check_weight(weight: str) -> None:
+    if weight not in WEIGHT_SHAPES:
+        raise ValueError(f"weight: expected one of {WEIGHT_SHAPES}, got {weight!r}")
+
+
+def _control_block(hs: HorizonSensitivity, F0: np.ndarray, weight: str) -> np.ndarray:
+    """``T' Toeplitz_F T`` (``"static"``, ``"integral"``) or ``Lambda^2`` (``"move"``, with
+    ``Lambda^2 = diag(F0)`` on every move), (nv m, nv m), of the control costing ``F0``."""
+    m = F0.shape[0]
+    if weight == "move":
+        nv = hs.T.shape[1] // m
+        return np.kron(np.eye(nv), np.diag(np.diag(F0)))
+    N1 = hs.Y.shape[0]
+    Phi = np.tril(np.ones((N1, N1))) if weight == "integral" else np.eye(N1)
+    return hs.T.T @ np.kron(Phi, F0) @ hs.T
+
+
+def first_move_gain(hs: HorizonSensitivity, F0, *, weight: str = "static") -> np.ndarray:
+    """``G`` (m, m): the first move ``v(t) = G d`` of the law with control costing ``F0``
+    (row-scaled as given) when the predicted free weighted error is ``d`` at every sample of the
+    horizon (``Dt = 1 (x) d``, no free response of ``Fc``):
+    ``G = -[(T'Y'YT + T'F T)^-1 T'Y' (1 (x) I)]_{first m rows}``. At ``N = 0`` with the
+    PID-derived ``F0 = -Y0'`` it is ``(I + Ep E0)^-1``, the delay-free PID loop's gain."""
+    _check_weight(weight)
+    F0 = np.asarray(F0, float)
+    m = F0.shape[0]
+    M = hs.YT.T @ hs.YT + _control_block(hs, F0, weight)
+    ones = np.kron(np.ones((hs.Y.shape[0], 1)), np.eye(hs.Y.shape[1]))
+    return -np.linalg.solve(M, hs.YT.T @ ones)[:m]
+
+
+def hessian_ratio(hs: HorizonSensitivity, *, weight: str = "static", tol: float = 1e-12):
+    """``c`` (m,) that keeps the first move's Hessian-diagonal ratio
+    ``[T'F T]_jj / [T'Y'YT]_jj`` at its N = 0 value ``F0_jj / ||Y0 e_j||^2`` (module docstring):
+    ``c_j = ||(Y_P T)[:, j]||^2 / (tau ||Y0 e_j||^2)``."""
+    _check_weight(weight)
+    m = hs.Y.shape[2]
+    n0 = np.sum(hs.Y[0] ** 2, axis=0)
+    if not np.all(np.isfinite(n0)) or np.max(n0) == 0 or np.any(n0 <= tol**2 * np.max(n0)):
+        raise ValueError(
+            f"hessian_ratio: Y0 = -Ep E0 has a zero column ({np.sqrt(n0).tolist()}); "
+            "the N = 0 weighting ratio is undefined (expose the through term first)"
+        )
+    tau = np.diag(_control_block(hs, np.eye(m), weight))[:m]
+    return np.sum(hs.YT[:, :m] ** 2, axis=0) / (tau * n0)
+
+
+def gain_scale(
+    hs: HorizonSensitivity,
+    F0,
+    *,
+    weight: str = "static",
+    tol: float = 1e-10,
+    max_iter: int = 100,
+) -> np.ndarray:
+    """``c`` (m,) such that the rows ``diag(c) F0`` give the ``N > 0`` law the ``N = 0`` law's
+    first-move gain, channel by channel: ``diag G_N(diag(c) F0) = diag G_0(F0)``
+    (:func:`first_move_gain`; ``G_0`` of the one-sample problem ``Y0'Y0 + F0``).
+
+    Solved by Newton's method on ``log c`` with a finite-difference Jacobian (the gain falls
+    monotonically as ``c`` grows, about like ``c^-0.4`` on the arm), from ``c = N + 1``; step
+    clipped to a factor ``e^2``. Raises ``ValueError`` when a gain is not positive or it does not
+    converge to ``tol`` (relative), e.g. when even ``c -> 0`` (GPC) gives a smaller gain."""
+    _check_weight(weight)
+    F0 = np.asarray(F0, float)
+    m = F0.shape[0]
+    Y0 = hs.Y[0]
+    W0 = np.diag(np.diag(F0)) if weight == "move" else F0
+    target = np.diag(-np.linalg.solve(Y0.T @ Y0 + W0, Y0.T))
+    if np.any(~(target > 0)):
+        raise ValueError(f"gain_scale: the N = 0 first-move gains {target.tolist()} are not > 0")
+
+    def resid(logc):
+        g = np.diag(first_move_gain(hs, np.exp(logc)[:, None] * F0, weight=weight))
+        if np.any(~(g > 0)):
+            raise ValueError(f"gain_scale: first-move gains {g.tolist()} are not > 0")
+        return np.log(g) - np.log(target)
+
+    logc = np.full(m, np.log(hs.Y.shape[0]))
+    r = resid(logc)
+    for _ in range(max_iter):
+        if np.max(np.abs(r)) < tol:
+            return np.exp(logc)
+        h = 1e-6
+        J = np.stack([(resid(logc + h * e) - r) / h for e in np.eye(m)], axis=1)
+        step = np.clip(np.linalg.solve(J, -r), -2.0, 2.0)
+        logc = np.clip(logc + step, np.log(1e-12), np.log(1e15))
+        r = resid(logc)
+    if np.max(np.abs(r)) < tol:
+        return np.exp(logc)
+    raise ValueError(
+        f"gain_scale: no row scale matches the N = 0 first-move gains {target.tolist()} "
+        f"(relative mismatch {np.expm1(r).tolist()} at c = {np.exp(logc).tolist()})"
+    )
+
+
+def control_scale(hs: HorizonSensitivity, F0, *, method: str = "gain", weight: str = "static"):
+    """The row scale ``c`` (m,) of the PID-derived control costing for ``N > 0``:
+    ``method="gain"`` (:func:`gain_scale`) or ``"hessian"`` (:func:`hessian_ratio`)."""
+    if method not in SCALE_METHODS:
+        raise ValueError(f"method: expected one of {SCALE_METHODS}, got {method!r}")
+    if method == "gain":
+        return gain_scale(hs, F0, weight=weight)
+    return hessian_ratio(hs, weight=weight)
