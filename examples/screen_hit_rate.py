@@ -13,7 +13,8 @@ Ground truth per rollout: ``bounded`` (not flagged diverged by the loop: |q| <= 
 1e4) and ``good`` (bounded and the RMS error of both joints below the reference's own RMS, i.e.
 better than not moving). Optionally (``--npgmv 0`` or ``40``) also the PID-derived NPGMV of every
 PD (tuning.pid.pid_start_weights; beta = 1, absolute form, delay 2, Kalman filter, N = 40 with
-the profile [[1,5],[4,9]]), unlimited, against the delay-free screen (the §6.2 claim).
+the profile [[1,5],[4,9]]), unlimited or (``--npgmv-rate``) with the rate limit at the plant
+input, against the screens (the delay-free one is §6.2's claim for the NPGMV).
 
     python examples/screen_hit_rate.py --set grid          # 10 x 10 kp x kd grid (joint 2 = /2)
     python examples/screen_hit_rate.py --set random        # 100 random per-joint gains (seed 1)
@@ -91,7 +92,7 @@ def simulate_pd(G: PIDGains, rate: float, ref, key):
     return f(sim, P, ref, key).metrics
 
 
-def simulate_npgmv(G: PIDGains, horizon: int, ref, key, model, theta):
+def simulate_npgmv(G: PIDGains, horizon: int, ref, key, model, theta, rate=np.inf):
     profile = ((1, 5), (4, 9)) if horizon == 40 else None
     ctrl = make_npgmv(model, horizon=horizon, delay=IO_DELAY + 1, beta=1, profile=profile)
     base = ctrl.make_params(theta, Rf=np.radians(0.05) ** 2, q_std=np.array([5.0, 2.0]))
@@ -113,6 +114,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--set", choices=("grid", "random"), default="grid")
     ap.add_argument("--npgmv", type=int, choices=(0, 40), default=None)
+    ap.add_argument("--npgmv-rate", action="store_true", help="NPGMV with the rate limit")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     theta = arm_nominal()
@@ -151,7 +153,8 @@ def main(argv=None):
         }  # fmt: skip
     if args.npgmv is not None:
         t0 = time.perf_counter()
-        met = simulate_npgmv(G, args.npgmv, ref, key, model, theta)
+        rate = RATE if args.npgmv_rate else np.inf
+        met = simulate_npgmv(G, args.npgmv, ref, key, model, theta, rate)
         bounded = ~np.asarray(met.diverged)
         good = bounded & np.all(np.degrees(np.asarray(met.rms_error)) < rms_ref, axis=1)
         for sname, scr in (("delay_free", s_free), ("strict", s_strict)):

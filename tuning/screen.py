@@ -35,9 +35,11 @@ Two screens:
 Rate limit (describing function). A rate limiter ``|u(t) - u(t-1)| <= delta`` driven by
 ``a sin(w t)`` passes it unchanged when ``2 a sin(w/2) <= delta``; beyond, its output is a ramp
 at the limit, approximately a triangle wave lagging the input. With
-``rho = delta / (2 a sin(w/2))`` (< 1) the describing function of the fully rate-limited regime is
-``N(rho) = (4 rho / pi) exp(-j arccos(pi rho / 2))`` (for ``rho <= 2/pi``; in between the
-magnitude and lag are interpolated to ``N(1) = 1``). A self-sustained oscillation (the onset of
+``rho = delta / (2 a sin(w/2))`` (< 1) the describing function of the fully rate-limited
+(triangular) regime, ``rho <= 1/sqrt(1 + pi^2/4) ~ 0.537``, is
+``N(rho) = (4 rho / pi) exp(-j arccos(pi rho / 2))``; between that and 1 the output alternates
+between following the input and ramping, and ``N`` is its first harmonic computed from the
+switching angles (:func:`rate_limit_describing_function`). A self-sustained oscillation (the onset of
 divergence) is predicted where ``det(I + N L(e^jw)) = 0`` with ``L`` the loop transfer at the
 actuator (``L = K G z^-d``), the same ``N`` on every channel: an eigenvalue ``lambda_i(w)`` of
 ``L(e^jw)`` on the locus ``-1/N(rho)``. :func:`rate_limit_oscillation` finds the intersection
@@ -54,6 +56,8 @@ candidates (small eigenvalue problems).
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -362,18 +366,47 @@ def screen_strict(
 # ----------------------------------------------------------------------------------------------
 
 
+RHO_TRIANGLE = 1.0 / math.sqrt(1.0 + math.pi**2 / 4.0)  # ~0.537: fully rate-limited below
+
+
+def _partial_df(rho: float, n: int = 4096) -> complex:
+    """Describing function for ``RHO_TRIANGLE < rho < 1`` (normalised ``a = w = 1``, rate
+    ``rho``): the output follows ``sin`` while ``|cos| <= rho``, leaves it at
+    ``tb = pi - arccos(rho)`` on a ramp of slope ``-rho`` and rejoins it at the root ``tc`` of
+    ``sin tc = sin tb - rho (tc - tb)`` in ``(pi + arccos(rho), tb + pi]``; the half-wave
+    symmetry gives the rest. Returns ``b1 + j a1`` of the output's first harmonic."""
+    tb = math.pi - math.acos(rho)
+    lo, hi = math.pi + math.acos(rho), tb + math.pi
+    f = lambda t: math.sin(t) - math.sin(tb) + rho * (t - tb)
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
+    tc = 0.5 * (lo + hi)
+    th = np.linspace(tc - math.pi, tc, n, endpoint=False) + math.pi / n  # one half period
+    y = np.where(th <= tb, np.sin(th), math.sin(tb) - rho * (th - tb))
+    # half-wave symmetry y(t + pi) = -y(t): b1 + j a1 = (2/pi) int_half y (sin t + j cos t) dt
+    c = (2.0 / math.pi) * np.sum(y * (np.sin(th) + 1j * np.cos(th))) * (math.pi / n)
+    return complex(c)
+
+
+@functools.lru_cache(maxsize=1)
+def _df_table(n: int = 2000):
+    rho = np.linspace(RHO_TRIANGLE, 1.0, n + 1)[1:-1]
+    return rho, np.array([_partial_df(float(r)) for r in rho])
+
+
 def rate_limit_describing_function(rho) -> np.ndarray:
-    """``N(rho)`` of a rate limiter for ``rho = delta / (2 a sin(w/2))`` (module docstring):
-    1 for ``rho >= 1``; ``(4 rho/pi) exp(-j arccos(pi rho/2))`` for ``rho <= 2/pi``; magnitude
-    and phase interpolated linearly in ``rho`` between ``2/pi`` and 1."""
+    """``N(rho)`` of a rate limiter for ``rho = delta / (2 a sin(w/2))``, the continuous-time
+    describing function with rate ``delta / Ts`` at frequency ``w / Ts`` (module docstring):
+    1 for ``rho >= 1``; ``(4 rho/pi) exp(-j arccos(pi rho/2))`` in the fully rate-limited
+    (triangular) regime ``rho <= 1/sqrt(1 + pi^2/4) ~ 0.537``; in between the exact first
+    harmonic of the follow/ramp output (tabulated, linear interpolation)."""
     rho = np.asarray(rho, float)
-    r0 = 2.0 / np.pi
-    rc = np.clip(rho, 1e-12, r0)
+    rc = np.clip(rho, 1e-12, RHO_TRIANGLE)
     tri = (4.0 * rc / np.pi) * np.exp(-1j * np.arccos(np.clip(np.pi * rc / 2.0, 0.0, 1.0)))
-    s = np.clip((rho - r0) / (1.0 - r0), 0.0, 1.0)
-    mag = (1 - s) * (8.0 / np.pi**2) + s * 1.0  # |N(2/pi)| = 8/pi^2, phase 0 there
-    mid = mag + 0j
-    return np.where(rho >= 1.0, 1.0 + 0j, np.where(rho <= r0, tri, mid))
+    rt, Nt = _df_table()
+    mid = np.interp(rho, rt, Nt.real) + 1j * np.interp(rho, rt, Nt.imag)
+    return np.where(rho >= 1.0, 1.0 + 0j, np.where(rho <= RHO_TRIANGLE, tri, mid))
 
 
 def _loop_transfer(mats, gains, Ts, delay, w):
