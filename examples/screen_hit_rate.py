@@ -157,13 +157,16 @@ def main(argv=None):
         met = simulate_npgmv(G, args.npgmv, ref, key, model, theta, rate)
         bounded = ~np.asarray(met.diverged)
         good = bounded & np.all(np.degrees(np.asarray(met.rms_error)) < rms_ref, axis=1)
-        for sname, scr in (("delay_free", s_free), ("strict", s_strict)):
+        tag = f"npgmv N={args.npgmv}" + (" rate_limited" if args.npgmv_rate else "")
+        scr_list = [("delay_free", s_free), ("strict", s_strict)]
+        if args.npgmv_rate:
+            scr_list.append(("strict_rate", s_rate))
+        for sname, scr in scr_list:
             for truth, tv in (("bounded", bounded), ("good", good)):
-                report["rows"][f"npgmv N={args.npgmv} | {sname} vs {truth}"] = hit_rate(
-                    scr.keep, tv
-                )
+                report["rows"][f"{tag} | {sname} vs {truth}"] = hit_rate(scr.keep, tv)
         report["npgmv_counts"] = {
             "bounded": int(bounded.sum()), "good": int(good.sum()),
+            "mean_clip_fraction": float(np.mean(np.asarray(met.clip_fraction))),
             "seconds": time.perf_counter() - t0,
         }  # fmt: skip
     print(f"{args.set}: {report['n']} PD gain pairs, screens {t_screen:.1f} s")

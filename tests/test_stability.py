@@ -137,6 +137,7 @@ def test_stability_agrees_with_simulation():
         Ts=0.1,
         E0=nominal_through_term(model, theta),
         beta=1,
+        form="velocity",  # tuning.pid's beta = 1 default is now "absolute" (duplicate mode at 1)
     )
     params = ctrl.make_params(theta, Rf=1e-3)
     A = jax.jit(jax.vmap(lambda w: linearise_loop(ctrl, apply_weights(params, w), theta).A))(fam)
