@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import tree_allclose
 
 from npgmv_jax import make_npgmv
 from npgmv_jax.model import error_weighting_static
@@ -31,11 +32,6 @@ TS = 0.01
 def _arm():
     theta = arm_nominal()
     return expose_through_term(arm_model(TS, "zoh"), 1, theta), theta
-
-
-def _tree_close(a, b, tol):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=tol, atol=0)
 
 
 def test_registry():
@@ -76,7 +72,8 @@ def test_pid_family_delay_free_screen_counts_and_weights():
         rho = np.max(np.abs(np.linalg.eigvals(pid_loop_matrix(mats, g, TS, delay=0))))
         assert rho < 1.0
         ref = pid_start_weights(model, theta, g, Ts=TS, beta=1, horizon=0, derivative=True)
-        _tree_close(jax.tree_util.tree_map(lambda x, j=j: x[j], cs.weights), tuple(ref), 1e-12)
+        got = jax.tree_util.tree_map(lambda x, j=j: x[j], cs.weights)
+        assert tree_allclose(tuple(got), tuple(ref), rtol=1e-12)
     again = make_candidates("pid", kp=(-150.0, 300.0), kd=(1.0, 30.0), log=False, start=start, **kw)
     np.testing.assert_array_equal(again.descriptors["kp"], cs.descriptors["kp"])
 
@@ -158,6 +155,6 @@ def test_gpc_family_scales_and_screen_fn():
     ref = pid_error_weighting(
         PIDGains(*(g.descriptors[f][1] for f in PIDGains._fields)), TS, form="absolute"
     )
-    _tree_close(jax.tree_util.tree_map(lambda x: x[1], g.weights.Pc), ref, 1e-12)
+    assert tree_allclose(jax.tree_util.tree_map(lambda x: x[1], g.weights.Pc), ref, rtol=1e-12)
     with pytest.raises(ValueError, match="Pc: expected a base"):
         make_candidates("gpc_weights", m=2, nv=3)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import tree_allclose
 
 from npgmv_jax import make_npgmv, pid_tf, tf_to_ss
 from npgmv_jax.baselines import make_pid
@@ -728,3 +729,31 @@ def test_arm_pid_derived_npgmv_vs_pd(horizon, profile):
     rms, rms_pd = np.asarray(res.metrics.rms_error), np.asarray(res_pd.metrics.rms_error)
     assert not bool(res.metrics.diverged) and not bool(res_pd.metrics.diverged)
     assert np.all(rms <= RMS_FACTOR * rms_pd), (np.degrees(rms), np.degrees(rms_pd))
+
+
+def test_pid_gain_basis_is_linear_in_the_gains():
+    """gain_weights(pid_gain_basis(...), g) equals the PID-derived weights at g (1e-12): with
+    row scale 1 the N = 0 weights at any gains; with the start's first-move-gain row scale the
+    N = 10 start weights (pid_start_weights) at the start's gains."""
+    from tuning.pid import pid_gain_basis, pid_row_scale, pid_start_weights
+    from tuning.weights import gain_weights
+
+    model, theta, P = _linear_arm()
+    tf = np.array([0.01, 0.0])
+    for beta, form in ((0, None), (1, "absolute"), (1, "velocity")):
+        basis = pid_gain_basis(tf, Ts=ARM_TS, E0=P.E0, beta=beta, form=form)
+        for kp, ki, kd in (
+            ([200.0, 100.0], [50.0, 20.0], [20.0, 10.0]),
+            ([80.0, 30.0], [5.0, 1.0], [3.0, 9.0]),
+        ):
+            g = pid_gains(kp, ki, kd, tf, m=2)
+            ref = pid_weights(g, Ts=ARM_TS, E0=P.E0, beta=beta, form=form)
+            Pc, Fc = gain_weights(basis, dict(kp=g.kp, ki=g.ki, kd=g.kd), ref.Fc)
+            assert tree_allclose((Pc, Fc), (ref.Pc, ref.Fc), rtol=1e-12, atol=1e-15)
+    g = pid_gains(**ARM_PID, m=2)
+    kw = dict(Ts=ARM_TS, beta=1, horizon=HZ_N, profile=HZ_PROFILE)
+    c = pid_row_scale(g, plant=P, **kw)
+    basis = pid_gain_basis(g.tf, Ts=ARM_TS, E0=P.E0, beta=1, row_scale=c)
+    ref = pid_start_weights(model, theta, g, **kw)
+    Pc, Fc = gain_weights(basis, dict(kp=g.kp, ki=g.ki, kd=g.kd), ref.Fc)
+    assert tree_allclose((Pc, Fc), (ref.Pc, ref.Fc), rtol=1e-12, atol=1e-15)
