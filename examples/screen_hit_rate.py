@@ -104,8 +104,9 @@ def simulate_npgmv(G: PIDGains, horizon: int, ref, key, model, theta, rate=np.in
         )
     W = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *ws)
     sim = sim_params(
-        arm_plant(), theta, w_std=np.array([5.0, 2.0]), w_pole=0.9, v_std=np.radians(0.05)
-    )
+        arm_plant(), theta, w_std=np.array([5.0, 2.0]), w_pole=0.9, v_std=np.radians(0.05),
+        du_max=rate,
+    )  # fmt: skip
     run = jax.jit(jax.vmap(lambda w: loop(ctrl).rollout(sim, apply_weights(base, w), ref, key)))
     return run(W).metrics
 
