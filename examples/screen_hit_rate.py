@@ -7,7 +7,9 @@ linearisation (the ZOH model with its through term exposed, d = 1):
 
 - ``delay-free``: paper §6.2's screen (delay 0, nominal point q = 0);
 - ``strict``: delay k = io_delay + d = 2, points q2 in {-40, -20, 0, 20} deg (the reference's
-  range), damping floor; ``strict+rate``: plus the describing-function test of the rate limit.
+  range), damping floor; ``strict_rate``: plus the describing-function test of the rate limit;
+- ``delay_free_rate``: the strict screen at delay 0 (the loop a Smith predictor that is told the
+  clipped input sees: the PID, the rate limiter and the delay-free plant), for the NPGMV rows.
 
 Ground truth per rollout: ``bounded`` (not flagged diverged by the loop: |q| <= 2 pi, |tau| <=
 1e4) and ``good`` (bounded and the RMS error of both joints below the reference's own RMS, i.e.
@@ -135,8 +137,17 @@ def main(argv=None):
     s_rate = screen_strict(
         pts, G, TS, delay=IO_DELAY + 1, rate_limit=RATE, reference=ref_np[:STEPS]
     )
+    s_free_rate = screen_strict(pts, G, TS, delay=0, rate_limit=RATE, reference=ref_np[:STEPS])
     t_screen = time.perf_counter() - t0
     report = {"set": args.set, "n": int(G.kp.shape[0]), "screen_seconds": t_screen, "rows": {}}
+    per = report["per_candidate"] = {
+        "kp": G.kp.tolist(), "kd": G.kd.tolist(),
+        "keep": {
+            n: s.keep.tolist()
+            for n, s in (("delay_free", s_free), ("strict", s_strict), ("strict_rate", s_rate),
+                         ("delay_free_rate", s_free_rate))
+        },
+    }  # fmt: skip
     for label, rate in (("unlimited", np.inf), ("rate_limited", RATE)):
         t0 = time.perf_counter()
         met = simulate_pd(G, rate, ref, key)
@@ -148,6 +159,7 @@ def main(argv=None):
         for sname, scr in screens.items():
             for truth, tv in (("bounded", bounded), ("good", good)):
                 report["rows"][f"pd {label} | {sname} vs {truth}"] = hit_rate(scr.keep, tv)
+        per[f"pd_{label}_bounded"], per[f"pd_{label}_good"] = bounded.tolist(), good.tolist()
         report[f"pd_{label}_counts"] = {
             "bounded": int(bounded.sum()), "good": int(good.sum()),
             "seconds": time.perf_counter() - t0,
@@ -161,10 +173,11 @@ def main(argv=None):
         tag = f"npgmv N={args.npgmv}" + (" rate_limited" if args.npgmv_rate else "")
         scr_list = [("delay_free", s_free), ("strict", s_strict)]
         if args.npgmv_rate:
-            scr_list.append(("strict_rate", s_rate))
+            scr_list += [("strict_rate", s_rate), ("delay_free_rate", s_free_rate)]
         for sname, scr in scr_list:
             for truth, tv in (("bounded", bounded), ("good", good)):
                 report["rows"][f"{tag} | {sname} vs {truth}"] = hit_rate(scr.keep, tv)
+        per["npgmv_bounded"], per["npgmv_good"] = bounded.tolist(), good.tolist()
         report["npgmv_counts"] = {
             "bounded": int(bounded.sum()), "good": int(good.sum()),
             "mean_clip_fraction": float(np.mean(np.asarray(met.clip_fraction))),

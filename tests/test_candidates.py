@@ -158,3 +158,23 @@ def test_gpc_family_scales_and_screen_fn():
     assert tree_allclose(jax.tree_util.tree_map(lambda x: x[1], g.weights.Pc), ref, rtol=1e-12)
     with pytest.raises(ValueError, match="Pc: expected a base"):
         make_candidates("gpc_weights", m=2, nv=3)
+
+
+def test_pid_family_delay_free_rate_limit_screen():
+    """screen="delay_free" with a rate limit: the describing-function test of the delay-free loop
+    drops the PIDs whose predicted oscillation amplitude a* is below 0.5 x the linear loop's
+    command peak under the reference (recorded per candidate), counted as "rate_limit"."""
+    model, theta = _arm()
+    t = np.arange(300)
+    raw = np.radians(np.stack([30.0 * (t >= 30), -40.0 * (t >= 50)], axis=1))
+    ref = np.zeros_like(raw)
+    for i in range(1, t.size):  # first-order smoothing, 0.2 s
+        ref[i] = 0.951 * ref[i - 1] + 0.049 * raw[i]
+    cs = make_candidates(
+        "pid", model=model, theta=theta, Ts=TS, beta=1, horizon=0, delay=2, n=8, seed=2,
+        kp=(20.0, 3000.0), kd=(0.5, 100.0), rate_limit=15.0, reference=ref,
+    )  # fmt: skip
+    assert "delay_free_rate" in cs.screen and 0 < cs.n_screened_out < 8
+    assert cs.dropped == {"rate_limit": cs.n_screened_out}
+    for rec in cs.records:
+        assert rec["kept"] == (rec["rate_amplitude"] >= 0.5 * rec["command_peak"])

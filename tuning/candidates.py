@@ -244,10 +244,18 @@ def pid_candidates(
         ``keep_start`` it is kept even if the screen drops it (its verdict is recorded).
       form, scaling, control: as :func:`tuning.pid.pid_weights` (``form=None``: the absolute form
         for beta = 1; ``scaling="gain"``: the first-move-gain matching for N > 0).
-      screen: ``"delay_free"`` (§6.2: delay 0 at the nominal point), ``"strict"`` (also the loop
-        delay ``delay`` at every point of ``points``, the damping floor ``zeta_min`` and, with
-        ``rate_limit``, the describing-function test against the linear loop's command peak
-        under ``reference`` times ``amplitude_factor``) or ``"none"``.
+      screen: ``"delay_free"`` (§6.2: delay 0 at the nominal point; with ``rate_limit`` also the
+        describing-function test of the *delay-free* loop at every point, against the linear
+        loop's command peak under ``reference`` times ``amplitude_factor``: the loop an NPGMV
+        that is told the clipped input closes around the rate limiter), ``"strict"`` (the PID as
+        a baseline runs it: also the loop delay ``delay`` at every point of ``points``, the
+        damping floor ``zeta_min`` and, with ``rate_limit``, the describing-function test with
+        the delay) or ``"none"``. Measured on the arm (``examples/screen_hit_rate.py``, 100
+        PDs): for the PID-derived NPGMV without limits every ``delay_free`` survivor stayed
+        bounded (N = 0 and N = 40); with a 15 N m/sample rate limit ``delay_free`` alone kept
+        58 (N = 0) / 13 (N = 40) that diverged, ``delay_free`` with ``rate_limit`` kept 23 / 1
+        that diverged and dropped 0 / 23 that stayed bounded; ``strict`` predicts the PD's own
+        loop (no kept PD diverged) but drops most PIDs whose NPGMV is fine.
       x0: nominal operating point (n0,) of ``model`` (default zeros); ``points``: further
         operating points (list of (n0,)) for the strict screen.
       dtype: float dtype of the weights (default JAX's).
@@ -275,13 +283,15 @@ def pid_candidates(
     if screen != "none":
         screens["delay_free"] = screen_delay_free(mats0, G, Ts)
         reasons = list(screens["delay_free"].reason)
-    if screen == "strict":
+    if screen == "strict" or (screen == "delay_free" and rate_limit is not None):
         pts = [mats0] + [frozen_matrices(model, theta, p) for p in (points or [])]
+        name = "strict" if screen == "strict" else "delay_free_rate"
         st = screen_strict(
-            pts, G, Ts, delay=delay, zeta_min=zeta_min, rate_limit=rate_limit,
+            pts, G, Ts, delay=delay if screen == "strict" else 0,
+            zeta_min=zeta_min if screen == "strict" else 0.0, rate_limit=rate_limit,
             reference=reference, amplitude_factor=amplitude_factor,
         )  # fmt: skip
-        screens["strict"] = st
+        screens[name] = st
         reasons = [a or b for a, b in zip(reasons, st.reason, strict=True)]
     integral, derivative = bool(np.any(G.ki != 0)), bool(np.any(G.kd != 0))
     ws, kept, records = [], [], []
@@ -307,6 +317,7 @@ def pid_candidates(
                 rec["zeta"] = float(sr.zeta[i])
             if sr.rate_amplitude is not None:
                 rec["rate_amplitude"] = float(sr.rate_amplitude[i])
+                rec["command_peak"] = float(sr.command_peak[i])
         records.append(rec)
         if w is not None:
             ws.append(Weights(w.Pc, w.Fc, w.lam))

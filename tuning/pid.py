@@ -52,12 +52,13 @@ the frozen model's horizon sensitivities ``Y_P`` at the operating point
 
 - ``"gain"`` (:func:`pid_start_weights`' default): ``c`` such that the first move's response to a
   constant predicted weighted error, ``v = G_N d``, has the N = 0 law's diagonal gain
-  ``(I + Ep E0)^-1``. On the arm (N = 40, profile [[1,5],[4,9]]) ``c`` is about 1e2-3e2 and the
-  control costing acts (torque spread about a third of the GPC-like law's);
+  ``(I + Ep E0)^-1``. On the arm (N = 40, profile [[1,5],[4,9]], the study's PD gains) ``c`` is
+  142/86 and the control costing acts (RMS error 2.3/3.6 deg, torque std 12/6 N m; PD 6.8/7.2
+  deg, 50/54 N m);
 - ``"hessian"``: ``c`` keeps the first move's Hessian-diagonal ratio
   ``[T' Toeplitz_F T]_jj / [T' Y_P' Y_P T]_jj`` at its N = 0 value ``F0_jj / ||Y0 e_j||^2``. On
   the arm ``c`` is about 5e5 (the sensitivities grow like ``(i+1)^2``, so ``c ~ N^5/5``) and the
-  law is far too sluggish (RMS error ~30/41 deg on the study's reference, PD ~6/8);
+  law hardly moves the arm (RMS error 83/162 deg on the study's reference, PD 6.8/7.2);
 - ``"spread"`` (the default of :func:`pid_weights`, kept for compatibility): ``Pc / sqrt(N+1)``,
   the same law as ``c = N + 1``: the Hessian rule for flat sensitivities ``Y_i = Y0``;
 - ``"none"`` keeps the N = 0 weights.

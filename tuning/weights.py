@@ -54,9 +54,9 @@ term (``F0 = (Ep E0)'`` versus ``Y0'Y0 = (Ep E0)'(Ep E0)``, a ratio ``1/(Ep E0) 
 the law is a signal balance ``Y0' ep + F0 u = 0``, linear in ``F0``, not a quadratic trade-off, so a
 quadratic measure such as the Hessian ratio is not what the PID relies on. On the ZOH arm with the
 exposed through term ``y_j`` grows like ``(i+1)^2`` and the Hessian rule gives ``c ~ N^5/5``
-(5e5 at N = 40): the loop barely moves (RMS error ~30/41 deg on the study's reference against
-~6/8 for the PD). The gain rule gives ``c`` ~ 1e2-3e2 there and tracks better than the PD with a
-control costing that acts. Matching a "gain" needs an assumed shape of ``Dt`` (the first move
+(5e5 at N = 40): the loop hardly moves (RMS error 83/162 deg on the study's reference against
+6.8/7.2 for the PD). The gain rule gives ``c`` = 142/86 there: RMS error 2.3/3.6 deg with a
+torque spread of 12/6 N m (``"spread"``, ``c = 41``: 1.7/3.5 deg, 19/8 N m; the PD 50/54 N m). Matching a "gain" needs an assumed shape of ``Dt`` (the first move
 depends on the whole predicted free response); a constant one is the simplest, does not depend on
 the gains, and is the steady-offset response of the law. Both rules are starting points, not
 identities: the ``N > 0`` law is not the PID.
