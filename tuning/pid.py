@@ -106,7 +106,7 @@ from npgmv_jax.model import (
 )
 from npgmv_jax.profiles import validate_profile
 from tuning.state_f0 import state_dependent_f0
-from tuning.weights import control_scale, horizon_sensitivity
+from tuning.weights import control_scale, horizon_sensitivity, pid_gain_basis
 
 __all__ = [
     "PIDGains",
@@ -648,42 +648,3 @@ def absolute_form_state(state, u_prev):
     """Controller state with the ``F0/(1 - z^-1)`` weighting's state set to ``u(t-1)``
     (``form="absolute"``, a loop that does not start from ``u = 0``)."""
     return state._replace(xf=jnp.asarray(u_prev, state.xf.dtype).reshape(state.xf.shape))
-
-
-def pid_gain_basis(
-    tf,
-    *,
-    Ts: float,
-    E0,
-    beta: int,
-    form: str | None = None,
-    row_scale=None,
-    integral: bool = True,
-    derivative: bool = True,
-    dtype=None,
-):
-    """:class:`tuning.weights.GainBasis` of the PID-derived weights for a fixed filter constant
-    ``tf`` (m,) and structure: ``Pc`` and ``F0`` at unit gain of each of kp (ki, kd), so that
-    :func:`tuning.weights.gain_weights` gives the weights at any gains by linearity. The
-    horizon row scale ``row_scale`` (m,) (:func:`pid_row_scale`, default ones) is held fixed:
-    with ``scaling="gain"`` the exact scale depends on the gains' ratios, so the basis is the
-    exact weighting only at the gains ``row_scale`` was computed for (a refinement start)."""
-    from tuning.weights import GainBasis
-
-    E0 = np.atleast_2d(np.asarray(E0, float))
-    m = E0.shape[1]
-    tf = np.broadcast_to(np.asarray(tf, float), (m,))
-    c = np.ones(m) if row_scale is None else np.asarray(row_scale, float).reshape(m)
-    fields = ["kp"] + (["ki"] if integral else []) + (["kd"] if derivative else [])
-    Bp, Ep, F0 = {}, {}, {}
-    w = None
-    for f in fields:
-        unit = {g: np.zeros(m) for g in ("kp", "ki", "kd")}
-        unit[f] = np.ones(m)
-        w = pid_weights(
-            PIDGains(unit["kp"], unit["ki"], unit["kd"], tf), Ts=Ts, E0=E0, beta=beta,
-            form=form, scaling="none", integral=integral, derivative=derivative, dtype=dtype,
-        )  # fmt: skip
-        Bp[f], Ep[f] = w.Pc.Bp, w.Pc.Ep
-        F0[f] = jnp.asarray(c[:, None], w.Fc.F0.dtype) * w.Fc.F0
-    return GainBasis(w.Pc.Ap, w.Pc.Cp, Bp, Ep, F0, w.Fc.Cf.shape[-1] == m)

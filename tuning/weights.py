@@ -84,6 +84,7 @@ __all__ = [
     "gain_weights",
     "hessian_ratio",
     "horizon_sensitivity",
+    "pid_gain_basis",
     "weighted_plant_markov",
 ]
 
@@ -158,6 +159,45 @@ def gain_weights(
         F0 = sum(basis.F0[f] * jnp.asarray(gains[f])[None, :] for f in basis.F0) * control_scale
         Fc = Fc._replace(F0=F0, Cf=F0 if basis.absolute else Fc.Cf)
     return Pc, Fc
+
+
+def pid_gain_basis(
+    tf,
+    *,
+    Ts: float,
+    E0,
+    beta: int,
+    form: str | None = None,
+    row_scale=None,
+    integral: bool = True,
+    derivative: bool = True,
+    dtype=None,
+):
+    """:class:`GainBasis` of the PID-derived weights for a fixed filter constant
+    ``tf`` (m,) and structure: ``Pc`` and ``F0`` at unit gain of each of kp (ki, kd), so that
+    :func:`gain_weights` gives the weights at any gains by linearity. The
+    horizon row scale ``row_scale`` (m,) (:func:`tuning.pid.pid_row_scale`, default ones) is held fixed:
+    with ``scaling="gain"`` the exact scale depends on the gains' ratios, so the basis is the
+    exact weighting only at the gains ``row_scale`` was computed for (a refinement start)."""
+    from tuning.pid import PIDGains, pid_weights  # tuning.pid imports this module
+
+    E0 = np.atleast_2d(np.asarray(E0, float))
+    m = E0.shape[1]
+    tf = np.broadcast_to(np.asarray(tf, float), (m,))
+    c = np.ones(m) if row_scale is None else np.asarray(row_scale, float).reshape(m)
+    fields = ["kp"] + (["ki"] if integral else []) + (["kd"] if derivative else [])
+    Bp, Ep, F0 = {}, {}, {}
+    w = None
+    for f in fields:
+        unit = {g: np.zeros(m) for g in ("kp", "ki", "kd")}
+        unit[f] = np.ones(m)
+        w = pid_weights(
+            PIDGains(unit["kp"], unit["ki"], unit["kd"], tf), Ts=Ts, E0=E0, beta=beta,
+            form=form, scaling="none", integral=integral, derivative=derivative, dtype=dtype,
+        )  # fmt: skip
+        Bp[f], Ep[f] = w.Pc.Bp, w.Pc.Ep
+        F0[f] = jnp.asarray(c[:, None], w.Fc.F0.dtype) * w.Fc.F0
+    return GainBasis(w.Pc.Ap, w.Pc.Cp, Bp, Ep, F0, w.Fc.Cf.shape[-1] == m)
 
 
 # ----------------------------------------------------------------------------------------------
