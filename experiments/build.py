@@ -85,7 +85,6 @@ class Study:
 
     config: StudyConfig
     plant: Any  # npgmv_jax.plants.Plant
-    variant: str | None
     theta_nom: Any  # model-unit theta of the nominal plant
     controllers: dict[str, BuiltController]
     steps: int
@@ -111,18 +110,18 @@ def numeric_params(params: Mapping) -> dict:
     return {k: v for k, v in params.items() if not (isinstance(v, (bool, str)) or v is None)}
 
 
-def theta_of(plant, params: Mapping, dtype=None) -> Any:
-    """Model-unit ``theta`` of config-unit ``params`` (numeric entries, in the default dtype)."""
+def nominal_values(plant, dtype=None) -> dict:
+    """The plant's nominal numeric parameters (config units) as arrays of ``dtype``."""
     dt = dtype or jnp.zeros(()).dtype
-    vals = {k: jnp.asarray(v, dt) for k, v in numeric_params(params).items()}
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), plant.theta(vals))
+    return {k: jnp.asarray(v, dt) for k, v in numeric_params(plant.nominal).items()}
 
 
-def _params_of(config, variant):
-    params = dict(config.plant.params)
-    if variant is not None:
-        params.update(config.plant.variants[variant])
-    return params
+def theta_of(plant, dtype=None) -> Any:
+    """Model-unit ``theta`` of the plant's nominal parameters (in the default dtype)."""
+    dt = dtype or jnp.zeros(()).dtype
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dt), plant.theta(nominal_values(plant, dt))
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -258,7 +257,12 @@ def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
     Ts, m, r = scn.Ts, plant.m, plant.r
     disc = ccfg.discretisation or plant.discretisations[0]
     cm = plant.controller_model(Ts, disc)
-    model, W1 = cm.model, cm.input_subsystem
+    model, W1 = cm.model, (cm.input_subsystem if ccfg.input_model == "plant" else None)
+    if W1 is not None and not W1.is_identity and ccfg.limits.active:
+        raise ValueError(
+            f"controllers.{key}.limits: the constrained QP needs W1 = I, but the plant's input "
+            "subsystem is nonlinear: set input_model: identity (the limits then model it)"
+        )
     w = ccfg.weights
     auto_f0 = w.control.F0 == "auto"
     if ccfg.relative_degree == "auto":
@@ -375,6 +379,10 @@ def closed_loop(plant, ctrl, scn, steps: int, record: str = "metrics", inform=No
     """The closed loop of the true ``plant`` and ``ctrl`` on scenario ``scn``."""
     div = scn.divergence
     x_bound = plant.x_bound if div.x_bound is None else tuple(div.x_bound)
+    inform = scn.actuator.inform_controller if inform is None else inform
+    w1 = getattr(ctrl, "input_subsystem", None)
+    if w1 is not None and not w1.is_identity:
+        inform = False  # correct_applied needs W1 = I; a nonlinear W1 models the limits itself
     return ClosedLoop(
         plant.true_plant(scn.Ts),
         ctrl,
@@ -385,7 +393,7 @@ def closed_loop(plant, ctrl, scn, steps: int, record: str = "metrics", inform=No
         x_bound=x_bound,
         u_bound=plant.u_bound if div.u_bound is None else div.u_bound,
         record=record,
-        inform_controller=scn.actuator.inform_controller if inform is None else inform,
+        inform_controller=inform,
     )
 
 
@@ -417,7 +425,7 @@ def sim_params_for(plant, scn, theta, limited: bool):
 # Samples
 
 
-def draw_samples(config: StudyConfig, n: int, key, variant: str | None = None):
+def draw_samples(config: StudyConfig, n: int, key):
     """``n`` Monte-Carlo samples of the true plant (``plant.uncertainty``) and noise keys.
 
     Returns ``(samples, params)``: :class:`~tuning.uncertainty.MonteCarloSamples` with model-unit
@@ -425,11 +433,8 @@ def draw_samples(config: StudyConfig, n: int, key, variant: str | None = None):
     """
     from tuning.uncertainty import MonteCarloSamples, noise_keys, sample_params, supports_of_model
 
-    plant = plant_of(config, variant)
-    dt = jnp.zeros(()).dtype
-    nominal = {
-        k: jnp.asarray(v, dt) for k, v in numeric_params(_params_of(config, variant)).items()
-    }
+    plant = plant_of(config)
+    nominal = nominal_values(plant)
     spec = dict(config.plant.uncertainty)
     if spec:
         drawn = sample_params(nominal, spec, key, n, supports_of_model(config.plant.spec.params))
@@ -445,13 +450,14 @@ def draw_samples(config: StudyConfig, n: int, key, variant: str | None = None):
 # The study
 
 
-def build_study(config: StudyConfig, variant: str | None = None, keys=None) -> Study:
-    """Plant, nominal model, controllers and reference of a validated config.
+def build_study(config: StudyConfig, keys=None) -> Study:
+    """Plant, nominal model, controllers and reference of a validated config (one variant:
+    :func:`experiments.config.variant_configs` gives a config per variant).
 
     ``keys``: the controller keys to build (default: all).
     """
-    plant = plant_of(config, variant)
-    theta_nom = theta_of(plant, _params_of(config, variant))
+    plant = plant_of(config)
+    theta_nom = theta_of(plant)
     scn = config.scenario
     built = {
         k: build_controller(k, c, scn, plant, theta_nom)
@@ -461,4 +467,4 @@ def build_study(config: StudyConfig, variant: str | None = None, keys=None) -> S
     steps = scn.steps
     L = max(int(getattr(b.ctrl, "preview_length", 1)) for b in built.values())
     ref = reference_signal(scn, plant, steps + L + 1)
-    return Study(config, plant, variant, theta_nom, built, steps, ref)
+    return Study(config, plant, theta_nom, built, steps, ref)

@@ -1,7 +1,8 @@
 """Findings: the qualitative claims a study checks on its results (a registry by name).
 
-A finding set is a function ``(stats, plant) -> {key: Finding}`` where ``stats`` maps a result key
-(``"pd"``, ``"npgmv"``, ``"npgmv@P+"``, ...) to per-sample arrays in display units:
+A finding set is a function ``(stats, plants) -> {key: Finding}`` where ``stats`` maps a result key
+(``"pd"``, ``"npgmv"``, ``"npgmv@P+"``, ...) to per-sample arrays in display units and ``plants``
+maps each variant (None without variants) to its plant:
 
 - ``rms_error`` (S, r), ``std_control`` (S, m), ``diverged`` (S,) bool, ``clipped_fraction`` (S, m).
 
@@ -28,7 +29,7 @@ _SETS: dict[str, Callable] = {}
 
 
 def register_findings(name: str, fn: Callable) -> None:
-    """Register a finding set ``fn(stats, plant) -> {key: finding dict}`` under ``name``."""
+    """Register a finding set ``fn(stats, plants) -> {key: finding dict}`` under ``name``."""
     _SETS[name] = fn
 
 
@@ -64,18 +65,19 @@ def _mean(a, ok=None):
 
 
 def evaluate_findings(
-    name: str | None, plant, stats: Mapping[str, Mapping[str, Any]]
+    name: str | None, plants: Mapping, stats: Mapping[str, Mapping[str, Any]]
 ) -> dict[str, dict]:
     """The findings of set ``name`` (or the plant's with ``auto``) on ``stats``."""
+    plant = next(iter(plants.values()))
     fn = finding_set(name, plant.name)
-    return {} if fn is None else fn(stats, plant)
+    return {} if fn is None else fn(stats, plants)
 
 
 # ---------------------------------------------------------------------------------------------
 # The two-link arm: the patterns of the paper's Table 1
 
 
-def arm_table1(stats: Mapping[str, Mapping[str, Any]], plant) -> dict[str, dict]:
+def arm_table1(stats: Mapping[str, Mapping[str, Any]], plants) -> dict[str, dict]:
     """The seven patterns of the paper's Table 1 (PD, unconstrained and constrained NPGMV).
 
     Keys: ``npgmv_beats_pd_q1``, ``npgmv_more_torque_than_pd``, ``npgmv_q2_worse_than_pd``,
@@ -85,6 +87,7 @@ def arm_table1(stats: Mapping[str, Mapping[str, Any]], plant) -> dict[str, dict]
     statistics (a diverged loop has no meaningful RMS).
     """
     out: dict[str, dict] = {}
+    plant = next(iter(plants.values()))
     pd, nu, nc = stats.get("pd"), stats.get("npgmv"), stats.get("npgmv_constrained")
     yq1, yq2 = plant.outputs[0].label, plant.outputs[1].label
 
@@ -166,3 +169,69 @@ REFERENCE_TABLES: dict[str, dict] = {
     }
 }
 """Reference rows shown beside the study's table: plant name -> {source, columns, rows}."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The quadruple tank: minimum-phase P- against non-minimum-phase P+
+
+
+def _sum_rms(s):
+    return np.sum(np.asarray(s["rms_error"], float), axis=-1)
+
+
+def quadruple_tank(stats: Mapping[str, Mapping[str, Any]], plants) -> dict[str, dict]:
+    """Findings of the quadruple-tank study (keys ``<controller>@P-`` / ``@P+``).
+
+    ``pi_loses_performance_at_p_plus``: the decentralised PI's summed RMS level error is larger
+    at P+ than at P-. ``weighted_n0_stable_at_p_plus``: at N = 0 the NPGMV law with a control
+    weighting (``npgmv_n0``) stays bounded at P+ while the zero-weighting, minimum-variance-like
+    law (``mv_n0``) diverges. ``n_positive_at_p_plus``: GPC and NPGMV with N > 0 both stay
+    bounded at P+ (reported either way). ``constrained_stable``: the constrained NPGMV stays
+    bounded at both points.
+    """
+    out: dict[str, dict] = {}
+
+    def get(k):
+        return stats.get(k)
+
+    pm, pp = get("pi@P-"), get("pi@P+")
+    if pm is not None and pp is not None:
+        ok = ~np.asarray(pm["diverged"], bool) & ~np.asarray(pp["diverged"], bool)
+        a, b = _sum_rms(pp), _sum_rms(pm)
+        out["pi_loses_performance_at_p_plus"] = finding(
+            "the decentralised PI tracks worse at P+ (non-minimum phase) than at P-",
+            np.asarray(pp["diverged"], bool) | (ok & (a > b)),
+            f"sum of RMS level errors: P+ {_mean(a, ok):.3f} vs P- {_mean(b, ok):.3f} cm"
+            + (f" (P+ diverged in {int(np.sum(pp['diverged']))})" if np.any(pp["diverged"]) else ""),
+        )
+    w, mv = get("npgmv_n0@P+"), get("mv_n0@P+")
+    if w is not None and mv is not None:
+        dw, dm = np.asarray(w["diverged"], bool), np.asarray(mv["diverged"], bool)
+        out["weighted_n0_stable_at_p_plus"] = finding(
+            "at N = 0, NPGMV with a control weighting stays stable at P+ where the zero-weighting "
+            "(minimum-variance-like) law does not",
+            ~dw & dm,
+            f"diverged: weighted {float(np.mean(dw)):.2f}, zero weighting {float(np.mean(dm)):.2f}",
+        )
+    g, n = get("gpc@P+"), get("npgmv@P+")
+    if g is not None and n is not None:
+        dg, dn = np.asarray(g["diverged"], bool), np.asarray(n["diverged"], bool)
+        ok = ~dg & ~dn
+        out["n_positive_at_p_plus"] = finding(
+            "at N > 0, GPC and NPGMV both stay stable at P+",
+            ok,
+            f"diverged: GPC {float(np.mean(dg)):.2f}, NPGMV {float(np.mean(dn)):.2f}; sum of RMS "
+            f"errors GPC {_mean(_sum_rms(g), ok):.3f} vs NPGMV {_mean(_sum_rms(n), ok):.3f} cm",
+        )
+    cons = [k for k in stats if k.startswith("npgmv_constrained@")]
+    if cons:
+        div = np.any([np.asarray(stats[k]["diverged"], bool) for k in cons], axis=0)
+        out["constrained_stable"] = finding(
+            "the constrained NPGMV stays stable at every operating point",
+            ~div,
+            ", ".join(f"{k}: diverged {float(np.mean(stats[k]['diverged'])):.2f}" for k in cons),
+        )
+    return out
+
+
+register_findings("quadruple_tank", quadruple_tank)

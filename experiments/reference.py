@@ -2,7 +2,8 @@
 
 Every generator returns ``(n_rows, r)`` values in the outputs' *display* units, one row per sample
 ``t = 0, Ts, 2 Ts, ...``; :func:`reference_signal` converts them to model units with the plant's
-output channels. A new kind is one function and one :func:`register_reference` call (plus its
+output channels (``relative: true``: the values are changes from the operating point, so the
+display offset is not applied). A new kind is one function and one :func:`register_reference` call (plus its
 config model in :mod:`experiments.config.schema`).
 
 - ``waypoints``: per output ``[time_s, value]`` waypoints, held (``step``) or ramped (``linear``),
@@ -96,5 +97,9 @@ register_reference("periodic", _periodic)
 
 def reference_signal(scn, plant, n_rows: int) -> np.ndarray:
     """``(n_rows, r)`` reference in model units for ``scenario`` on ``plant``."""
-    disp = _KINDS[scn.reference.kind](scn.reference, scn.Ts, n_rows, plant.r)
-    return np.stack([c.from_display(disp[:, j]) for j, c in enumerate(plant.outputs)], axis=1)
+    ref = scn.reference
+    disp = _KINDS[ref.kind](ref, scn.Ts, n_rows, plant.r)
+    return np.stack(
+        [c.from_display(disp[:, j], spread=ref.relative) for j, c in enumerate(plant.outputs)],
+        axis=1,
+    )

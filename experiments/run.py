@@ -7,7 +7,8 @@ figures, ``samples.csv``).
 
 The controllers in ``scenario.actuator.apply_to`` get the actuator limits at the plant input; the
 ones in ``limited_copies`` are run once more with them, as ``<key>_limited``. With
-``plant.variants`` every controller runs on every variant, keyed ``<key>@<variant>``.
+``variants`` (named sets of config overrides, e.g. operating points) every controller runs on every
+variant, keyed ``<key>@<variant>``.
 
 Monte-Carlo samples are evaluated in chunks of ``scenario.mc_chunk``; each finished chunk is
 written atomically under ``DIR/chunks/`` with a fingerprint of everything it depends on, so an
@@ -32,7 +33,7 @@ import numpy as np
 
 from experiments import io
 from experiments.build import build_study, closed_loop, draw_samples, sim_params_for
-from experiments.config import resolve
+from experiments.config import resolve, variant_configs
 
 __all__ = ["run_study", "sample_stats"]
 
@@ -56,6 +57,75 @@ def sample_stats(metrics, plant) -> dict[str, np.ndarray]:
         "max_violation": np.asarray(metrics.max_violation, float),
         "qp_failures": np.asarray(metrics.qp_failures, int),
     }
+
+
+def stability_diagnostics(studies) -> dict:
+    """Design-time stability facts of each NPGMV controller at the nominal operating point.
+
+    ``frozen_spectral_radius``: of the frozen (linearised) closed loop of the true plant at rest
+    and the controller (paper §6; < 1 is stable). ``inverse_condition`` (``N = 0``, ``W1 = I``):
+    the transmission zeros of ``Fck - Y0' Pc W'``, the closed-loop roots of the N = 0 law (paper
+    (90)), their radius and whether all lie inside the unit circle. Failures are recorded as
+    text, never raised.
+    """
+    from npgmv_jax.stability import (
+        controller_inverse_condition,
+        linearise_closed_loop,
+        spectral_radius,
+    )
+
+    out = {}
+    for v, study in studies.items():
+        scn = study.config.scenario
+        for key, b in study.controllers.items():
+            if b.type != "npgmv":
+                continue
+            name = key if v is None else f"{key}@{v}"
+            d: dict[str, Any] = {}
+            try:
+                loop = closed_loop(study.plant, b.ctrl, scn, study.steps, "metrics")
+                x0 = sim_params_for(study.plant, scn, study.theta_nom, False).x_init
+                fl = linearise_closed_loop(loop, b.params, study.theta_nom, x_plant=x0)
+                d["frozen_spectral_radius"] = float(spectral_radius(fl))
+            except Exception as e:  # noqa: BLE001 - a diagnostic, recorded as data
+                d["frozen_spectral_radius_error"] = f"{type(e).__name__}: {e}"
+            if b.ctrl.horizon == 0 and b.ctrl.input_subsystem.is_identity:
+                try:
+                    ic = controller_inverse_condition(b.ctrl, b.params)
+                    d["inverse_condition"] = {
+                        "zeros": [[float(z.real), float(z.imag)] for z in ic.zeros],
+                        "radius": float(ic.radius),
+                        "stable": bool(ic.stable),
+                    }
+                except Exception as e:  # noqa: BLE001
+                    d["inverse_condition_error"] = f"{type(e).__name__}: {e}"
+            out[name] = d
+    return out
+
+
+def _n0_prediction(stability: dict, results: dict) -> dict | None:
+    """Finding: the stable-inverse condition predicts every N = 0 controller's nominal outcome."""
+    from experiments.findings import finding
+
+    rows = []
+    for name, d in stability.items():
+        if "inverse_condition" not in d or name not in results:
+            continue
+        res = results[name].get("nominal", results[name]["samples"])
+        bounded = not bool(np.asarray(res["diverged"]).reshape(-1)[0])
+        rows.append((name, d["inverse_condition"]["stable"], bounded, d["inverse_condition"]["radius"]))
+    if not rows:
+        return None
+    ev = "; ".join(
+        f"{n}: radius {rad:.4f} ({'stable' if p else 'unstable'}), run {'bounded' if b else 'diverged'}"
+        for n, p, b, rad in rows
+    )
+    return finding(
+        "the stable-inverse condition of the N = 0 law (paper (90)) predicts each N = 0 "
+        "controller's nominal outcome",
+        [p == b for _, p, b, _ in rows],
+        ev,
+    )
 
 
 def _fingerprint(obj: Any) -> str:
@@ -158,7 +228,8 @@ def run_study(
     S = scn.samples if samples is None else int(samples)
     seed = config.seed if seed is None else int(seed)
     mc = S > 1
-    variants = list(config.plant.variants) or [None]
+    vcfgs = variant_configs(config)
+    variants = list(vcfgs)
     k_theta, k_noise = jax.random.split(jax.random.PRNGKey(seed))
     nominal_key = jax.random.fold_in(k_noise, 0)
     chunks = _Chunks(out, resume)
@@ -169,13 +240,14 @@ def run_study(
     drawn_by_variant: dict[str, dict] = {}
     compile_times: dict[str, float] = {}
     info: dict[str, Any] = {}
-    studies = {v: build_study(config, v) for v in variants}
+    studies = {v: build_study(c) for v, c in vcfgs.items()}
     jobs = []
     for v, study in studies.items():
         suffix = "" if v is None else f"@{v}"
+        act = study.config.scenario.actuator
         for key, b in study.controllers.items():
-            jobs.append((key + suffix, v, key, b, key in scn.actuator.apply_to))
-            if key in scn.actuator.limited_copies:
+            jobs.append((key + suffix, v, key, b, key in act.apply_to))
+            if key in act.limited_copies:
                 jobs.append((f"{key}_limited{suffix}", v, key, b, True))
             if b.info:
                 info[key + suffix] = b.info
@@ -189,12 +261,12 @@ def run_study(
 
         keys = noise_keys(k_noise, S)
         for v in variants:
-            drawn_samples, drawn = draw_samples(config, S, k_theta, v)
+            drawn_samples, drawn = draw_samples(vcfgs[v], S, k_theta)
             mc_data[v] = (drawn_samples.theta, drawn)
             drawn_by_variant[v or ""] = drawn
     for name, v, _key, b, limited in jobs:
         study = studies[v]
-        plant = study.plant
+        plant, scn = study.plant, study.config.scenario
         loop = closed_loop(plant, b.ctrl, scn, study.steps, "full")
         t0 = time.perf_counter()
         sim = sim_params_for(plant, scn, study.theta_nom, limited)
@@ -214,16 +286,8 @@ def run_study(
         results[name] = {"samples": st, "nominal": nominal}
     bar.close()
     plant0 = studies[variants[0]].plant
-    findings = {}
-    for v in variants:
-        stats = {}
-        for n, r in results.items():
-            base, _, var = n.partition("@")
-            if (var or None) == v:
-                stats[base] = r["samples"]
-        suffix = "" if v is None else f"@{v}"
-        f = evaluate_findings(config.findings, studies[v].plant, stats)
-        findings.update({k + suffix: val for k, val in f.items()})
+    stats = {n: r["samples"] for n, r in results.items()}
+    findings = evaluate_findings(config.findings, {v: s.plant for v, s in studies.items()}, stats)
     wall = time.perf_counter() - t_start
     steps = studies[variants[0]].steps
     report = rep.study_report(
@@ -233,9 +297,13 @@ def run_study(
     analysis = {}
     for v, study in studies.items():
         if study.plant.analysis is not None:
-            analysis[v or "nominal"] = study.plant.analysis()
+            analysis[v or "nominal"] = study.plant.analysis(Ts=study.config.scenario.Ts)
     if analysis:
         report["plant_analysis"] = analysis
+    report["stability"] = stability_diagnostics(studies)
+    n0 = _n0_prediction(report["stability"], results)
+    if n0 is not None:
+        report["findings"]["n0_stability_condition_predicts"] = n0
     if exe["process_id"] != 0 or out is None:
         return report
     rep.write_study(out, config, report, results, trajectories, studies, drawn_by_variant, mc)

@@ -130,7 +130,7 @@ def _samples_for(cfg: RunConfig) -> MonteCarloSamples:
     S = cfg.scenario.samples
     if S > 1:
         return draw_samples(cfg, S)
-    nom = theta_of(plant_of(cfg), cfg.plant.params)
+    nom = theta_of(plant_of(cfg))
     theta = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], nom)
     return MonteCarloSamples(theta, noise_keys(jax.random.PRNGKey(cfg.seed), 1))
 
@@ -163,7 +163,7 @@ def build_groups(configs: list[RunConfig], controllers: list[str]) -> list[Group
         data = resolve(cfg)
         scn = cfg.scenario
         plant = plant_of(cfg)
-        theta_nom = theta_of(plant, cfg.plant.params)
+        theta_nom = theta_of(plant)
         for key in controllers:
             ccfg = cfg.controllers[key]
             cdata = {

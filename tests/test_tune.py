@@ -258,7 +258,7 @@ def test_candidates_written_back_rebuild_the_same_weights(variant, tmp_path):
     data["search"]["candidates"] = {"kind": "random", "n": 1, "axes": axes}
     config = validate_config(data, "tune")
     problem = build_problem(config)
-    theta = theta_of(plant_of(config), config.plant.params)
+    theta = theta_of(plant_of(config))
     gains = {"error"} if variant == "tf" else {"kp", "ki", "kd"}
     for i, cand in enumerate(problem.candidates):
         keys = refine_keys(problem, i)
@@ -367,7 +367,7 @@ def test_single_pid_entry_with_per_joint_gains_builds_per_joint_pc(pid_form):
     config = validate_config(data, "tune")
     ccfg = config.controllers["npgmv"]
     Ts = config.scenario.Ts
-    theta = theta_of(plant_of(config), config.plant.params)
+    theta = theta_of(plant_of(config))
     params = build_controller("npgmv", ccfg, config.scenario, plant_of(config), theta).params
     got = rational(*params.Pc, Z)  # (len(Z), 2, 2)
     zi = 1.0 / Z

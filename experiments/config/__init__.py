@@ -25,7 +25,6 @@ API: :func:`load_config`, :func:`validate_config`, :func:`resolve`, :func:`apply
 from __future__ import annotations
 
 import copy
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from pydantic import ValidationError
 
 from .errors import ConfigError, Problem, format_path, parse_path, problems_from, show, with_lines
 from .loader import load_yaml
+from .plant import build_plant
 from .schema import (
     Actuator,
     ControlWeight,
@@ -96,6 +96,7 @@ __all__ = [
     "load_yaml",
     "parse_path",
     "plant_of",
+    "variant_configs",
     "resolve",
     "validate_config",
 ]
@@ -105,24 +106,45 @@ _CLASSES: dict[str, type[StudyConfig]] = {
     "tune": TuneConfig,
     "sweep": SweepConfig,
 }
-_PLANTS: dict[str, Any] = {}
 
 
-def _build_plant(pc: PlantConfig, variant: str | None = None):
+def _build_plant(pc: PlantConfig):
     """The :class:`~npgmv_jax.plants.Plant` of a validated plant block (cached by its content)."""
-    params = dict(pc.params)
-    if variant is not None:
-        params.update(pc.variants[variant])
-    spec = pc.spec
-    key = json.dumps([id(spec), pc.kind, pc.factory, params], sort_keys=True, default=str)
-    if key not in _PLANTS:
-        _PLANTS[key] = spec.build(spec.params.model_validate(params))
-    return _PLANTS[key]
+    return build_plant(pc.spec, dict(pc.params))
 
 
-def plant_of(config: StudyConfig, variant: str | None = None):
-    """The built plant of a validated config (``variant``: one of ``plant.variants``)."""
-    return _build_plant(config.plant, variant)
+def plant_of(config: StudyConfig):
+    """The built plant of a validated config."""
+    return _build_plant(config.plant)
+
+
+def variant_configs(config: StudyConfig) -> dict[str | None, StudyConfig]:
+    """``{variant: config with its overrides}``, or ``{None: config}`` without variants."""
+    if not config.variants:
+        return {None: config}
+    base = resolve(config)
+    base["variants"] = {}
+    cls = type(config)
+    return {v: apply_overrides_data(cls, base, over) for v, over in config.variants.items()}
+
+
+def _variant_problems(config, info) -> list[tuple[str, str]]:
+    """Each variant's overrides must give a valid study (checked like a sweep point)."""
+    if not config.variants:
+        return []
+    problems = []
+    base = resolve(config)
+    base["variants"] = {}
+    for name, over in config.variants.items():
+        for path in over:
+            head = parse_path(path)[:1] if isinstance(path, str) else ()
+            if head in (("variants",), ("kind",)):
+                problems.append((f"variants.{name}", f"cannot override {path!r} in a variant"))
+        try:
+            apply_overrides_data(type(config), base, over)
+        except ConfigError as e:
+            problems.extend((f"variants.{name}", str(p)) for p in e.problems)
+    return problems
 
 
 def _context(data: Mapping, base_dir: Path | None) -> dict:

@@ -417,6 +417,11 @@ class NPGMVConfig(Model):
         description="d of the through-term re-parametrisation (output map C0 A0^d, delay k + d): "
         "'auto' = the model's relative degree where the PID-derived F0 needs it, else 0",
     )
+    input_model: choice("plant", "identity") = Field(
+        "plant",
+        description="the controller's input subsystem W1: the plant's own (e.g. a pump "
+        "saturation; solved by Newton) or the identity (W1 = I; needed by the QP of limits)",
+    )
     weights: Weights = Field(default_factory=Weights, description="cost weightings")
     noise: FilterNoise = Field(default_factory=FilterNoise, description="filter noise model")
     limits: Limits = Field(default_factory=Limits, description="constraints; all infinite = none")

@@ -20,7 +20,11 @@ def _models_in(t, seen: list) -> None:
         if bare not in seen:
             seen.append(bare)
             for info in bare.model_fields.values():
-                ann = info.annotation if not info.metadata else Annotated[(info.annotation, *info.metadata)]
+                ann = (
+                    info.annotation
+                    if not info.metadata
+                    else Annotated[(info.annotation, *info.metadata)]
+                )
                 _models_in(ann, seen)
         return
     for a in get_args(bare):

@@ -16,9 +16,24 @@ from pathlib import Path
 
 from npgmv_jax.plants import PlantSpec, get_plant, plant_names, register_plant
 
-__all__ = ["PlantLookupError", "resolve_spec"]
+__all__ = ["PlantLookupError", "build_plant", "resolve_spec"]
 
 _FACTORIES: dict[str, PlantSpec] = {}
+_BUILT: dict[str, object] = {}
+
+
+def build_plant(spec: PlantSpec, params: dict):
+    """``spec.build`` of validated ``params`` (cached by their content and JAX's precision:
+    building is pure, but operating points computed with jnp follow the active precision)."""
+    import json
+
+    import jax
+
+    x64 = bool(jax.config.jax_enable_x64)
+    key = json.dumps([id(spec), spec.name, params, x64], sort_keys=True, default=str)
+    if key not in _BUILT:
+        _BUILT[key] = spec.build(spec.params.model_validate(params))
+    return _BUILT[key]
 
 
 class PlantLookupError(ValueError):

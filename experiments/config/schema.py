@@ -39,7 +39,7 @@ from .controllers import (
     Weights,
 )
 from .errors import cross, expected, num, problems_from, show
-from .plant import PlantLookupError, resolve_spec
+from .plant import PlantLookupError, build_plant, resolve_spec
 from .types import (
     Bool,
     Float,
@@ -125,6 +125,9 @@ class WaypointReference(Model):
         "step", description="'step': hold each waypoint's value; 'linear': ramp between them"
     )
     smoothing: NonNegFloat = Field(0.2, description="first-order smoothing time constant [s]")
+    relative: Bool = Field(
+        False, description="values are changes from the operating point (no display offset)"
+    )
 
     def times(self):
         return [(j, i, t) for j, ch in enumerate(self.waypoints) for i, (t, _) in enumerate(ch)]
@@ -139,6 +142,9 @@ class PointToPointReference(Model):
         description="per output, [start_time_s, target] pairs (the first value is the start)"
     )
     move_time: PosFloat = Field(0.5, description="duration of each move [s]")
+    relative: Bool = Field(
+        False, description="values are changes from the operating point (no display offset)"
+    )
 
     def times(self):
         return [(j, i, t) for j, ch in enumerate(self.points) for i, (t, _) in enumerate(ch)]
@@ -154,6 +160,9 @@ class PeriodicReference(Model):
     phase_deg: per("outputs", Float) = Field((0.0,), description="phase per output [deg]")
     offset: per("outputs", Float) = Field((0.0,), description="centre value per output")
     ramp: NonNegFloat = Field(1.0, description="amplitude ramp-in time [s]")
+    relative: Bool = Field(
+        False, description="values are changes from the operating point (no display offset)"
+    )
 
     def times(self):
         return []
@@ -272,14 +281,13 @@ class Scenario(Model):
 
 
 class PlantConfig(Model):
-    """The plant: a registered ``kind`` (or ``python`` with a ``factory``), its parameters,
-    their Monte-Carlo uncertainty and optional named variants (e.g. operating points).
+    """The plant: a registered ``kind`` (or ``python`` with a ``factory``), its parameters and
+    their Monte-Carlo uncertainty.
 
     ``params`` are validated by the plant's own parameter model (defaults filled in);
     ``uncertainty`` maps a parameter to a distribution (``kind: uniform_frac | uniform | normal |
     lognormal | choice | fixed``, the rules of :mod:`tuning.uncertainty`, inside the parameter's
-    support); ``variants`` maps a name to parameter overrides: a study runs every controller on
-    every variant (results keyed ``controller@variant``).
+    support).
     """
 
     kind: Str = Field("two_link_arm", description="registered plant name, or 'python'")
@@ -289,9 +297,6 @@ class PlantConfig(Model):
     params: dict[Str, Any] = Field(default_factory=dict, description="plant parameters")
     uncertainty: dict[Str, dict[Str, Any]] = Field(
         default_factory=dict, description="parameter -> distribution for Monte-Carlo samples"
-    )
-    variants: dict[Name, dict[Str, Any]] = Field(
-        default_factory=dict, description="variant name -> parameter overrides"
     )
 
     _spec: Any = PrivateAttr(None)
@@ -306,14 +311,14 @@ class PlantConfig(Model):
         self._spec = spec
         problems: list[tuple[str, str]] = []
         filled = _validated_params(spec, self.params, "params", problems)
-        variants = {}
-        for name, over in self.variants.items():
-            variants[name] = _validated_params(
-                spec, {**self.params, **over}, f"variants.{name}", problems, over
-            )
         if filled is not None:
             object.__setattr__(self, "params", filled)
-            _check_uncertainty(spec, filled, self.uncertainty, problems)
+            try:
+                nominal = build_plant(spec, filled).nominal
+            except ValueError as e:
+                problems.append(("params", f"the plant could not be built: {e}"))
+            else:
+                _check_uncertainty(spec, nominal, self.uncertainty, problems)
         if problems:
             raise cross(problems)
         return self
@@ -324,15 +329,12 @@ class PlantConfig(Model):
         return self._spec if self._spec is not None else resolve_spec(self.kind, self.factory)
 
 
-def _validated_params(spec, params, where, problems, shown=None):
+def _validated_params(spec, params, where, problems):
     try:
         return spec.params.model_validate(dict(params)).model_dump()
     except ValidationError as e:
         for p in problems_from(e, spec.params):
-            sub = p.path
-            if shown is not None and p.loc and p.loc[0] not in shown:
-                sub = f"{sub} (from params)"
-            problems.append((f"{where}.{sub}" if sub else where, p.message))
+            problems.append((f"{where}.{p.path}" if p.path else where, p.message))
     return None
 
 
@@ -454,6 +456,11 @@ class StudyConfig(Model):
     controllers: Annotated[dict[Key, Controller], Field(min_length=1)] = Field(
         description="controllers compared, by key"
     )
+    variants: dict[Name, dict[Str, Any]] = Field(
+        default_factory=dict,
+        description="named sets of overrides {dotted path: value} (e.g. operating points): "
+        "every controller runs on every variant, results keyed '<controller>@<variant>'",
+    )
     findings: Str | None = Field(
         "auto",
         description="the finding set checked on the results ('auto': the plant's, if any; "
@@ -463,6 +470,15 @@ class StudyConfig(Model):
     execution: ExecutionConfig = Field(
         default_factory=ExecutionConfig, description="devices and hosts of the rollouts"
     )
+
+    @model_validator(mode="after")
+    def _check_variants(self, info: ValidationInfo):
+        from . import _variant_problems
+
+        problems = _variant_problems(self, info)
+        if problems:
+            raise cross(problems)
+        return self
 
     @model_validator(mode="after")
     def _check_keys(self):

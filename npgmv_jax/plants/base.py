@@ -173,7 +173,8 @@ class Plant:
       measurements: measured outputs ``ym`` (rm); None: the controlled outputs (``ym = y``).
       delay: transport delay of the true plant itself [samples] (added to the loop's own delay).
       description: one line for ``npgmv run --help`` and reports.
-      analysis: optional ``() -> dict`` of plant facts for reports (e.g. transmission zeros).
+      analysis: optional ``(Ts=None) -> dict`` of plant facts for reports (e.g. the linearised
+        plant's transmission zeros, discrete ones at the study's sample time ``Ts``).
     """
 
     name: str
@@ -191,7 +192,7 @@ class Plant:
     measurements: tuple[Channel, ...] | None = None
     delay: int = 0
     description: str = ""
-    analysis: Callable[[], dict] | None = field(default=None, compare=False)
+    analysis: Callable[..., dict] | None = field(default=None, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "inputs", _channels("Plant.inputs", self.inputs))

@@ -407,7 +407,7 @@ def _lti_controller_model(params: LTIConfigParams, nom, Ts, discretisation) -> C
     return ControllerModel(model, None, rd)
 
 
-def _lti_analysis(params: LTIConfigParams, nom) -> dict:
+def _lti_analysis(params: LTIConfigParams, nom, Ts: float | None = None) -> dict:
     from npgmv_jax.stability import transmission_zeros
 
     z = transmission_zeros(nom["A"], nom["B"], nom["C"], nom["D"])
