@@ -6,7 +6,7 @@
 # Two pumps (0..10 V) feed four tanks; the two lower levels are controlled. Every controller runs
 # at both operating points (`variants`), results keyed `<controller>@P-` / `@P+`:
 #   pi                  decentralised PI, Johansson's published tunings (converted to V/cm)
-#   gpc                 NPGMV with zero control weighting (= GPC), N = 29, move blocking
+#   gpc                 NPGMV with zero control weighting (= GPC), N = 59, move blocking
 #   npgmv               NPGMV with a static control weighting and the pump saturation as W1
 #                       (general form, Newton)
 #   npgmv_constrained   the same weights, W1 = I, pump limits and a level limit in the QP
@@ -75,9 +75,9 @@ controllers:
 
   gpc:                   # NPGMV with F0 = 0 and W1 = I: exactly GPC
     type: npgmv
-    horizon: 29          # 150 s ahead
+    horizon: 59          # 300 s ahead
     beta: 1
-    profile: [[1, 2], [2, 4], [4, 5]]   # 11 moves covering N + 1 = 30 samples
+    profile: [[1, 4], [4, 4], [8, 5]]   # 13 moves covering N + 1 = 60 samples
     input_model: identity
     weights:
       error: {num: [1.0]}
@@ -87,9 +87,9 @@ controllers:
 
   npgmv:                 # control weighting F0 and the pump saturation as W1 (Newton)
     type: npgmv
-    horizon: 29
+    horizon: 59
     beta: 1
-    profile: [[1, 2], [2, 4], [4, 5]]
+    profile: [[1, 4], [4, 4], [8, 5]]
     input_model: plant
     weights:
       error: {num: [1.0]}
@@ -99,9 +99,9 @@ controllers:
 
   npgmv_constrained:     # the same weights; pumps and a level limit in the QP (W1 = I)
     type: npgmv
-    horizon: 29
+    horizon: 59
     beta: 1
-    profile: [[1, 2], [2, 4], [4, 5]]
+    profile: [[1, 4], [4, 4], [8, 5]]
     input_model: identity
     weights:
       error: {num: [1.0]}
@@ -110,7 +110,8 @@ controllers:
     limits:
       u_min: [0.0, 0.0]          # pump voltages [V]
       u_max: [10.0, 10.0]
-      y_max: [.inf, .inf]        # level limits [cm] (soft); set per study
+      y_max: [1.02, 1.02]        # levels at most 1.02 cm above the operating levels (soft):
+      y_relative: true           # no overshoot of the +1 cm steps
       soft_penalty: 1000.0
     qp: {iters: 30, tol: 1.0e-8}
 

@@ -242,8 +242,8 @@ def _limits_for(ccfg, plant):
         u_max=to_model(ins, lim.u_max),
         du_min=to_model(ins, lim.du_min, spread=True),
         du_max=to_model(ins, lim.du_max, spread=True),
-        y_min=to_model(outs, lim.y_min),
-        y_max=to_model(outs, lim.y_max),
+        y_min=to_model(outs, lim.y_min, spread=lim.y_relative),
+        y_max=to_model(outs, lim.y_max, spread=lim.y_relative),
         slack_l2=lim.soft_penalty,
         m=plant.m,
         r=plant.r,
@@ -252,7 +252,7 @@ def _limits_for(ccfg, plant):
 
 def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
     from npgmv_jax.transforms import expose_through_term
-    from tuning.pid import nominal_through_term, pid_gains, pid_weights
+    from tuning.pid import frozen_matrices, pid_gains, pid_row_scale, pid_start_weights
 
     Ts, m, r = scn.Ts, plant.m, plant.r
     disc = ccfg.discretisation or plant.discretisations[0]
@@ -284,19 +284,22 @@ def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
                 f"controllers.{key}.weights.control.F0: 'auto' needs a PID error weighting "
                 "(weights.error: {kp, ki, kd, td})"
             )
-        E0 = nominal_through_term(model, theta_nom)
-        pw = pid_weights(
-            pid_gains(*gains, m=r),
-            Ts=Ts,
-            E0=E0,
-            beta=ccfg.beta,
-            form=pid_form_of(w, True),
-            horizon=ccfg.horizon,
-            nv=nv,
-        )
+        g = pid_gains(*gains, m=r)
+        form = pid_form_of(w, True)
+        scaling = w.control.horizon_scaling
+        pw = pid_start_weights(
+            model, theta_nom, g, Ts=Ts, beta=ccfg.beta, horizon=ccfg.horizon,
+            profile=profile, form=form, scaling=scaling,
+        )  # fmt: skip
         Pc = pw.Pc
         Fc = ControlWeighting(*(x * w.control.scale if i >= 2 else x for i, x in enumerate(pw.Fc)))
         info["F0"] = np.asarray(Fc.F0).tolist()
+        row_scale = None
+        if w.control.along_state and ccfg.horizon > 0 and scaling != "none":
+            row_scale = pid_row_scale(
+                g, Ts=Ts, plant=frozen_matrices(model, theta_nom), beta=ccfg.beta,
+                horizon=ccfg.horizon, profile=profile, scaling=scaling, form=form,
+            )  # fmt: skip
     else:
         Pc = error_weighting_of(w, Ts, r)
         Fc = control_weighting_of(w.control, m)
@@ -329,6 +332,15 @@ def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
     meas = to_model(plant.measured, scn.measurement_noise if meas is None else meas, spread=True)
     Rf = np.diag(np.maximum(np.abs(meas), 1e-6) ** 2)
     params = ctrl.make_params(theta_nom, Pc=Pc, Fc=Fc, lam=lam, Rf=Rf, q_std=q_std)
+    if auto_f0 and w.control.along_state:
+        from tuning.state_f0 import state_dependent_f0
+
+        ctrl = state_dependent_f0(
+            ctrl,
+            form="absolute" if (ccfg.beta == 1 and form == "absolute") else "static",
+            row_scale=row_scale,
+            control_scale=w.control.scale,
+        )
     return BuiltController(key, "npgmv", ctrl, params, info)
 
 

@@ -25,6 +25,7 @@ from pydantic_core import PydanticCustomError
 
 from .errors import cross, expected, num, show
 from .types import (
+    Bool,
     Float,
     LowerLimit,
     Model,
@@ -194,6 +195,17 @@ class ControlWeight(Model):
 
     F0: F0Type = Field("auto", description="'auto' (PID-derived) or the constant weight per input")
     scale: PosFloat = Field(1.0, description="multiplier of F0 and F1")
+    horizon_scaling: choice("gain", "hessian", "spread", "none") = Field(
+        "gain",
+        description="F0: auto with N > 0: how the control costing keeps its N = 0 weight "
+        "(docs/algorithm.md, PID-derived weights): 'gain' matches the first move's gain, "
+        "'hessian' the first move's Hessian ratio, 'spread' assumes flat sensitivities",
+    )
+    along_state: Bool = Field(
+        False,
+        description="F0: auto: evaluate F0 = (Ep E0(x))' along the state at xhat(t+k|t) "
+        "instead of at the operating point",
+    )
     dynamic: DynamicWeights = Field(
         None, description="F1(z^-1) per input (num[0] = 0); null = none"
     )
@@ -262,8 +274,8 @@ class Weights(Model):
     pid_form: choice("auto", "position", "velocity") = Field(
         "auto",
         description="how a PID error weighting enters with beta = 1 (paper §6.2): 'position' "
-        "(absolute form: Pc = K, Fc = F0/(1 - z^-1)) or 'velocity' (Pc = (1 - z^-1) K, Fc = F0); "
-        "'auto' = position",
+        "(absolute form: Pc = K, Fc = F0/(1 - z^-1)) or 'velocity' (Pc = (1 - z^-1) K, Fc = F0; "
+        "leaves the level of u unweighted, so it can drift); 'auto' = position",
     )
     control: ControlWeight = Field(default_factory=ControlWeight, description="Fc = F0 + F1(z^-1)")
     lam: LambdaType = Field(
@@ -313,6 +325,9 @@ class Limits(Model):
     y_min: per("outputs", LowerLimit) = Field((-math.inf,), description="output lower limit (soft)")
     y_max: per("outputs", UpperLimit) = Field((math.inf,), description="output upper limit (soft)")
     soft_penalty: PosFloat = Field(1e4, description="penalty weight on output-limit slack")
+    y_relative: Bool = Field(
+        False, description="y_min/y_max are changes from the operating point (no display offset)"
+    )
 
     @property
     def active(self) -> bool:
