@@ -224,4 +224,9 @@ def print_summary(report: dict, out: Path) -> None:
     print(report["table_markdown"])
     for f in report["findings"].values():
         print(f"- {f['statement']}: {'HELD' if f['held'] else 'NOT HELD'} ({f['evidence']})")
-    print(f"wall time {report['wall_time_s']:.1f} s; results in {out}")
+    extra = "".join(
+        f", {name} {report[key]:.1f} s"
+        for key, name in (("stability_s", "stability"), ("write_s", "files and figures"))
+        if key in report
+    )
+    print(f"rollouts {report['wall_time_s']:.1f} s{extra}; results in {out}")

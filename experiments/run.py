@@ -300,12 +300,22 @@ def run_study(
             analysis[v or "nominal"] = study.plant.analysis(Ts=study.config.scenario.Ts)
     if analysis:
         report["plant_analysis"] = analysis
-    report["stability"] = stability_diagnostics(studies)
-    n0 = _n0_prediction(report["stability"], results)
-    if n0 is not None:
-        report["findings"]["n0_stability_condition_predicts"] = n0
+    if config.output.stability:
+        t0 = time.perf_counter()
+        report["stability"] = stability_diagnostics(studies)
+        report["stability_s"] = time.perf_counter() - t0
+        n0 = _n0_prediction(report["stability"], results)
+        if n0 is not None:
+            report["findings"]["n0_stability_condition_predicts"] = n0
     if exe["process_id"] != 0 or out is None:
         return report
+    t0 = time.perf_counter()
     rep.write_study(out, config, report, results, trajectories, studies, drawn_by_variant, mc)
+    report["write_s"] = time.perf_counter() - t0
+    report["total_s"] = time.perf_counter() - t_start
+    io.write_json(
+        out / "metrics.json",
+        {k: v for k, v in report.items() if k not in ("table_rows", "table_markdown")},
+    )
     rep.print_summary(report, out)
     return report

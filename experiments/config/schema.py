@@ -384,6 +384,12 @@ class OutputConfig(Model):
         150, description="raster resolution of figures, in [20, 1200]"
     )
     trajectories: Bool = Field(True, description="save the nominal time series (npz)")
+    stability: Bool = Field(
+        True,
+        description="design-time stability facts of each NPGMV controller in metrics.json "
+        "(frozen-loop spectral radius; the N = 0 stable-inverse condition): one extra "
+        "linearisation per controller",
+    )
 
 
 class DistributedConfig(Model):
