@@ -202,7 +202,9 @@ def quadruple_tank(stats: Mapping[str, Mapping[str, Any]], plants) -> dict[str, 
             "the decentralised PI tracks worse at P+ (non-minimum phase) than at P-",
             np.asarray(pp["diverged"], bool) | (ok & (a > b)),
             f"sum of RMS level errors: P+ {_mean(a, ok):.3f} vs P- {_mean(b, ok):.3f} cm"
-            + (f" (P+ diverged in {int(np.sum(pp['diverged']))})" if np.any(pp["diverged"]) else ""),
+            + (
+                f" (P+ diverged in {int(np.sum(pp['diverged']))})" if np.any(pp["diverged"]) else ""
+            ),
         )
     w, mv = get("npgmv_n0@P+"), get("mv_n0@P+")
     if w is not None and mv is not None:

@@ -238,50 +238,48 @@ def plot_mc_boxplots(
     *,
     units: Mapping[str, str] | None = None,
     diverged: Mapping[str, int] | None = None,
+    log: bool | None = None,
     title: str | None = None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
 ) -> list[Path]:
-    """One panel per statistic (e.g. ``rms_err_q1``), one box per controller over MC samples.
+    """One panel per statistic (e.g. ``RMS err q1 [deg]``), one box per controller over the
+    Monte-Carlo samples; under each box the number of samples it holds and the diverged count.
 
     ``stats_by_ctrl``: controller -> statistic -> (S,) samples. Non-finite samples (diverged) are
-    left out of the box and counted under it; ``diverged`` (controller -> count) labels the
-    controllers' diverged samples instead.
+    left out of the box and counted; ``diverged`` (controller -> count) gives the counts instead.
+    ``log``: a log axis per panel (``None``: where the finite values span more than 30x).
     """
     ctrls = list(stats_by_ctrl)
     stats = list(dict.fromkeys(s for c in ctrls for s in stats_by_ctrl[c]))
     colors = controller_colors(ctrls)
     ncols = min(4, max(1, len(stats)))
     nrows = -(-max(1, len(stats)) // ncols)
-    fig, axes = _figure(nrows, ncols, 3.2 * ncols, 3.2 * nrows)
+    fig, axes = _figure(nrows, ncols, 3.4 * ncols, 3.4 * nrows)
     for k, stat in enumerate(stats):
         ax = axes[k // ncols, k % ncols]
         data, labels, pos, cols = [], [], [], []
         for i, c in enumerate(ctrls):
             x = np.asarray(stats_by_ctrl[c].get(stat, []), dtype=float).ravel()
             finite = x[np.isfinite(x)]
-            bad = x.size - finite.size
-            if diverged is not None:
-                labels.append(f"{c}\n({diverged.get(c, 0)} diverged)" if diverged.get(c, 0) else c)
-            else:
-                labels.append(c if not bad else f"{c}\n({bad} non-finite)")
+            bad = diverged.get(c, 0) if diverged is not None else x.size - finite.size
+            labels.append(f"{c}\nn={finite.size}" + (f", {bad} div." if bad else ""))
             if finite.size:
                 data.append(finite)
                 pos.append(i + 1)
                 cols.append(colors[c])
         if data:
             parts = ax.boxplot(
-                data,
-                positions=pos,
-                widths=0.6,
-                patch_artist=True,
-                medianprops={"color": "black"},
+                data, positions=pos, widths=0.6, patch_artist=True, medianprops={"color": "black"}
             )
             for patch, col in zip(parts["boxes"], cols, strict=True):
                 patch.set_facecolor(col)
                 patch.set_alpha(0.6)
+            all_x = np.concatenate(data)
+            if (log if log is not None else _spread(all_x) > 30.0) and np.all(all_x > 0):
+                ax.set_yscale("log")
         ax.set_xticks(range(1, len(ctrls) + 1))
-        ax.set_xticklabels(labels, rotation=20, fontsize="small")
+        ax.set_xticklabels(labels, rotation=20, fontsize="x-small")
         ax.set_xlim(0.4, len(ctrls) + 0.6)
         unit = (units or {}).get(stat)
         ax.set_title(stat + (f" [{unit}]" if unit else ""), fontsize="medium")
@@ -291,6 +289,12 @@ def plot_mc_boxplots(
     if title:
         fig.suptitle(title)
     return save_figure(fig, path, formats, dpi)
+
+
+def _spread(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x) & (x > 0)]
+    return float(x.max() / x.min()) if x.size else 1.0
 
 
 def plot_ranking(

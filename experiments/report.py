@@ -126,6 +126,17 @@ def study_report(
             )
         rows.append(row)
         md_rows.append(md)
+    pct_md = None
+    if mc:
+        prow = []
+        for name, s in summaries.items():
+            row = {"controller": name}
+            for _col, stat, j, label in cols:
+                ch = (plant.outputs if stat == "rms_error" else plant.inputs)[j].name
+                p = s[f"{stat}_percentiles"][ch]
+                row[label] = f"{p['p5']:.2f} / {p['p50']:.2f} / {p['p95']:.2f}"
+            prow.append(row)
+        pct_md = io.markdown_table(prow)
     report = {
         "study": config.name,
         "plant": plant.name,
@@ -141,6 +152,8 @@ def study_report(
         "table_rows": rows,
         "table_markdown": io.markdown_table(md_rows),
     }
+    if pct_md is not None:
+        report["percentile_markdown"] = pct_md
     if ref is not None:
         report["reference_table"] = {
             "source": ref["source"],
@@ -201,7 +214,13 @@ def write_study(out: Path, config, report, results, trajectories, studies, drawn
         out / "table.md",
         f"# {config.name}\n\nPlant: {plant.name}. Samples: {report['samples']} ({how}), seed "
         f"{report['seed']}. Channels: {units}.{ref_text}\n\n{report['table_markdown']}\n"
-        f"## Findings\n\nA Monte-Carlo finding holds when it holds on at least "
+        + (
+            f"Percentiles over the non-diverged samples (p5 / p50 / p95):\n\n"
+            f"{report['percentile_markdown']}\n"
+            if "percentile_markdown" in report
+            else ""
+        )
+        + f"## Findings\n\nA Monte-Carlo finding holds when it holds on at least "
         f"{100 * report['finding_threshold']:.0f} % of the samples.\n\n"
         f"{_findings_md(report['findings'], mc)}\n",
     )
@@ -217,6 +236,11 @@ def write_study(out: Path, config, report, results, trajectories, studies, drawn
         from experiments import plots
 
         plots.study_figures(out, config, report, results, trajectories, studies, mc)
+
+
+def _json_part(report: dict) -> dict:
+    skip = ("table_rows", "table_markdown", "percentile_markdown")
+    return {k: v for k, v in report.items() if k not in skip}
 
 
 def print_summary(report: dict, out: Path) -> None:

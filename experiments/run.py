@@ -113,7 +113,9 @@ def _n0_prediction(stability: dict, results: dict) -> dict | None:
             continue
         res = results[name].get("nominal", results[name]["samples"])
         bounded = not bool(np.asarray(res["diverged"]).reshape(-1)[0])
-        rows.append((name, d["inverse_condition"]["stable"], bounded, d["inverse_condition"]["radius"]))
+        rows.append(
+            (name, d["inverse_condition"]["stable"], bounded, d["inverse_condition"]["radius"])
+        )
     if not rows:
         return None
     ev = "; ".join(
@@ -313,9 +315,6 @@ def run_study(
     rep.write_study(out, config, report, results, trajectories, studies, drawn_by_variant, mc)
     report["write_s"] = time.perf_counter() - t0
     report["total_s"] = time.perf_counter() - t_start
-    io.write_json(
-        out / "metrics.json",
-        {k: v for k, v in report.items() if k not in ("table_rows", "table_markdown")},
-    )
+    io.write_json(out / "metrics.json", rep._json_part(report))
     rep.print_summary(report, out)
     return report
