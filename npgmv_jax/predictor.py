@@ -165,3 +165,85 @@ def predict_horizon(
     return Prediction(
         Dt, YP.reshape(N1 * sz.re, N1 * m), y_free, Gy.reshape(N1 * sz.r, N1 * m), xbar
     )
+
+
+class HorizonMatrices(NamedTuple):
+    """Per-step matrices and offsets over the horizon ``t+k .. t+k+N`` (row i = time t+k+i).
+
+    The affine horizon model they define, for inputs ``Δu0(t+i)``, i = 0..N::
+
+        x(i+1) = A[i] x(i) + B[i] Δu0(t+i) + dx[i],     x(0) = x_tk
+        ep(i)  = Cpa[i] x(i) + Epa[i] Δu0(t+i) + dp[i]
+        y(i)   = C[i] x(i) + E[i] Δu0(t+i) + d[i]
+
+    is the one whose stacked form is :class:`Prediction` (``Dt``, ``Y_P``, ``y_free``, ``Gy``);
+    :func:`dense_prediction` stacks it. O(N) in memory, against O(N^2) for ``Y_P``.
+    """
+
+    A: Any  # (N+1, n, n)
+    B: Any  # (N+1, n, m)
+    Cpa: Any  # (N+1, re, n)
+    Epa: Any  # (N+1, re, m)
+    C: Any  # (N+1, r, n)
+    E: Any  # (N+1, r, m)
+    dx: Any  # (N+1, n)    deterministic state offsets [d0; 0; Bp (r - d); 0]
+    dp: Any  # (N+1, re)   deterministic weighted-error offsets Ep (r - d)
+    d: Any  # (N+1, r)     known output disturbance
+    x_bar: Any  # (N+1, n) scheduling trajectory x(t+k+i)
+
+
+def predict_matrices(
+    model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: Signals, frozen_u0_du=None
+) -> HorizonMatrices:
+    """Per-step horizon matrices on the scheduling trajectory, without forming ``Y_P``.
+
+    Same arguments and scheduling as :func:`predict_horizon` (the matrices are evaluated at the
+    same points, so :func:`dense_prediction` of the result equals ``predict_horizon``). Cost: one
+    model evaluation and one ``n x n`` product per step (frozen: one evaluation in all).
+    """
+    N1 = du0_bar.shape[0]
+    frozen = None
+    if frozen_u0_du is not None:
+        frozen = eval_aug(model, params, sz, beta, x_tk, frozen_u0_du, sig_h.p[0])
+
+    def body(xb, inp):
+        du0, p_t, r_t, d_t, d0_t = inp
+        aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
+        dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
+        xb_next = aug.A @ xb + aug.B @ du0 + dx
+        mats = () if frozen is not None else (aug.A, aug.B, aug.Cpa, aug.Epa, aug.C, aug.E)
+        return xb_next, (mats, dx, dp, xb)
+
+    _, (mats, dx, dp, xbar) = jax.lax.scan(
+        body, x_tk, (du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
+    )
+    if frozen is not None:
+        mats = tuple(
+            jnp.broadcast_to(a, (N1,) + a.shape)
+            for a in (frozen.A, frozen.B, frozen.Cpa, frozen.Epa, frozen.C, frozen.E)
+        )
+    return HorizonMatrices(*mats, dx, dp, sig_h.d, xbar)
+
+
+def dense_prediction(hm: HorizonMatrices, x_tk) -> Prediction:
+    """Stack per-step matrices into :class:`Prediction` (``Dt``, block lower-triangular ``Y_P``,
+    ``y_free``, ``Gy``) by the forward-sensitivity recursion of :func:`predict_horizon`."""
+    N1, n, m = hm.B.shape
+    re, r = hm.Cpa.shape[1], hm.C.shape[1]
+    nV = N1 * m
+
+    def body(Z, inp):
+        i, A, B, Cpa, Epa, C, E, dx, dp, d = inp
+        W = jnp.concatenate([A, Cpa, C], axis=0) @ Z
+        col, zero = i * m, jnp.zeros((), i.dtype)
+        yp_row = jax.lax.dynamic_update_slice(W[n : n + re, :nV], Epa, (zero, col))
+        gy_row = jax.lax.dynamic_update_slice(W[n + re :, :nV], E, (zero, col))
+        X_next = jax.lax.dynamic_update_slice(W[:n, :nV], B, (zero, col))
+        Z_next = jnp.concatenate([X_next, (W[:n, nV] + dx)[:, None]], axis=1)
+        return Z_next, (dp + W[n : n + re, nV], yp_row, d + W[n + re :, nV], gy_row)
+
+    Z0 = jnp.concatenate([jnp.zeros((n, nV), x_tk.dtype), x_tk[:, None]], axis=1)
+    idx = jnp.arange(N1, dtype=jnp.int32)
+    xs = (idx, hm.A, hm.B, hm.Cpa, hm.Epa, hm.C, hm.E, hm.dx, hm.dp, hm.d)
+    _, (Dt, YP, y_free, Gy) = jax.lax.scan(body, Z0, xs)
+    return Prediction(Dt, YP.reshape(N1 * re, nV), y_free, Gy.reshape(N1 * r, nV), hm.x_bar)
