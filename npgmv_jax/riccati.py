@@ -143,36 +143,106 @@ class RiccatiSolution(NamedTuple):
     residual: Any  # () ||M V + b|| by an independent adjoint pass
 
 
-def _stage_data(Fc: ControlWeighting, nw: int, nf: int, dtype):
-    """Per-step builders of the augmented sweep system for z = [x; w; xf]."""
-    F0, Af, Bf, Cf = Fc.F0, Fc.Af, Fc.Bf, Fc.Cf
-    m = F0.shape[0]
-    eye_m = jnp.eye(m, dtype=dtype)
+SMALL_K = 16  # contractions up to this length are unrolled into fused multiply-adds
 
-    def build(A, B, Cpa, Epa, dx, dp, dl, h):
-        n = A.shape[0]
-        re = Cpa.shape[0]
-        nc, nz = n + nw, n + nw + nf
-        z = lambda r, c: jnp.zeros((r, c), dtype)  # noqa: E731
-        rows_x = [A] + ([h * B] if nw else []) + ([z(n, nf)] if nf else [])
-        Az_rows = [jnp.concatenate(rows_x, axis=1)]
-        Bz_rows = [dl * B]
-        Ce = [Cpa] + ([h * Epa] if nw else []) + ([z(re, nf)] if nf else [])
-        Fz = [z(m, n)] + ([h * F0] if nw else []) + ([Cf] if nf else [])
-        Gz = [z(m, n)] + ([h * eye_m] if nw else []) + ([z(m, nf)] if nf else [])
-        if nw:
-            Az_rows.append(jnp.concatenate([z(m, n), h * eye_m] + ([z(m, nf)] if nf else []), 1))
-            Bz_rows.append(dl * eye_m)
-        if nf:
-            Az_rows.append(jnp.concatenate([z(nf, n)] + ([h * Bf] if nw else []) + [Af], 1))
-            Bz_rows.append(dl * Bf)
-        Az = jnp.concatenate(Az_rows, axis=0)
-        Bz = jnp.concatenate(Bz_rows, axis=0)
-        cz = jnp.concatenate([dx, jnp.zeros(nw + nf, dtype)])
-        Ce, Fz, Gz = (jnp.concatenate(p, axis=1) for p in (Ce, Fz, Gz))
-        return Az, Bz, cz, Ce, Fz, Gz, nc, nz
 
-    return build
+def _mm(a, b):
+    """``a @ b`` of small per-step matrices: for a contraction length ``<= SMALL_K`` a sum of
+    outer products (elementwise multiply-adds that XLA fuses into one loop, vectorised over a
+    ``vmap`` batch; ~1.5x faster than XLA:CPU's batched dot of tiny matrices), else ``@``."""
+    K = a.shape[-1]
+    if K > SMALL_K or K == 0:
+        return a @ b
+    out = a[..., :, 0:1] * b[..., 0:1, :]
+    for k in range(1, K):
+        out = out + a[..., :, k : k + 1] * b[..., k : k + 1, :]
+    return out
+
+
+def _bt(a):
+    """Batched transpose of the last two axes."""
+    return jnp.swapaxes(a, -1, -2)
+
+
+def _stage_system(hm: HorizonMatrices, Fc: ControlWeighting, dl, hd, lam2, nw: int):
+    """Stage data of the sweep for all steps at once (leading axis N+1).
+
+    Variables of a step: ``zt = [z; 1]`` with ``z = [x; w; xf]`` (nz), the decision ``v`` (m).
+    Returns ``Xi`` (N+1, nz+1, nz+1+m) with ``zt(i+1) = Xi_i [zt; v]``, ``Q`` (N+1, nc+m,
+    nz+1+m) the stationarity rows (costate rows ``[x; w]`` then the ``v`` rows) as a linear map
+    of ``[zt; v]``, ``Gam`` (N+1, nc, nc+m) = ``[Acc, Bc]`` (the costate part of ``Xi``) and the
+    output map ``W`` (N+1, re, nz+1+m) with ``ep = W [zt; v]``.
+    """
+    A, B, Cpa, Epa, dx, dp = hm.A, hm.B, hm.Cpa, hm.Epa, hm.dx, hm.dp
+    N1, n, m = B.shape
+    re = Cpa.shape[1]
+    nf = Fc.Af.shape[0]
+    dtype = A.dtype
+    nz = n + nw + nf
+    dl3, hd3 = dl[:, None, None], hd[:, None, None]
+    F0 = jnp.broadcast_to(Fc.F0, (N1, m, m))
+    eye_m = jnp.broadcast_to(jnp.eye(m, dtype=dtype), (N1, m, m))
+
+    def z(*s):
+        return jnp.zeros((N1,) + s, dtype)
+
+    def cat(parts, axis):
+        return jnp.concatenate([p for p in parts if p is not None], axis=axis)
+
+    W_ = hd3 * eye_m if nw else None
+    Af = jnp.broadcast_to(Fc.Af, (N1, nf, nf)) if nf else None
+    Bf = jnp.broadcast_to(Fc.Bf, (N1, nf, m)) if nf else None
+    Cf = jnp.broadcast_to(Fc.Cf, (N1, m, nf)) if nf else None
+    one = jnp.ones((N1, 1, 1), dtype)
+    # zt(i+1) = Xi [z; 1; v], rows x, w, xf, 1
+    rows = [cat([A, hd3 * B if nw else None, z(n, nf) if nf else None, dx[:, :, None], dl3 * B], 2)]
+    if nw:
+        rows.append(cat([z(m, n), W_, z(m, nf) if nf else None, z(m, 1), dl3 * eye_m], 2))
+    if nf:
+        rows.append(cat([z(nf, n), hd3 * Bf if nw else None, Af, z(nf, 1), dl3 * Bf], 2))
+    rows.append(cat([z(1, nz), one, z(1, m)], 2))
+    Xi = cat(rows, 1)
+    nc = n + nw
+    Gam = jnp.concatenate([Xi[:, :nc, :nc], Xi[:, :nc, nz + 1 :]], axis=2)
+    # ep = W [z; 1; v];  f = Fm [z; 1; v];  u = Gm [z; 1; v]
+    W = cat(
+        [Cpa, hd3 * Epa if nw else None, z(re, nf) if nf else None, dp[:, :, None], dl3 * Epa], 2
+    )
+    Fm = cat([z(m, n), hd3 * F0 if nw else None, Cf, z(m, 1), dl3 * F0], 2)
+    Gm = cat([z(m, n), W_, z(m, nf) if nf else None, z(m, 1), dl3 * eye_m], 2)
+    # stationarity rows: d/d[x; w] and d/dv of the pseudo-cost, as maps of [z; 1; v]
+    sel = lambda M: jnp.concatenate([M[:, :, :nc], M[:, :, nz + 1 :]], axis=2)  # noqa: E731
+    Q = _bt(sel(W)) @ W + _bt(sel(Gm)) @ Fm
+    Rv = jnp.eye(m, dtype=dtype)[None] * (dl[:, None] * lam2 + (1.0 - dl[:, None]))[:, None, :]
+    Q = Q.at[:, nc:, nz + 1 :].add(Rv)
+    return Xi, Q, Gam, W
+
+
+SMALL_M = 4  # stage matrices up to this size are solved by unrolled elementwise elimination
+
+
+def _spd_solve(H, rhs):
+    """``H^-1 rhs`` for a symmetric positive-definite (m, m) ``H``: Cholesky, unrolled into
+    elementwise operations for ``m <= SMALL_M`` (XLA fuses them; a LAPACK call per step costs
+    more than the arithmetic at these sizes), ``cho_solve`` above."""
+    m = H.shape[0]
+    if m > SMALL_M:
+        return cho_solve(cho_factor(0.5 * (H + H.T)), rhs)
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        s = H[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(s)
+        for i in range(j + 1, m):
+            L[i][j] = (0.5 * (H[i, j] + H[j, i]) - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][
+                j
+            ]
+    y = []
+    for i in range(m):  # L y = rhs
+        y.append((rhs[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x = [None] * m
+    for i in reversed(range(m)):  # L' x = y
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, m))) / L[i][i]
+    return jnp.stack(x)
 
 
 def solve_special_riccati(
@@ -212,64 +282,49 @@ def solve_special_riccati(
         )
     if nf and symmetric:
         raise ValueError("symmetric: expected False with F1 dynamics (nf > 0), got True")
+    Fc = ControlWeighting(*(jnp.asarray(a, dtype) for a in Fc))
     lam = jnp.asarray(lam, dtype).reshape(-1, m)
-    F0 = jnp.asarray(Fc.F0, dtype)
     dl = jnp.asarray(plan.decide, dtype)
     hd = jnp.asarray(plan.hold, dtype)
     move = np.asarray(plan.move, dtype=int)
-    lam2 = jnp.where(
-        (move >= 0)[:, None], lam[np.clip(move, 0, None)] ** 2, jnp.ones((), dtype)
-    )  # (N+1, m): Λ_j² at a move's start, 1 (a dummy decision, zero) elsewhere
-    build = _stage_data(Fc._replace(F0=F0), nw, nf, dtype)
-
-    def backward(carry, inp):
-        P, p = carry  # (nc, nz), (nc,)
-        A, B, Cpa, Epa, dx, dp, dli, hi, l2 = inp
-        Az, Bz, cz, Ce, Fz, Gz, nc, _ = build(A, B, Cpa, Epa, dx, dp, dli, hi)
-        Acc, Bc = Az[:nc, :nc], Bz[:nc]
-        PA, PB, Pc = P @ Az, P @ Bz, P @ cz + p
-        De = dli * Epa
-        Qvz = dli * (Epa.T @ Ce + Fz)
-        Qvv = dli * (Epa.T @ Epa + F0) + jnp.diag(dli * l2 + (1.0 - dli))
-        H = Qvv + Bc.T @ PB
-        G = Qvz + Bc.T @ PA
-        hv = dli * (Epa.T @ dp) + Bc.T @ Pc
-        rhs = jnp.concatenate([G, hv[:, None]], axis=1)
-        if symmetric:
-            sol = -cho_solve(cho_factor(0.5 * (H + H.T)), rhs)
-        else:
-            sol = -jnp.linalg.solve(H, rhs)
-        K, k = sol[:, :-1], sol[:, -1]
-        Cec = Ce[:, :nc]
-        L = Cec.T @ De + Gz[:, :nc].T @ (dli * F0) + Acc.T @ PB
-        P_new = Cec.T @ Ce + Gz[:, :nc].T @ Fz + Acc.T @ PA + L @ K
-        p_new = Cec.T @ dp + Acc.T @ Pc + L @ k
-        if symmetric:
-            P_new = 0.5 * (P_new + P_new.T)
-        return (P_new, p_new), (K, k)
-
+    lam2 = jnp.where((move >= 0)[:, None], lam[np.clip(move, 0, None)] ** 2, jnp.ones((), dtype))
+    Xi, Q, Gam, W = _stage_system(hm, Fc, dl, hd, lam2, nw)
     nc, nz = n + nw, n + nw + nf
-    carry0 = (jnp.zeros((nc, nz), dtype), jnp.zeros(nc, dtype))
-    xs = (hm.A, hm.B, hm.Cpa, hm.Epa, hm.dx, hm.dp, dl, hd, lam2)
-    _, (K, k) = jax.lax.scan(backward, carry0, xs, reverse=True)
 
-    def forward(carry, inp):
-        x, w, xf = carry
-        A, B, Cpa, Epa, C, E, dx, dp, d, Ki, ki, dli, hi = inp
-        zc = jnp.concatenate([x] + ([w] if nw else []) + ([xf] if nf else []))
-        v = Ki @ zc + ki
-        u = dli * v + (hi * w if nw else 0.0)
-        f = F0 @ u + (Fc.Cf @ xf if nf else 0.0)
-        ep = Cpa @ x + Epa @ u + dp
-        y = C @ x + E @ u + d
-        x_next = A @ x + B @ u + dx
-        xf_next = Fc.Af @ xf + Fc.Bf @ u if nf else xf
-        return (x_next, u, xf_next), (u, ep, y, f)
+    def backward(Pp, inp):
+        Xi_i, Q_i, Gam_i = inp  # Pp = [P, p] (nc, nz+1): λ = P z + p
+        S = Q_i + _mm(_bt(Gam_i), _mm(Pp, Xi_i))  # (nc+m, nz+1+m)
+        H, rhs = S[nc:, nz + 1 :], S[nc:, : nz + 1]
+        if symmetric:
+            sol = -_spd_solve(H, rhs)
+        else:
+            sol = -jnp.linalg.solve(H, rhs)  # [K, k]: v = K z + k
+        Pp_new = S[:nc, : nz + 1] + _mm(S[:nc, nz + 1 :], sol)
+        if symmetric:
+            Pp_new = Pp_new.at[:, :nz].set(0.5 * (Pp_new[:, :nz] + Pp_new[:, :nz].T))
+        return Pp_new, sol
 
-    x0 = jnp.asarray(x_tk, dtype)
-    carry0 = (x0, jnp.zeros(m, dtype), jnp.asarray(xf0, dtype).reshape(nf))
-    xs = (hm.A, hm.B, hm.Cpa, hm.Epa, hm.C, hm.E, hm.dx, hm.dp, hm.d, K, k, dl, hd)
-    _, (dU, ep, y, f) = jax.lax.scan(forward, carry0, xs)
+    _, Kk = jax.lax.scan(
+        backward, jnp.zeros((nc, nz + 1), dtype), (Xi, Q, Gam), reverse=True
+    )  # (N+1, m, nz+1)
+    # closed loop zt(i+1) = (Xi_z + Xi_v [K, k]) zt(i): one product per step
+    Acl = Xi[:, :, : nz + 1] + Xi[:, :, nz + 1 :] @ Kk
+
+    def forward(zt, Acl_i):
+        return Acl_i @ zt, zt
+
+    zt0 = jnp.concatenate(
+        [jnp.asarray(x_tk, dtype), jnp.zeros(nw, dtype), jnp.asarray(xf0, dtype).reshape(nf)]
+        + [jnp.ones(1, dtype)]
+    )
+    _, zt = jax.lax.scan(forward, zt0, Acl)  # (N+1, nz+1) before each step
+    v = jnp.einsum("imk,ik->im", Kk, zt)
+    ztv = jnp.concatenate([zt, v], axis=1)
+    dU = dl[:, None] * v + (hd[:, None] * zt[:, n : n + nw] if nw else 0.0)
+    ep = jnp.einsum("irk,ik->ir", W, ztv)
+    x = zt[:, :n]
+    y = jnp.einsum("irn,in->ir", hm.C, x) + jnp.einsum("irm,im->ir", hm.E, dU) + hm.d
+    f = dU @ Fc.F0.T + (zt[:, nc:nz] @ Fc.Cf.T if nf else 0.0)
     V = dU[np.asarray(plan.steps, dtype=int)].reshape(-1)
     res = special_form_residual(hm, ep, f, V, lam, plan)
     return RiccatiSolution(V, dU, ep, y, res)
@@ -287,22 +342,18 @@ def special_form_residual(hm: HorizonMatrices, ep, f, V, lam, plan: MovePlan):
     Returns:
       the Euclidean norm of ``T_u'(Y_P' ep + f) + Λ² V`` (an adjoint pass for ``Y_P' ep``).
     """
+    c = jnp.einsum("irn,ir->in", hm.Cpa, ep)
 
     def body(lam_next, inp):
-        A, B, Cpa, Epa, e = inp
-        g = Epa.T @ e + B.T @ lam_next
-        return Cpa.T @ e + A.T @ lam_next, g
+        A_i, c_i = inp
+        return c_i + A_i.T @ lam_next, lam_next
 
     n = hm.A.shape[1]
-    _, g = jax.lax.scan(
-        body, jnp.zeros(n, ep.dtype), (hm.A, hm.B, hm.Cpa, hm.Epa, ep), reverse=True
-    )
-    g = g + f
+    _, lam_next = jax.lax.scan(body, jnp.zeros(n, ep.dtype), (hm.A, c), reverse=True)
+    g = jnp.einsum("irm,ir->im", hm.Epa, ep) + jnp.einsum("inm,in->im", hm.B, lam_next) + f
     m = plan.m
-    T = _small_T(plan)  # (N+1, nv) 0/1
-    r = jnp.asarray(T.T, g.dtype) @ g + jnp.asarray(lam, g.dtype).reshape(-1, m) ** 2 * V.reshape(
-        -1, m
-    )
+    T = jnp.asarray(_small_T(plan), g.dtype)  # (N+1, nv) 0/1
+    r = T.T @ g + jnp.asarray(lam, g.dtype).reshape(-1, m) ** 2 * V.reshape(-1, m)
     return jnp.linalg.norm(r.reshape(-1))
 
 
