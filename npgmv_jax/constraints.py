@@ -31,9 +31,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from npgmv_jax.qp import SOLVED, QPInfo, row_violation, solve_qp
+from npgmv_jax.qp import INFEASIBLE, SOLVED, QPInfo, row_violation, solve_qp, solve_qp_lanes
 
 HARD_BLOCKS = ("u", "du", "v")
+RELAXED = 3  # status: the hard rows were infeasible (lo > hi) and were relaxed, then solved
 
 
 class Limits(NamedTuple):
@@ -418,6 +419,8 @@ def solve_constrained(
     objective: str = "signal",
     iters: int = 30,
     tol: float | None = None,
+    compact: float | int | None = None,
+    relaxed=None,
 ) -> tuple[jax.Array, ConstrainedInfo]:
     """Constrained NPGMV moves: ``min ||M V + b||^2 (+ slack penalties)`` s.t. the rows.
 
@@ -432,6 +435,13 @@ def solve_constrained(
         ``1/2 V'MV + b'V`` for a symmetric positive definite ``M`` (the GPC cost itself, whose
         constrained minimiser differs from the signal's when limits are active).
       iters, tol: QP iteration budget and tolerance (``solve_qp``).
+      compact: static QP capacity under ``jax.vmap`` (``qp.solve_qp_lanes``): None solves the QP
+        on every lane of a batch (the ``lax.cond`` that skips it becomes a select); an int
+        ``C >= 1`` or a float fraction of the batch runs it only on the lanes whose
+        unconstrained solution breaks a row, ``C`` lanes at a time (more passes when more lanes
+        need it). Same results per lane either way; no effect without ``vmap``.
+      relaxed: optional () bool from :func:`constraint_rows_relaxed` (rows were infeasible and
+        relaxed): the status is then ``RELAXED`` (3) unless the QP failed (2).
 
     Returns:
       ``V`` (nV,) and ``ConstrainedInfo``. Differentiable in M, b and the row data.
@@ -474,9 +484,18 @@ def solve_constrained(
     def constrained(_):
         return solve_qp(Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters, tol=tol)
 
-    # lax.cond skips the QP when the special-form solution is feasible (under vmap both run and
-    # the result is selected per sample).
-    x, qinfo = jax.lax.cond(feasible, unconstrained, constrained, None)
+    if compact is None:
+        # lax.cond skips the QP when the special-form solution is feasible (under vmap both run
+        # and the result is selected per sample).
+        x, qinfo = jax.lax.cond(feasible, unconstrained, constrained, None)
+    else:  # under vmap: the QP on the infeasible lanes only, gathered
+        x, qinfo = solve_qp_lanes(
+            ~feasible, x_unc, Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters, tol=tol,
+            capacity=compact,
+        )  # fmt: skip
+    status = qinfo.status
+    if relaxed is not None:
+        status = jnp.where(jnp.asarray(relaxed) & (status != INFEASIBLE), RELAXED, status)
     V = x[:nV]
     eps = x[nV:]
     hard_viol = row_violation(G, lo, hi, V)
@@ -488,7 +507,7 @@ def solve_constrained(
     if soft is not None:
         J = J + soft.slack_l2 * jnp.sum(eps**2) + soft.slack_l1 * jnp.sum(eps)
     info = ConstrainedInfo(
-        status=qinfo.status,
+        status=status.astype(jnp.int32),
         iterations=qinfo.iterations,
         max_violation=hard_viol,
         soft_violation=soft_viol,

@@ -27,6 +27,8 @@ spent), 2 (infeasible bounds ``lo > hi``, stalled primal residual, or non-finite
 
 from __future__ import annotations
 
+import functools
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -315,19 +317,16 @@ def active_set(G, lo, hi, x, y):
     return act_lo, act_hi
 
 
-@_solve.defjvp
-def _solve_jvp(iters, tol, warm_x, warm_y, primals, tangents):
-    H, g, G, lo, hi, xw, yw = primals
-    dH, dg, dG, dlo, dhi, _, _ = tangents
-    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
-    n, mc = g.shape[0], lo.shape[0]
+def _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi):
+    """Tangent ``(dx, dy)`` of a QP solution ``(x, y)`` by the KKT system at its active set."""
+    n, mc = x.shape[0], lo.shape[0]
     act_lo, act_hi = active_set(G, lo, hi, x, y)
     act = act_lo | act_hi
     dH = 0.5 * (dH + dH.T)
     db = jnp.where(act_hi, dhi, jnp.where(act_lo, dlo, 0.0))
     r1 = -(dH @ x + dg + dG.T @ y)
     r2 = jnp.where(act, db - dG @ x, 0.0)
-    eps = jnp.finfo(g.dtype).eps
+    eps = jnp.finfo(x.dtype).eps
     K = jnp.block(
         [
             [H, G.T],
@@ -335,8 +334,181 @@ def _solve_jvp(iters, tol, warm_x, warm_y, primals, tangents):
         ]
     )
     sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
-    dx, dy = sol[:n], sol[n : n + mc]
+    return sol[:n], sol[n : n + mc]
+
+
+@_solve.defjvp
+def _solve_jvp(iters, tol, warm_x, warm_y, primals, tangents):
+    H, g, G, lo, hi, xw, yw = primals
+    dH, dg, dG, dlo, dhi, _, _ = tangents
+    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+    dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
     return (x, y, stats), (dx, dy, jnp.zeros_like(stats))
+
+
+# ------------------------------------------------------------------------------------------------
+# The QP only on the lanes that need it (compaction under vmap).
+
+
+def solve_qp_lanes(
+    active,
+    x_default,
+    H,
+    g,
+    G,
+    lo,
+    hi,
+    x_warm=None,
+    y_warm=None,
+    *,
+    iters: int = 30,
+    tol: float | None = None,
+    capacity: float | int | None = None,
+) -> tuple[jax.Array, QPInfo]:
+    """``solve_qp`` where ``active``, ``x_default`` (no iterations, zero multipliers) elsewhere.
+
+    For one sample this is a ``lax.cond``. Under ``jax.vmap`` a ``lax.cond`` becomes a select of
+    both branches (every lane pays for the QP); here, with ``capacity`` given, the batched rule
+    (``jax.custom_batching.custom_vmap``) gathers the active lanes into a sub-batch of ``C`` lanes
+    (``capacity`` lanes if an int, ``ceil(capacity * batch)`` if a float in (0, 1]), solves it,
+    scatters the results back, and repeats for the next ``C`` active lanes until none is left (a
+    ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). Unused
+    slots of the last pass repeat one of its lanes (no extra iterations) and are dropped at the
+    scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
+
+    Per lane the result equals the unbatched one (the interior-point iterates of a lane do not
+    depend on the other lanes; a converged lane is frozen).
+
+    Derivatives: a ``custom_jvp`` outside the batching rule gives active lanes the implicit KKT
+    derivative of ``solve_qp`` and inactive lanes the derivative of ``x_default``; forward and
+    reverse mode both work (the tangent is computed on every lane, one linear solve each).
+
+    Args:
+      active: () bool, whether to solve.
+      x_default: (n,) returned where inactive (e.g. the unconstrained minimiser).
+      H, g, G, lo, hi, x_warm, y_warm, iters, tol: as :func:`solve_qp`.
+      capacity: static; None, an int >= 1 or a float in (0, 1].
+
+    Returns:
+      ``x`` (n,) and ``QPInfo`` (``iterations`` 0 and ``y`` zeros where inactive).
+    """
+    H = jnp.asarray(H)
+    dtype = jnp.result_type(H, g, G, lo, hi, x_default)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    H, g, G, lo, hi, x_default = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi, x_default))
+    n, mc = g.shape[0], lo.shape[0]
+    if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
+        raise ValueError(
+            f"solve_qp_lanes: expected H (n, n), g (n,), G (mc, n), lo (mc,), hi (mc,), "
+            f"x_default (n,); got H {H.shape}, g {g.shape}, G {G.shape}, lo {lo.shape}, "
+            f"hi {hi.shape}, x_default {x_default.shape}"
+        )
+    if capacity is not None:
+        ok_int = isinstance(capacity, int) and not isinstance(capacity, bool) and capacity >= 1
+        ok_frac = isinstance(capacity, float) and 0.0 < capacity <= 1.0
+        if not (ok_int or ok_frac):
+            raise ValueError(
+                f"capacity: expected None, an int >= 1 or a float in (0, 1], got {capacity!r}"
+            )
+    tol = default_tol(dtype) if tol is None else float(tol)
+    warm_x, warm_y = x_warm is not None, y_warm is not None
+    xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
+    yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
+    H = 0.5 * (H + H.T)
+    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity)
+    x, y, stats = fn(jnp.asarray(active, bool), x_default, H, g, G, lo, hi, xw, yw)
+    info = QPInfo(
+        status=stats[0].astype(jnp.int32),
+        iterations=stats[1].astype(jnp.int32),
+        primal_residual=stats[2],
+        dual_residual=stats[3],
+        objective=0.5 * x @ (H @ x) + g @ x,
+        y=y,
+    )
+    return x, info
+
+
+def _capacity_lanes(capacity, batch: int) -> int:
+    if capacity is None:
+        return batch
+    if isinstance(capacity, float):
+        return max(1, min(batch, math.ceil(capacity * batch)))
+    return max(1, min(batch, capacity))
+
+
+@functools.cache
+def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity):
+    """The custom_jvp(custom_vmap(...)) solver for one set of static options."""
+
+    def ipm(H, g, G, lo, hi, xw, yw):
+        return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+
+    @jax.custom_batching.custom_vmap
+    def lanes(active, x_default, H, g, G, lo, hi, xw, yw):
+        def solve(_):
+            return ipm(H, g, G, lo, hi, xw, yw)
+
+        def skip(_):  # stats [SOLVED = 0, 0 iterations, 0, 0]
+            return x_default, jnp.zeros(lo.shape, x_default.dtype), jnp.zeros(4, x_default.dtype)
+
+        return jax.lax.cond(active, solve, skip, None)
+
+    @lanes.def_vmap
+    def lanes_rule(axis_size, in_batched, *args):
+        B = axis_size
+        args = [
+            a if b else jnp.broadcast_to(a, (B,) + a.shape)
+            for a, b in zip(args, in_batched, strict=True)
+        ]
+        active, x_default, H, g, G, lo, hi, xw, yw = args
+        C = _capacity_lanes(capacity, B)
+        mc = lo.shape[1]
+        y0 = jnp.zeros((B, mc), x_default.dtype)
+        st0 = jnp.zeros((B, 4), x_default.dtype)  # SOLVED, 0 iterations, 0 residuals
+        if C >= B:
+            x, y, st = jax.vmap(ipm)(H, g, G, lo, hi, xw, yw)
+            a = active[:, None]
+            out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
+            return out, (True, True, True)
+        rank = jnp.cumsum(active.astype(jnp.int32)) - 1
+        count = jnp.sum(active.astype(jnp.int32))
+        data = (H, g, G, lo, hi, xw, yw)
+
+        def one_pass(carry):
+            p, x_out, y_out, st_out = carry
+            sel = active & (rank >= p * C) & (rank < (p + 1) * C)
+            idx = jnp.nonzero(sel, size=C, fill_value=B)[0]
+            gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
+            sub = [a[gidx] for a in data]
+            xs, ys, sts = jax.vmap(ipm)(*sub)
+            x_out = x_out.at[idx].set(xs, mode="drop")
+            y_out = y_out.at[idx].set(ys, mode="drop")
+            st_out = st_out.at[idx].set(sts, mode="drop")
+            return p + 1, x_out, y_out, st_out
+
+        def more(carry):
+            return carry[0] * C < count
+
+        carry = (jnp.zeros((), jnp.int32), x_default, y0, st0)
+        _, x, y, st = jax.lax.while_loop(more, one_pass, carry)
+        return (x, y, st), (True, True, True)
+
+    @jax.custom_jvp
+    def solver(active, x_default, H, g, G, lo, hi, xw, yw):
+        return lanes(active, x_default, H, g, G, lo, hi, xw, yw)
+
+    @solver.defjvp
+    def solver_jvp(primals, tangents):
+        active, x_default, H, g, G, lo, hi, xw, yw = primals
+        _, dxd, dH, dg, dG, dlo, dhi, _, _ = tangents
+        x, y, st = lanes(*primals)
+        dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
+        dx = jnp.where(active, dx, dxd)
+        dy = jnp.where(active, dy, 0.0)
+        return (x, y, st), (dx, dy, jnp.zeros_like(st))
+
+    return solver
 
 
 # ------------------------------------------------------------------------------------------------
