@@ -303,6 +303,43 @@ def constraint_rows(
       each per sample with the channel minor, (N+1) m + (N+1) m + nV rows), and ``SoftRows`` for
       the output limits ((N+1) r rows, sample-major; ``None`` without ``y_free``/``Gy``).
     """
+    hard, soft, _ = _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, relax=False)
+    return hard, soft
+
+
+def constraint_rows_relaxed(
+    limits: Limits,
+    T_u,
+    beta: int,
+    u_prev,
+    m: int,
+    y_free=None,
+    Gy=None,
+    *,
+    blocks: Sequence[str] = HARD_BLOCKS,
+) -> tuple[Rows, SoftRows | None, jax.Array]:
+    """``constraint_rows`` with infeasible merged rows relaxed to the nearest feasible box.
+
+    A merged row (deduplicated, concrete ``T_u``) whose intersected bounds are empty,
+    ``lo > hi``, arises when ``u(t-1)`` lies outside the amplitude box by more than one rate
+    step: the first sample's amplitude row ``u_min <= u(t-1) + v_0 <= u_max`` and its rate row
+    ``du_min <= v_0 <= du_max`` cannot both hold. Policy (amplitude first, as an actuator that
+    clips the amplitude after the rate): such a row becomes the equality at the point of its
+    amplitude interval nearest to the other limits' interval (the rate or move limit is moved just
+    far enough: the plan returns to the box boundary at once); a row without an amplitude limit
+    becomes the equality at the midpoint of ``hi .. lo``. With the profiles of
+    ``profiles.connection_matrix`` every infeasibility of the hard rows is of this kind, so the
+    relaxed rows are feasible. Rows are returned unchanged where feasible. (Without dedupe or with
+    a traced ``T_u`` rows are not merged and nothing is relaxed; the QP then reports status 2.)
+
+    Returns:
+      ``(hard, soft, relaxed)``: as ``constraint_rows``, and ``relaxed`` a () bool, True when a
+      row was relaxed (pass it to ``solve_constrained(relaxed=...)``: status ``RELAXED``).
+    """
+    return _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, True, relax=True)
+
+
+def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax):
     T_np = _static(T_u)
     nV = (T_np if T_np is not None else T_u).shape[1]
     if nV % m:
@@ -331,6 +368,7 @@ def constraint_rows(
         As.append(A)
         los.append(lo - off)
         his.append(hi - off)
+    relaxed = jnp.zeros((), bool)
     if not As:
         hard = Rows(jnp.zeros((0, nV), dtype), jnp.zeros(0, dtype), jnp.zeros(0, dtype))
     elif dedupe and all(isinstance(A, np.ndarray) for A in As):
@@ -339,8 +377,28 @@ def constraint_rows(
         lo_all, hi_all = jnp.concatenate(los), jnp.concatenate(his)
         used = group >= 0
         nu = keep.shape[0]
-        lo_u = jnp.full(nu, -jnp.inf, dtype).at[group[used]].max(lo_all[used])
-        hi_u = jnp.full(nu, jnp.inf, dtype).at[group[used]].min(hi_all[used])
+
+        def merged(sel):
+            lo_g = jnp.full(nu, -jnp.inf, dtype).at[group[sel]].max(lo_all[sel])
+            hi_g = jnp.full(nu, jnp.inf, dtype).at[group[sel]].min(hi_all[sel])
+            return lo_g, hi_g
+
+        lo_u, hi_u = merged(used)
+        if relax:
+            block_of = np.concatenate([np.full(A.shape[0], i) for i, A in enumerate(As)])
+            names = [b for b in HARD_BLOCKS if b in blocks]
+            is_amp = used & (block_of == (names.index("u") if "u" in names else -1))
+            lo_a, hi_a = merged(is_amp)
+            lo_r, hi_r = merged(used & ~is_amp)
+            has_amp = np.zeros(nu, bool)
+            has_amp[group[is_amp]] = True
+            bad = lo_u > hi_u
+            amp_ok = jnp.asarray(has_amp) & (lo_a <= hi_a)
+            point = jnp.where(
+                amp_ok, jnp.where(hi_r < lo_a, lo_a, hi_a), 0.5 * (lo_u + hi_u)
+            )  # amplitude kept; the others moved
+            lo_u, hi_u = jnp.where(bad, point, lo_u), jnp.where(bad, point, hi_u)
+            relaxed = jnp.any(bad)
         hard = Rows(jnp.asarray(A_all[keep], dtype), lo_u, hi_u)
     else:
         hard = Rows(
@@ -369,7 +427,59 @@ def constraint_rows(
             jnp.asarray(limits.slack_l2, dtype),
             jnp.asarray(limits.slack_l1, dtype),
         )
-    return hard, soft
+    return hard, soft, relaxed
+
+
+def multiplier_shift(
+    T_u, beta: int, m: int, *, blocks: Sequence[str] = HARD_BLOCKS, r_soft: int = 0
+) -> np.ndarray:
+    """Index map for warm-starting the QP multipliers one step later (receding horizon).
+
+    The QP of step t+1 has the rows of step t, one sample later: the row of block ``b``, sample
+    (or move) ``i`` and channel ``c`` at t+1 constrains what the row ``(b, i + 1, c)`` did at t
+    (the last one repeats, as the shifted plan does). Warm start with
+    ``y_warm = jnp.where(idx >= 0, qp_y[jnp.maximum(idx, 0)], 0.0)``.
+
+    Args:
+      T_u: concrete connection matrix (the rows are deduplicated as in ``constraint_rows``).
+      beta, m, blocks: as ``constraint_rows``.
+      r_soft: controlled outputs with soft rows (0: no soft rows; else ``r``, the QP then has
+        ``3 (N+1) r`` more multipliers: lower side, upper side, slack sign).
+
+    Returns:
+      (mc + 3 ms,) int array: for each multiplier of step t+1, the index of the multiplier of
+      step t it starts from, -1 for none (start at zero).
+    """
+    T_np = _static(T_u)
+    if T_np is None:
+        raise ValueError("T_u: expected a concrete array (multiplier_shift is static)")
+    Su, _, Sdu, _ = sequences(T_np, beta, np.zeros(m), m)
+    nU, nV = Su.shape
+    n1 = nU // m
+    As, keys = [], []
+    for blk in HARD_BLOCKS:
+        if blk not in blocks:
+            continue
+        A = {"u": Su, "du": Sdu, "v": np.eye(nV)}[blk]
+        As.append(np.asarray(A))
+        keys += [(blk, i // m, i % m) for i in range(A.shape[0])]
+    idx_hard = np.zeros(0, dtype=int)
+    if As:
+        keep, group = _row_groups(np.concatenate(As))
+        where = {k: g for k, g in zip(keys, group, strict=True)}
+        last = {blk: max(i for b2, i, _ in keys if b2 == blk) for blk, _, _ in keys}
+        idx_hard = np.full(keep.shape[0], -1)
+        for k, r in enumerate(keep):
+            blk, i, c = keys[r]
+            idx_hard[k] = where[(blk, min(i + 1, last[blk]), c)]
+    ms = n1 * r_soft
+    mc = idx_hard.shape[0]
+    parts = [idx_hard]
+    if ms:
+        soft = np.arange(ms).reshape(n1, r_soft)
+        soft = np.concatenate([soft[1:], soft[-1:]]).reshape(-1)
+        parts += [mc + p * ms + soft for p in range(3)]
+    return np.concatenate(parts).astype(int)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -25,27 +25,33 @@ T_U = connection_matrix(PROFILE, M_IN, incremental=True)
 LIM = make_limits(M_IN, R_OUT, u_min=-0.6, u_max=0.6, du_min=-0.3, du_max=0.3, y_max=2.0)
 
 
+def _step(compact, M, b, u_prev, y_free, Gy, V_w):
+    hard, soft = constraint_rows(LIM, T_U, BETA, u_prev, M_IN, y_free, Gy)
+    return solve_constrained(M, b, *hard, (V_w, None), soft=soft, compact=compact)
+
+
 @functools.cache
 def batched_step(compact):
-    def step(M, b, u_prev, y_free, Gy, V_w):
-        hard, soft = constraint_rows(LIM, T_U, BETA, u_prev, M_IN, y_free, Gy)
-        return solve_constrained(M, b, *hard, (V_w, None), soft=soft, compact=compact)
+    return jax.jit(jax.vmap(functools.partial(_step, compact)))
 
-    return jax.jit(jax.vmap(step))
+
+unbatched_step = jax.jit(functools.partial(_step, 0.25))  # compact: no effect without vmap
 
 
 def _batch(n=64, seed=12, scale_hi=2.0):
     rng = np.random.default_rng(seed)
     probs = []
     for i in range(n):
-        _, M, b, Y, y_free = npgmv_problem(rng, M_IN, R_OUT, BETA, scale=0.2 + scale_hi * (i % 7) / 7)
+        _, M, b, Y, y_free = npgmv_problem(
+            rng, M_IN, R_OUT, BETA, scale=0.2 + scale_hi * (i % 7) / 7
+        )
         probs.append((M, b, 0.1 * rng.standard_normal(M_IN), y_free, Y))
     M, b, u_prev, y_free, Y = (jnp.asarray(np.stack(a)) for a in zip(*probs, strict=True))
     V_w = jnp.asarray(0.1 * rng.standard_normal(b.shape))
     return M, b, u_prev, y_free, Y, V_w
 
 
-@pytest.mark.parametrize("compact", [0.25, 4, 1.0])
+@pytest.mark.parametrize("compact", [0.25, 4])
 def test_compacted_equals_uncompacted_per_lane(compact):
     """Moves to 1e-12, statuses and iteration counts equal per lane; the batch has
     more active lanes than a capacity of 16 (0.25 x 64) or 4 (overflow: several passes)."""
@@ -65,16 +71,15 @@ def test_compacted_equals_uncompacted_per_lane(compact):
     # and equal to the unbatched solve of lane 5 and of an unconstrained lane
     unc = int(np.flatnonzero(np.asarray(i0.unconstrained))[0])
     for lane in (5, unc):
-        one = [a[lane] for a in args]
-        hard, soft = constraint_rows(LIM, T_U, BETA, one[2], M_IN, one[3], one[4])
-        V, _ = solve_constrained(one[0], one[1], *hard, (one[5], None), soft=soft)
+        V, _ = unbatched_step(*(a[lane] for a in args))
         np.testing.assert_allclose(np.asarray(V1[lane]), np.asarray(V), rtol=0, atol=1e-10)
 
 
 def test_no_active_lane_and_all_active_lanes():
-    """No lane active (wide limits): zero passes, the unconstrained solutions exactly. Every lane
-    active: the compacted solve = the uncompacted one (1e-12)."""
-    args = _batch(n=16, seed=3, scale_hi=0.0)
+    """No lane active (small errors): zero passes, the unconstrained solutions exactly. Every
+    lane active: the compacted solve = the uncompacted one (1e-12). Capacity = the batch: the
+    plain batched path, equal too."""
+    args = _batch(seed=3, scale_hi=0.0)
     M, b = np.asarray(args[0]), np.asarray(args[1])
     V0, i0 = batched_step(0.25)(args[0], args[1] * 1e-3, *args[2:])
     assert bool(np.all(np.asarray(i0.unconstrained)))
@@ -85,6 +90,9 @@ def test_no_active_lane_and_all_active_lanes():
     V2, i2 = batched_step(None)(*big)
     assert not bool(np.any(np.asarray(i1.unconstrained)))
     np.testing.assert_allclose(np.asarray(V1), np.asarray(V2), rtol=0, atol=1e-12)
+    V3, _ = batched_step(1.0)(*args)
+    V4, _ = batched_step(None)(*args)
+    np.testing.assert_allclose(np.asarray(V3), np.asarray(V4), rtol=0, atol=1e-12)
 
 
 def test_solve_qp_lanes_matches_solve_qp():
