@@ -22,6 +22,12 @@ back to back for about 20 ms; median over repeats):
   where the rate limit binds. Under ``vmap`` the ``lax.cond`` that skips the QP when the
   special-form solution is feasible becomes a select of both branches, and the QP's
   ``lax.while_loop`` runs until the slowest lane has converged: every lane pays for the QP.
+- the constrained step with the QP only on the lanes that need it (``solve_constrained(...,
+  compact=COMPACT)``, ``qp.solve_qp_lanes``: the lanes whose special-form solution breaks a row
+  are gathered into a sub-batch of ``ceil(COMPACT * B)`` lanes, more passes if more need it),
+  for B > 1, checked equal to the uncompacted constrained step (``COMPACT_TOL``). Until the
+  controller takes the option, the benchmark passes it by wrapping ``solve_constrained`` where
+  the controller module looks it up (:func:`compact_qp`) while that case is traced.
 - ``jax.jit(ctrl.step)`` without ``vmap`` on one state (latency): the constrained step on a
   state where the limit binds and on one where it does not (there the ``lax.cond`` skips the QP),
   and the unconstrained step.
@@ -43,6 +49,8 @@ Outputs in ``out`` (default ``bench_out/``): ``bench_constrained.json`` and
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
 import os
 import platform
@@ -60,7 +68,36 @@ SEEDS = 2  # noise seeds of the recorded closed loops (pool = SEEDS x steps stat
 FULL = dict(repeats=15, latency_calls=200)
 QUICK = dict(repeats=5, latency_calls=50)
 EQ_TOL = 1e-10  # constrained == unconstrained where no limit is active [N m]
+COMPACT = 0.25  # QP capacity as a fraction of the batch (the compacted case)
+COMPACT_TOL = 1e-8  # compacted == uncompacted constrained control [N m]
 VIOL_TOL = 1e-8  # hard-row violation accepted at a QP solution [N m]
+
+
+@contextlib.contextmanager
+def compact_qp(capacity):
+    """While active, the controller modules call ``solve_constrained(..., compact=capacity)``.
+
+    Patches the name ``solve_constrained`` in every loaded ``npgmv_jax.control*`` module that
+    imported it (trace-time only: compile inside the block). Yields the patched module names
+    (empty: nothing to patch, the case is skipped).
+    """
+    import sys
+
+    from npgmv_jax import constraints
+
+    orig = constraints.solve_constrained
+    mods = [
+        mod
+        for name, mod in list(sys.modules.items())
+        if name.startswith("npgmv_jax.control") and getattr(mod, "solve_constrained", None) is orig
+    ]
+    for mod in mods:
+        mod.solve_constrained = functools.partial(orig, compact=capacity)
+    try:
+        yield [mod.__name__ for mod in mods]
+    finally:
+        for mod in mods:
+            mod.solve_constrained = orig
 
 
 def _compile(fn, *args):
@@ -298,12 +335,35 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         (uc, _, dc), (uu, _, _) = meta[(B, "constrained")][1], meta[(B, "unconstrained")][1]
         st = _problem_stats(uc, uu, dc, args[0].u_prev, du_max)
         _check(st, f"batch {B}", du_max)
+        names = ["constrained", "unconstrained"]
+        compact_diff = None
+        if B > 1:
+            with compact_qp(COMPACT) as patched:
+                if patched:
+                    note(f"compile B={B} constrained_compact")
+                    comp, t_c = _compile(vstep(c_con), p_con, *args)
+            if patched:
+                out = jax.block_until_ready(comp(p_con, *args))
+                cases[(B, "constrained_compact")] = (comp, (p_con, *args))
+                meta[(B, "constrained_compact")] = (t_c, out)
+                names.append("constrained_compact")
+                compact_diff = float(np.max(np.abs(np.asarray(out[0]) - np.asarray(uc))))
+                same_status = bool(
+                    np.array_equal(np.asarray(out[2].qp_status), np.asarray(dc.qp_status))
+                )
+                if not (compact_diff <= COMPACT_TOL and same_status):
+                    raise RuntimeError(
+                        f"bench_constrained (batch {B}): compacted QP != uncompacted: max |du| "
+                        f"{compact_diff:.2e} (tol {COMPACT_TOL}), same statuses {same_status}"
+                    )
         rows.append(
             {
                 "batch": B,
                 "vmapped": True,
                 "problems": st,
-                "compile_s": {n: meta[(B, n)][0] for n in ("constrained", "unconstrained")},
+                "compile_s": {n: meta[(B, n)][0] for n in names},
+                "compact_capacity": COMPACT if "constrained_compact" in names else None,
+                "compact_max_abs_u_diff": compact_diff,
             }
         )
 
@@ -323,7 +383,7 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
     timed = _timed_side_by_side(cases, plan["repeats"])
     for r in rows:
         B = r["batch"]
-        for n in ("constrained", "unconstrained"):
+        for n in r["compile_s"]:
             med, best = timed[(B, n)]
             r[n] = {
                 "median_s": med,
@@ -334,6 +394,13 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         r["ratio_unconstrained_over_constrained"] = (
             r["unconstrained"]["steps_per_s"] / r["constrained"]["steps_per_s"]
         )
+        if "constrained_compact" in r:  # cost of a constrained step / an unconstrained one
+            r["cost_ratio_compact"] = (
+                r["unconstrained"]["steps_per_s"] / r["constrained_compact"]["steps_per_s"]
+            )
+            r["cost_ratio_compact_best"] = (
+                r["constrained_compact"]["min_s"] / r["unconstrained"]["min_s"]
+            )
     lat_timed = _timed_side_by_side(
         {k: v[:2] for k, v in lat_cases.items()}, plan["latency_calls"], min_s=0.0
     )
@@ -362,6 +429,7 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
             "qp_options": dict(config.controllers["npgmv_constrained"].qp),
         },
         "dtype": "float64",
+        "compact": COMPACT,
         "pool": {"seeds": SEEDS, "steps": steps, "size": P, "record_s": rec_s, **pool_stats},
         "batched": rows,
         "unbatched": latency,
@@ -401,9 +469,11 @@ def render_markdown(res: dict, level: int = 1) -> str:
         f"{res['machine']['cpu_count']} CPUs, load {res['machine']['loadavg'][0]:.1f}.",
         "",
         "| batch | constrained steps/s | unconstrained steps/s | unconstrained / constrained "
+        f"| constrained, QP compacted ({res.get('compact', COMPACT):g} of the batch) steps/s "
+        "| cost ratio compacted / unconstrained "
         "| QP needed | unconstrained first move > limit | QP iters mean / max | QP status "
         "| compile s (con / unc) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["batched"]:
         p = r["problems"]
@@ -411,7 +481,13 @@ def render_markdown(res: dict, level: int = 1) -> str:
         md.append(
             f"| {r['batch']} | {_f(r['constrained']['steps_per_s'])} | "
             f"{_f(r['unconstrained']['steps_per_s'])} | "
-            f"{r['ratio_unconstrained_over_constrained']:.1f} | {p['qp_needed']} / "
+            f"{r['ratio_unconstrained_over_constrained']:.1f} | "
+            + (
+                f"{_f(r['constrained_compact']['steps_per_s'])} | {r['cost_ratio_compact']:.2f} | "
+                if "constrained_compact" in r
+                else "– | – | "
+            )
+            + f"{p['qp_needed']} / "
             f"{p['problems']} ({100 * p['qp_needed_share']:.0f}%) | "
             f"{p['unconstrained_first_move_breaks_limit']} | "
             f"{p['qp_iterations_mean_active']:.1f} / {p['qp_iterations_max']} | {stat} | "

@@ -247,3 +247,24 @@ def dense_prediction(hm: HorizonMatrices, x_tk) -> Prediction:
     xs = (idx, hm.A, hm.B, hm.Cpa, hm.Epa, hm.C, hm.E, hm.dx, hm.dp, hm.d)
     _, (Dt, YP, y_free, Gy) = jax.lax.scan(body, Z0, xs)
     return Prediction(Dt, YP.reshape(N1 * re, nV), y_free, Gy.reshape(N1 * r, nV), hm.x_bar)
+
+
+def horizon_outputs(hm: HorizonMatrices, x_tk, du0):
+    """Predicted ``ep`` and ``y`` for the inputs ``du0`` by one forward pass, without ``Y_P``.
+
+    Args:
+      hm: per-step matrices (:func:`predict_matrices`).
+      x_tk: (n,) ``xhat(t+k|t)``.
+      du0: (N+1, m) ``ΔU0``.
+
+    Returns:
+      ``ep`` (N+1, re) ``= Dt + Y_P ΔU0`` and ``y`` (N+1, r) ``= y_free + Gy ΔU0``.
+    """
+
+    def body(x, inp):
+        A, B, Cpa, Epa, C, E, dx, dp, d, u = inp
+        return A @ x + B @ u + dx, (Cpa @ x + Epa @ u + dp, C @ x + E @ u + d)
+
+    xs = (hm.A, hm.B, hm.Cpa, hm.Epa, hm.C, hm.E, hm.dx, hm.dp, hm.d, du0)
+    _, (ep, y) = jax.lax.scan(body, x_tk, xs)
+    return ep, y

@@ -22,8 +22,9 @@ controller's ``xf(t)``: that is ``f_free``). With a static symmetric positive se
 an LQ problem with cross terms solved by the classical Riccati recursion; in general (``F0`` not
 symmetric, or ``F1`` dynamics) the same backward sweep ``λ_i = P_i z_i + p_i`` applies with a
 non-symmetric ``P_i`` and an LU solve of each ``m x m`` stage matrix (block elimination of the
-system in backward order, without pivoting across stages: it needs the trailing blocks
-nonsingular, which holds whenever ``Λ² + F0`` is positive definite).
+system in backward order, without pivoting across stages: it needs every stage matrix
+nonsingular, guaranteed in the symmetric case with ``Λ > 0``, and otherwise not guaranteed where
+the dense LU would still succeed; the residual in the diagnostics shows it).
 
 Move blocking (``T_u ≠ I``) is handled by the recursion itself when ``T_u`` comes from a control
 profile (``profiles.connection_matrix``): incremental moves (``beta = 1``) act at the first sample of
@@ -40,16 +41,26 @@ Diagnostics without ``Y_P``: the predicted weighted error and output at the opti
 forward pass, and the residual ``||M V + b||`` from an independent adjoint pass on the original
 per-step data (it does not reuse the sweep's gains, so it measures the solve's error).
 
-How the solver registry calls it: with the per-step matrices from
-:func:`npgmv_jax.predictor.predict_matrices` (instead of ``predict_horizon``),
-:func:`solve_special_riccati` has the inputs and outputs of the dense special-form solve::
+How the solver registry calls it (``npgmv_jax.control.solvers``: every solver is
+``solve(spec, params, state, prob) -> Solution``; ``prob.pred`` is the step's prediction). Two
+entries, both with ``needs_identity_w1=True`` and no constrained form (``qp_objective=None``):
+``"riccati"`` (``symmetric=True``, ``check_params=check_static_psd_fc``: the ``cholesky`` solver's
+case) and ``"riccati_lu"`` (``symmetric=False``: any linear ``Fc``, the ``special`` solver's case).
+The step must give them per-step matrices instead of ``Y_P`` (an entry flag, e.g.
+``predictor="matrices"``: the step calls :func:`npgmv_jax.predictor.predict_matrices` with the
+arguments it passes to ``predict_horizon``) and take the diagnostics from the forward pass
+(:func:`npgmv_jax.predictor.horizon_outputs` at the applied plan, or the solution's ``ep``/``y``)::
 
-    plan = move_plan(T_np, m)                       # at construction; None -> dense solver
-    hm = predict_matrices(model, params, sz, beta, x_tk, du0_bar, sig_h, frozen_du)
-    sol = solve_special_riccati(hm, x_tk, params.lam, params.Fc, state.xf, plan,
-                                symmetric=(solver == "cholesky"))
-    V, dU, dU0, res = sol.V, sol.dU, sol.dU, sol.residual
-    ep_pred, y_pred = sol.ep, sol.y                 # the diagnostics, no Y_P needed
+    def solve_riccati(spec, params, state, prob, symmetric=True):
+        plan = move_plan(spec.T_u, spec.m)   # static (NumPy); None: refuse at construction
+        sol = solve_special_riccati(prob.pred, prob.x_tk, params.lam, params.Fc, state.xf,
+                                    plan, symmetric=symmetric)
+        zero, fzero = jnp.zeros((), jnp.int32), jnp.zeros((), sol.V.dtype)
+        return Solution(sol.V, sol.dU, sol.dU, sol.residual, zero, zero, zero, fzero, fzero)
+
+The factory should refuse ``"riccati*"`` when ``move_plan(T_u, m)`` is None (a ``T_u`` that is not a
+profile's), or fall back to the dense solver; ``"auto"`` may choose it when ``N`` is past the
+crossover measured by ``benchmarks/bench_riccati.py``.
 
 Unconstrained only: the constrained step needs the dense QP data (``M``, ``b``, ``Gy``).
 """

@@ -29,6 +29,7 @@ from npgmv_jax.model import (
 from npgmv_jax.predictor import (
     Signals,
     dense_prediction,
+    horizon_outputs,
     predict_horizon,
     predict_matrices,
     sizes_of,
@@ -156,12 +157,21 @@ def test_riccati_equals_dense_on_time_varying_model(beta, frozen):
 
 @pytest.mark.parametrize("beta", [0, 1])
 def test_dense_prediction_of_matrices_equals_predict_horizon(beta):
-    """``dense_prediction(predict_matrices(...))`` = ``predict_horizon`` (atol 1e-12)."""
+    """``dense_prediction(predict_matrices(...))`` = ``predict_horizon`` and ``horizon_outputs``
+    = ``Dt + Y_P ΔU0``, ``y_free + Gy ΔU0`` (atol 1e-12, time-varying model)."""
     params, sz, sig, x_tk, du0_bar, _, _ = _case(50 + beta, beta, None, "sym", g=0.6)
     pred = predict_horizon(MODEL, params, sz, beta, x_tk, du0_bar, sig, None)
-    pred2 = dense_prediction(predict_matrices(MODEL, params, sz, beta, x_tk, du0_bar, sig), x_tk)
+    hm = predict_matrices(MODEL, params, sz, beta, x_tk, du0_bar, sig)
+    pred2 = dense_prediction(hm, x_tk)
     for a, b in zip(pred, pred2, strict=True):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12)
+    # and the O(N) forward pass gives the predictions at any plan (diagnostics without Y_P)
+    dU0 = jnp.asarray(np.random.default_rng(8).standard_normal(du0_bar.shape))
+    ep, y = horizon_outputs(hm, x_tk, dU0)
+    ep_ref = pred.Dt.reshape(-1) + pred.YP @ dU0.reshape(-1)
+    y_ref = pred.y_free.reshape(-1) + pred.Gy @ dU0.reshape(-1)
+    np.testing.assert_allclose(np.asarray(ep).reshape(-1), np.asarray(ep_ref), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(y).reshape(-1), np.asarray(y_ref), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("blocked", [False, True])
