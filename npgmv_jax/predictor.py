@@ -115,6 +115,20 @@ class Prediction(NamedTuple):
     x_bar: Any  # (N+1, n)          scheduling trajectory x(t+k+i)
 
 
+def horizon_offsets(params, sz: Sizes, sig_h: Signals, dtype):
+    """Deterministic offsets of every horizon step at once: ``dx`` (N+1, n), ``dp`` (N+1, re).
+
+    They depend on the signals and the error weighting only (``aug_offsets`` with ``Bp``, ``Ep`` of
+    ``params.Pc``), not on the scheduling trajectory, so they are computed outside the recursion.
+    """
+    e = jnp.asarray(sig_h.r - sig_h.d, dtype)
+    N1 = e.shape[0]
+    Bp, Ep = (jnp.asarray(a, dtype) for a in (params.Pc.Bp, params.Pc.Ep))
+    z = lambda k: jnp.zeros((N1, k), dtype)  # noqa: E731
+    dx = jnp.concatenate([jnp.asarray(sig_h.d0, dtype), z(sz.nd), e @ Bp.T, z(sz.ni)], axis=1)
+    return dx, e @ Ep.T
+
+
 def predict_horizon(
     model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: Signals, frozen_u0_du=None
 ) -> Prediction:
@@ -206,17 +220,16 @@ def predict_matrices(
     if frozen_u0_du is not None:
         frozen = eval_aug(model, params, sz, beta, x_tk, frozen_u0_du, sig_h.p[0])
 
-    def body(xb, inp):
-        du0, p_t, r_t, d_t, d0_t = inp
-        aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
-        dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
-        xb_next = aug.A @ xb + aug.B @ du0 + dx
-        mats = () if frozen is not None else (aug.A, aug.B, aug.Cpa, aug.Epa, aug.C, aug.E)
-        return xb_next, (mats, dx, dp, xb)
+    dx, dp = horizon_offsets(params, sz, sig_h, x_tk.dtype)
 
-    _, (mats, dx, dp, xbar) = jax.lax.scan(
-        body, x_tk, (du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
-    )
+    def body(xb, inp):
+        du0, p_t, dx_t = inp
+        aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
+        xb_next = aug.A @ xb + aug.B @ du0 + dx_t
+        mats = () if frozen is not None else (aug.A, aug.B, aug.Cpa, aug.Epa, aug.C, aug.E)
+        return xb_next, (mats, xb)
+
+    _, (mats, xbar) = jax.lax.scan(body, x_tk, (du0_bar, sig_h.p, dx))
     if frozen is not None:
         mats = tuple(
             jnp.broadcast_to(a, (N1,) + a.shape)
