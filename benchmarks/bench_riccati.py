@@ -20,7 +20,7 @@ state dependent, so every lane differs), params shared; batch 1 without ``vmap``
 Every case is timed side by side in one process, in two CPU affinity settings switched in place
 (``os.sched_setaffinity`` on every thread of the process: pinned to one core, then the original
 mask): each repeat runs every case once in turn (a short case back to back for about 20 ms);
-median over repeats. The two solutions are checked equal (``CHECK_TOL`` relative) on every case.
+median over repeats, wall and process CPU time. The two solutions are checked equal (``CHECK_TOL`` relative) on every case.
 
     python -m benchmarks.bench_riccati [--out DIR] [--quick] [--horizons 5,10,20]
 
@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-HORIZONS = (5, 10, 15, 20, 30, 40, 60)
+HORIZONS = (5, 10, 20, 30, 40, 60)
 QUICK_HORIZONS = (5, 10, 20, 40)
 BATCHES = (1, 64)
 FULL = dict(repeats=9)
@@ -190,20 +190,26 @@ def _cases(N, B, profile=None):
 
 
 def _timed(cases: dict, repeats: int, min_s: float = 0.02) -> dict:
+    """``{case: (median wall s, median process CPU s)}`` per call, cases in turn each repeat.
+
+    The process CPU time (all threads of this process) is the steadier figure on a machine
+    shared with other processes: time slices lost to them do not count.
+    """
     inner = {}
     for k, (fn, args) in cases.items():
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         inner[k] = max(1, int(min_s / max(time.perf_counter() - t, 1e-6)))
-    times = {k: [] for k in cases}
+    wall, cpu = {k: [] for k in cases}, {k: [] for k in cases}
     for _ in range(repeats):
         for k, (fn, args) in cases.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             for _ in range(inner[k]):
                 out = fn(*args)
             jax.block_until_ready(out)
-            times[k].append((time.perf_counter() - t) / inner[k])
-    return {k: float(np.median(v)) for k, v in times.items()}
+            wall[k].append((time.perf_counter() - t) / inner[k])
+            cpu[k].append((time.process_time() - c) / inner[k])
+    return {k: (float(np.median(wall[k])), float(np.median(cpu[k]))) for k in cases}
 
 
 def run(quick: bool = False, horizons=None, batches=BATCHES, progress=print) -> dict:
@@ -235,22 +241,27 @@ def run(quick: bool = False, horizons=None, batches=BATCHES, progress=print) -> 
         for key in meta:
             group = {name: c for (k, name), c in all_cases.items() if k == key}
             t = _timed(group, reps)
-            for name, sec in t.items():
+            for name, (sec, cpu) in t.items():
                 out[key][f"{label}_{name}_us"] = sec * 1e6
-            out[key][f"{label}_speedup"] = t["dense"] / t["riccati"]
-            out[key][f"{label}_solve_speedup"] = t["dense_solve"] / t["riccati_solve"]
+                out[key][f"{label}_{name}_cpu_us"] = cpu * 1e6
+            for sfx, j in (("", 0), ("_cpu", 1)):
+                out[key][f"{label}_speedup{sfx}"] = t["dense"][j] / t["riccati"][j]
+                out[key][f"{label}_solve_speedup{sfx}"] = (
+                    t["dense_solve"][j] / t["riccati_solve"][j]
+                )
     set_affinity(mask)
     crossover = {}
     for label in ("pinned", "unpinned"):
-        for B in batches:
-            faster = [
-                meta[k]["N"]
-                for k in meta
-                if meta[k]["batch"] == B
-                and not meta[k]["profile"]
-                and out[k][f"{label}_speedup"] > 1
-            ]
-            crossover[f"{label}_B{B}"] = min(faster) if faster else None
+        for sfx in ("", "_cpu"):
+            for B in batches:
+                faster = [
+                    meta[k]["N"]
+                    for k in meta
+                    if meta[k]["batch"] == B
+                    and not meta[k]["profile"]
+                    and out[k][f"{label}_speedup{sfx}"] > 1
+                ]
+                crossover[f"{label}{sfx}_B{B}"] = min(faster) if faster else None
     return dict(
         machine=dict(
             platform=platform.platform(),
@@ -283,6 +294,15 @@ def render(res: dict) -> str:
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     lines.append(f"smallest N where Riccati is faster: {res['smallest_N_where_riccati_is_faster']}")
+    lines.append("")
+    lines.append("process CPU time per call (µs), dense / riccati (speedup):")
+    for key, c in res["cases"].items():
+        cells = [
+            f"{lab} {c[f'{lab}_dense_cpu_us']:.0f} / {c[f'{lab}_riccati_cpu_us']:.0f} "
+            f"({c[f'{lab}_speedup_cpu']:.2f})"
+            for lab in ("pinned", "unpinned")
+        ]
+        lines.append(f"- {key}: " + "; ".join(cells))
     return "\n".join(lines)
 
 

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
 SOLVED, MAX_ITER, INFEASIBLE = 0, 1, 2
-S0_WARM = 1e-2  # least slack / dual when warm-started from (x, y); 1 otherwise
+S0_WARM = 1e-2  # least slack / dual when warm-started from (x, y != 0); 1 otherwise
 
 
 class QPInfo(NamedTuple):
@@ -174,7 +174,9 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
         zl0, zu0 = jnp.maximum(-ys, 0.0), jnp.maximum(ys, 0.0)
     else:
         ys = zl0 = zu0 = jnp.zeros(mc, dtype)
-    s0 = S0_WARM if (warm_x and warm_y) else 1.0  # least slack / dual at the start
+    # least slack / dual at the start; an all-zero multiplier warm start (e.g. the previous step
+    # needed no QP) starts like the moves-only warm start
+    s0 = jnp.where(jnp.any(yw != 0), S0_WARM, 1.0) if (warm_x and warm_y) else 1.0
     sl = jnp.where(fl, jnp.maximum(Gx - los, s0), 1.0)
     su = jnp.where(fu, jnp.maximum(his - Gx, s0), 1.0)
     zl = jnp.where(fl, jnp.maximum(zl0, s0), 0.0)

@@ -27,8 +27,8 @@ nonsingular, guaranteed in the symmetric case with ``Λ > 0``, and otherwise not
 the dense LU would still succeed; the residual in the diagnostics shows it).
 
 Move blocking (``T_u ≠ I``) is handled by the recursion itself when ``T_u`` comes from a control
-profile (``profiles.connection_matrix``): incremental moves (``beta = 1``) act at the first sample of
-their interval and are zero elsewhere (a decision only at those steps), absolute moves
+profile (``profiles.connection_matrix``): incremental moves (``beta = 1``) act at the first
+sample of their interval and are zero elsewhere (a decision only at those steps), absolute moves
 (``beta = 0``) are held (the held value is carried as an extra state ``w``, ``u_i = w_i``).
 :func:`move_plan` returns ``None`` for any other ``T_u``; the caller then uses the dense form
 (:func:`npgmv_jax.predictor.dense_prediction` gives ``Y_P`` from the same per-step matrices).

@@ -165,3 +165,20 @@ def test_multiplier_warm_start_same_loop_fewer_iterations():
     assert np.sum(it_x > 0) >= 5  # the limits bind on several steps
     np.testing.assert_allclose(u_y, u_x, rtol=0, atol=2e-6)
     assert it_y.sum() < it_x.sum(), (it_y.sum(), it_x.sum())
+
+
+def test_zero_multiplier_warm_start_equals_moves_only_warm_start():
+    """A zero multiplier warm start (the previous step needed no QP) gives exactly the moves-only
+    warm start: same moves (bitwise) and iterations."""
+    rng = np.random.default_rng(21)
+    m, beta = 2, 1
+    T = connection_matrix(PROFILE, m, incremental=True)
+    _, M, b, _, _ = npgmv_problem(rng, m, 1, beta, scale=3.0)
+    lim = make_limits(m, 0, u_min=-0.5, u_max=0.5, du_min=-0.3, du_max=0.3)
+    hard, _ = constraint_rows(lim, T, beta, np.zeros(m), m)
+    V_w = 0.1 * rng.standard_normal(b.shape[0])
+    Vx, ix = solve_c(M, b, *hard, (V_w, None))
+    Vz, iz = solve_c(M, b, *hard, (V_w, np.zeros(hard.lo.shape[0])))
+    assert int(ix.status) == SOLVED and int(ix.iterations) > 0
+    np.testing.assert_array_equal(np.asarray(Vz), np.asarray(Vx))
+    assert int(iz.iterations) == int(ix.iterations)

@@ -149,3 +149,24 @@ def test_derivatives_through_the_compacted_solve():
         for c in (None, 3)
     ]
     assert abs(float(jv[1]) - float(jv[0])) <= 1e-9 * (1 + abs(float(jv[0])))
+
+
+def test_float32_compacted_lanes():
+    """float32: the compacted lanes equal the float32 ``solve_qp`` lane by lane (1e-6)."""
+    rng = np.random.default_rng(5)
+    n, mc, B = 4, 5, 8
+    A = rng.standard_normal((B, n, n))
+    H = jnp.asarray(A @ np.swapaxes(A, 1, 2) + np.eye(n), jnp.float32)
+    g = jnp.asarray(rng.standard_normal((B, n)), jnp.float32)
+    G = jnp.asarray(rng.standard_normal((B, mc, n)), jnp.float32)
+    lo, hi = jnp.full((B, mc), -0.2, jnp.float32), jnp.full((B, mc), 0.3, jnp.float32)
+    active = jnp.asarray(np.arange(B) % 3 != 0)
+    xd = jnp.zeros((B, n), jnp.float32)
+    x, info = jax.jit(jax.vmap(functools.partial(solve_qp_lanes, capacity=2)))(
+        active, xd, H, g, G, lo, hi
+    )
+    xr, _ = jax.jit(jax.vmap(solve_qp))(H, g, G, lo, hi)
+    a = np.asarray(active)
+    assert x.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(x)[a], np.asarray(xr)[a], rtol=0, atol=1e-6)
+    assert np.all(np.asarray(info.status)[a] == 0)

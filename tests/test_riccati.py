@@ -229,3 +229,19 @@ def test_move_plan_reads_profiles_and_refuses_others():
     assert move_plan(0.5 * np.eye(3), 1) is None
     with pytest.raises(ValueError, match="T_u"):
         move_plan(np.eye(3), 2)
+
+
+def test_riccati_runs_in_float32():
+    """float32 inputs: float32 outputs, the moves within 1e-4 relative of the float64 dense
+    solution (a random LTI case, blocked absolute moves, dynamic Fc)."""
+    params, sz, sig, x_tk, du0_bar, T, xf0 = _case(60, 0, PROFILES[0], "dyn")
+    pred = predict_horizon(MODEL, params, sz, 0, x_tk, du0_bar, sig)
+    V64 = _dense_reference(pred, T, params.lam, params.Fc, xf0)[0]
+    p32, sig32, x32, du32, xf32 = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, jnp.float32), (params, sig, x_tk, du0_bar, xf0)
+    )
+    hm = predict_matrices(MODEL, p32, sz, 0, x32, du32, sig32)
+    sol = solve_special_riccati(hm, x32, p32.lam, p32.Fc, xf32, move_plan(T, M), symmetric=False)
+    assert sol.V.dtype == jnp.float32 and sol.residual.dtype == jnp.float32
+    err = np.max(np.abs(np.asarray(sol.V, float) - V64))
+    assert err <= 1e-4 * max(1.0, np.max(np.abs(V64))), err
