@@ -265,6 +265,7 @@ def solve_special_riccati(
     plan: MovePlan,
     *,
     symmetric: bool = False,
+    residual: bool = True,
 ) -> RiccatiSolution:
     """Solve the special form by a backward Riccati sweep and a forward pass: O(N).
 
@@ -278,6 +279,8 @@ def solve_special_riccati(
       symmetric: static; True when ``F0`` is symmetric and ``nf = 0`` (the ``cholesky`` solver's
         case, validated by ``make_params``): Cholesky of the stage matrices and a symmetrised
         ``P_i``; False: LU (any ``F0``, dynamic ``F1``).
+      residual: static; False skips the adjoint pass of the residual (reported as 0; for callers
+        that do not want the diagnostic: one scan of N+1 steps less).
 
     Returns:
       :class:`RiccatiSolution`; equals the dense solve of the special form to round-off.
@@ -337,7 +340,7 @@ def solve_special_riccati(
     y = jnp.einsum("irn,in->ir", hm.C, x) + jnp.einsum("irm,im->ir", hm.E, dU) + hm.d
     f = dU @ Fc.F0.T + (zt[:, nc:nz] @ Fc.Cf.T if nf else 0.0)
     V = dU[np.asarray(plan.steps, dtype=int)].reshape(-1)
-    res = special_form_residual(hm, ep, f, V, lam, plan)
+    res = special_form_residual(hm, ep, f, V, lam, plan) if residual else jnp.zeros((), dtype)
     return RiccatiSolution(V, dU, ep, y, res)
 
 

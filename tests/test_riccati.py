@@ -233,7 +233,8 @@ def test_move_plan_reads_profiles_and_refuses_others():
 
 def test_riccati_runs_in_float32():
     """float32 inputs: float32 outputs, the moves within 1e-4 relative of the float64 dense
-    solution (a random LTI case, blocked absolute moves, dynamic Fc)."""
+    solution (a random LTI case, blocked absolute moves, dynamic Fc); ``residual=False`` gives
+    the same moves and a zero residual."""
     params, sz, sig, x_tk, du0_bar, T, xf0 = _case(60, 0, PROFILES[0], "dyn")
     pred = predict_horizon(MODEL, params, sz, 0, x_tk, du0_bar, sig)
     V64 = _dense_reference(pred, T, params.lam, params.Fc, xf0)[0]
@@ -245,3 +246,10 @@ def test_riccati_runs_in_float32():
     assert sol.V.dtype == jnp.float32 and sol.residual.dtype == jnp.float32
     err = np.max(np.abs(np.asarray(sol.V, float) - V64))
     assert err <= 1e-4 * max(1.0, np.max(np.abs(V64))), err
+    assert 0 < float(sol.residual) <= 1e-3 * (1 + np.max(np.abs(V64)))
+    # without the residual pass: the same moves, residual reported as 0
+    sol2 = solve_special_riccati(
+        hm, x32, p32.lam, p32.Fc, xf32, move_plan(T, M), symmetric=False, residual=False
+    )
+    np.testing.assert_array_equal(np.asarray(sol2.V), np.asarray(sol.V))
+    assert float(sol2.residual) == 0.0
