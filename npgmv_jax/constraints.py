@@ -19,7 +19,15 @@ so infeasible output limits never fail the step.
 ``M = T_u'(Y_P'Y_P + Toeplitz_F) T_u + Lambda^2``, ``b = T_u'(Y_P' Dt + f_free)``) subject to the
 rows. Its unconstrained minimiser is the special-form solution ``V = -M^-1 b``; when that is
 feasible it is returned exactly (no QP round-off), so with no active limit the constrained and
-unconstrained controllers agree to machine precision.
+unconstrained controllers agree to machine precision. Under ``jax.vmap`` the QP can run on the
+lanes that need it only (``compact=``, see ``qp.solve_qp_lanes``).
+
+Status codes (``ConstrainedInfo.status``): 0 solved (or no limit active), 1 QP iteration budget
+spent, 2 failed (infeasible bounds, stalled, non-finite), 3 ``RELAXED``: the hard rows were
+infeasible (``u(t-1)`` outside the amplitude box by more than a rate step) and were relaxed by
+:func:`constraint_rows_relaxed` (amplitude first), then solved or the budget spent.
+Warm starts: the moves (shifted plan) and the multipliers (``ConstrainedInfo.qp_y`` of the last
+step, re-indexed by :func:`multiplier_shift`).
 """
 
 from __future__ import annotations
@@ -73,7 +81,7 @@ class SoftRows(NamedTuple):
 class ConstrainedInfo(NamedTuple):
     """Diagnostics of ``solve_constrained`` (scalars except ``qp_x``, ``qp_y``)."""
 
-    status: Any  # () int32: 0 solved, 1 QP iteration budget spent, 2 infeasible / non-finite
+    status: Any  # () int32: 0 solved, 1 QP budget spent, 2 infeasible / non-finite, 3 RELAXED
     iterations: Any  # () int32 QP iterations (0 when the unconstrained solution was feasible)
     max_violation: Any  # () max violation of the hard rows
     soft_violation: Any  # () max violation of the soft rows (the largest slack)
@@ -549,7 +557,8 @@ def solve_constrained(
         on every lane of a batch (the ``lax.cond`` that skips it becomes a select); an int
         ``C >= 1`` or a float fraction of the batch runs it only on the lanes whose
         unconstrained solution breaks a row, ``C`` lanes at a time (more passes when more lanes
-        need it). Same results per lane either way; no effect without ``vmap``.
+        need it). The same per-lane iterates either way, up to the rounding of the batched
+        kernels (which depends on the batch); no effect without ``vmap``.
       relaxed: optional () bool from :func:`constraint_rows_relaxed` (rows were infeasible and
         relaxed): the status is then ``RELAXED`` (3) unless the QP failed (2).
 

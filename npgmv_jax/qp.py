@@ -23,6 +23,9 @@ complementarity, independent active rows); at degenerate points it is a one-side
 
 Failures inside jit are data: ``QPInfo.status`` is 0 (solved to ``tol``), 1 (iteration budget
 spent), 2 (infeasible bounds ``lo > hi``, stalled primal residual, or non-finite values).
+
+Batches: :func:`solve_qp_lanes` solves only where a flag asks for it; under ``jax.vmap`` it gathers
+those lanes into a compact sub-batch (``custom_vmap``) instead of running the QP on every lane.
 """
 
 from __future__ import annotations
