@@ -25,7 +25,8 @@ back to back for about 20 ms; median over repeats):
 - the constrained step with the QP only on the lanes that need it (``solve_constrained(...,
   compact=COMPACT)``, ``qp.solve_qp_lanes``: the lanes whose special-form solution breaks a row
   are gathered into a sub-batch of ``ceil(COMPACT * B)`` lanes, more passes if more need it),
-  for B > 1, checked against the uncompacted constrained step (``COMPACT_RTOL``). Until the
+  for the plan's ``compact_batches`` (quick: 64 only), checked against the uncompacted
+  constrained step (``COMPACT_RTOL``). Until the
   controller takes the option, the benchmark passes it by wrapping ``solve_constrained`` where
   the controller module looks it up (:func:`compact_qp`) while that case is traced.
 - ``jax.jit(ctrl.step)`` without ``vmap`` on one state (latency): the constrained step on a
@@ -65,8 +66,8 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_arm.yaml"
 NAMES = ("npgmv_constrained", "npgmv")  # constrained first
 BATCHES = (1, 64, 1024)
 SEEDS = 2  # noise seeds of the recorded closed loops (pool = SEEDS x steps states)
-FULL = dict(repeats=15, latency_calls=200)
-QUICK = dict(repeats=5, latency_calls=50)
+FULL = dict(repeats=15, latency_calls=200, compact_batches=(64, 1024))
+QUICK = dict(repeats=5, latency_calls=50, compact_batches=(64,))  # one more compile only
 EQ_TOL = 1e-10  # constrained == unconstrained where no limit is active [N m]
 COMPACT = 0.25  # QP capacity as a fraction of the batch (the compacted case)
 # compacted vs uncompacted constrained step: the QP objective ||M V + b|| to COMPACT_RTOL
@@ -342,7 +343,7 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         _check(st, f"batch {B}", du_max)
         names = ["constrained", "unconstrained"]
         compact_diff = res_diff = None
-        if B > 1:
+        if B in plan["compact_batches"]:
             with compact_qp(COMPACT) as patched:
                 if patched:
                     note(f"compile B={B} constrained_compact")
