@@ -1,8 +1,9 @@
 """Batched constrained NPGMV control-step throughput beside the unconstrained step (robot arm).
 
 The two controllers are the study's ``npgmv`` and ``npgmv_constrained`` from
-``configs/robot_arm.yaml`` (N = 40, profile ``[[1, 5], [4, 9]]`` = 14 moves, torque rate limit
-±15 N m per sample in the constrained one's QP), built by ``experiments.robot_arm.build_npgmv``,
+``configs/robot_arm_smooth.yaml`` (the earlier study: N = 40, profile ``[[1, 5], [4, 9]]`` = 14
+moves, torque rate limit ±15 N m per sample in the constrained one's QP), built by
+``experiments.build.build_study``,
 float64. They differ only in the limits, so the unconstrained step is the constrained step minus
 the QP.
 
@@ -62,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_arm.yaml"
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_arm_smooth.yaml"
 NAMES = ("npgmv_constrained", "npgmv")  # constrained first
 BATCHES = (1, 64, 1024)
 SEEDS = 2  # noise seeds of the recorded closed loops (pool = SEEDS x steps states)
@@ -115,26 +116,23 @@ def _compile(fn, *args):
 
 def setup(config_path=CONFIG):
     """Both controllers, their params, the scenario and the reference (float64)."""
+    from experiments.build import build_study
     from experiments.config import load_config
-    from experiments.robot_arm import arm_theta, build_npgmv, reference_signal
 
     config = load_config(config_path)
     if config.precision != "float64":
         raise ValueError(f"precision: expected float64 in {config_path}, got {config.precision!r}")
     scn = config.scenario
-    theta = arm_theta(config.plant.params, jnp.float64)
-    built = {}
-    for name in NAMES:
-        ctrl, params, _ = build_npgmv(config.controllers[name], scn, theta)
-        built[name] = (ctrl, params)
+    study = build_study(config, keys=list(NAMES))
+    theta = study.theta_nom
+    built = {name: (study.controllers[name].ctrl, study.controllers[name].params) for name in NAMES}
     c_con = built["npgmv_constrained"][0]
     if c_con.constraints is None:
         raise ValueError("controllers.npgmv_constrained: expected finite limits, got none")
     if built["npgmv"][0].constraints is not None:
         raise ValueError("controllers.npgmv: expected no limits, got some")
-    steps = int(round(scn.duration / scn.Ts))
-    L = max(c.preview_length for c, _ in built.values())
-    ref = jnp.asarray(reference_signal(scn, steps + L + 1), jnp.float64)
+    steps = study.steps
+    ref = jnp.asarray(study.reference, jnp.float64)
     return config, theta, built, ref, steps
 
 
@@ -146,14 +144,15 @@ def record_states(config, theta, ctrl, params, ref, steps, step_c, seeds=SEEDS):
     Returns ``((states, observations, windows), qp_iterations, seconds)``, leading axis
     ``seeds * steps`` (the inputs of each step, before it ran).
     """
-    from experiments.robot_arm import _sim_for
+    from experiments.build import sim_params_for
+    from experiments.config import plant_of
     from npgmv_jax.control import preview_window
     from npgmv_jax.plants.arm import arm_plant
     from npgmv_jax.simulate import plant_step
 
     scn = config.scenario
     plant = arm_plant()
-    sim = _sim_for(scn, theta, limited=True)
+    sim = sim_params_for(plant_of(config), scn, theta, limited=True)
     inform = scn.actuator.inform_controller
     Lp, m, D = ctrl.preview_length, plant.m, scn.io_delay
     dt = sim.x_init.dtype
