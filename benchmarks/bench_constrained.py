@@ -122,7 +122,6 @@ def setup(config_path=CONFIG):
     config = load_config(config_path)
     if config.precision != "float64":
         raise ValueError(f"precision: expected float64 in {config_path}, got {config.precision!r}")
-    scn = config.scenario
     study = build_study(config, keys=list(NAMES))
     theta = study.theta_nom
     built = {name: (study.controllers[name].ctrl, study.controllers[name].params) for name in NAMES}
