@@ -142,3 +142,4 @@ output:
   formats: [png]
   dpi: 120
   trajectories: true
+  stability: full        # also the frozen-loop spectral radius of the N > 0 controllers

@@ -59,47 +59,51 @@ def sample_stats(metrics, plant) -> dict[str, np.ndarray]:
     }
 
 
-def stability_diagnostics(studies) -> dict:
+def _frozen_radius(study, b) -> dict:
+    from npgmv_jax.stability import linearise_closed_loop, spectral_radius
+
+    scn = study.config.scenario
+    try:
+        loop = closed_loop(study.plant, b.ctrl, scn, study.steps, "metrics")
+        x0 = sim_params_for(study.plant, scn, study.theta_nom, False).x_init
+        fl = linearise_closed_loop(loop, b.params, study.theta_nom, x_plant=x0)
+        return {"frozen_spectral_radius": float(spectral_radius(fl))}
+    except Exception as e:  # noqa: BLE001 - a diagnostic, recorded as data
+        return {"frozen_spectral_radius_error": f"{type(e).__name__}: {e}"}
+
+
+def _inverse_condition(b) -> dict:
+    from npgmv_jax.stability import controller_inverse_condition
+
+    try:
+        ic = controller_inverse_condition(b.ctrl, b.params)
+    except Exception as e:  # noqa: BLE001 - a diagnostic, recorded as data
+        return {"inverse_condition_error": f"{type(e).__name__}: {e}"}
+    zeros = [[float(z.real), float(z.imag)] for z in ic.zeros]
+    return {
+        "inverse_condition": {"zeros": zeros, "radius": float(ic.radius), "stable": bool(ic.stable)}
+    }
+
+
+def stability_diagnostics(studies, full: bool = True) -> dict:
     """Design-time stability facts of each NPGMV controller at the nominal operating point.
 
-    ``frozen_spectral_radius``: of the frozen (linearised) closed loop of the true plant at rest
-    and the controller (paper §6; < 1 is stable). ``inverse_condition`` (``N = 0``, ``W1 = I``):
-    the transmission zeros of ``Fck - Y0' Pc W'``, the closed-loop roots of the N = 0 law (paper
-    (90)), their radius and whether all lie inside the unit circle. Failures are recorded as
-    text, never raised.
+    ``inverse_condition`` (``N = 0``, ``W1 = I``): the transmission zeros of ``Fck - Y0' Pc W'``,
+    the closed-loop roots of the N = 0 law (paper (90)), their radius and whether all lie inside
+    the unit circle. With ``full``, every NPGMV controller's ``frozen_spectral_radius``: of the
+    frozen (linearised) closed loop of the true plant at rest and the controller (paper §6; < 1
+    is stable; one linearisation each). Failures are recorded as text, never raised.
     """
-    from npgmv_jax.stability import (
-        controller_inverse_condition,
-        linearise_closed_loop,
-        spectral_radius,
-    )
-
     out = {}
     for v, study in studies.items():
-        scn = study.config.scenario
         for key, b in study.controllers.items():
-            if b.type != "npgmv":
+            n0 = b.type == "npgmv" and b.ctrl.horizon == 0 and b.ctrl.input_subsystem.is_identity
+            if b.type != "npgmv" or not (full or n0):
                 continue
-            name = key if v is None else f"{key}@{v}"
-            d: dict[str, Any] = {}
-            try:
-                loop = closed_loop(study.plant, b.ctrl, scn, study.steps, "metrics")
-                x0 = sim_params_for(study.plant, scn, study.theta_nom, False).x_init
-                fl = linearise_closed_loop(loop, b.params, study.theta_nom, x_plant=x0)
-                d["frozen_spectral_radius"] = float(spectral_radius(fl))
-            except Exception as e:  # noqa: BLE001 - a diagnostic, recorded as data
-                d["frozen_spectral_radius_error"] = f"{type(e).__name__}: {e}"
-            if b.ctrl.horizon == 0 and b.ctrl.input_subsystem.is_identity:
-                try:
-                    ic = controller_inverse_condition(b.ctrl, b.params)
-                    d["inverse_condition"] = {
-                        "zeros": [[float(z.real), float(z.imag)] for z in ic.zeros],
-                        "radius": float(ic.radius),
-                        "stable": bool(ic.stable),
-                    }
-                except Exception as e:  # noqa: BLE001
-                    d["inverse_condition_error"] = f"{type(e).__name__}: {e}"
-            out[name] = d
+            d = _frozen_radius(study, b) if full else {}
+            if n0:
+                d.update(_inverse_condition(b))
+            out[key if v is None else f"{key}@{v}"] = d
     return out
 
 
@@ -302,9 +306,9 @@ def run_study(
             analysis[v or "nominal"] = study.plant.analysis(Ts=study.config.scenario.Ts)
     if analysis:
         report["plant_analysis"] = analysis
-    if config.output.stability:
+    if config.output.stability != "none":
         t0 = time.perf_counter()
-        report["stability"] = stability_diagnostics(studies)
+        report["stability"] = stability_diagnostics(studies, full=config.output.stability == "full")
         report["stability_s"] = time.perf_counter() - t0
         n0 = _n0_prediction(report["stability"], results)
         if n0 is not None:

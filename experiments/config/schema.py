@@ -384,11 +384,11 @@ class OutputConfig(Model):
         150, description="raster resolution of figures, in [20, 1200]"
     )
     trajectories: Bool = Field(True, description="save the nominal time series (npz)")
-    stability: Bool = Field(
-        True,
-        description="design-time stability facts of each NPGMV controller in metrics.json "
-        "(frozen-loop spectral radius; the N = 0 stable-inverse condition): one extra "
-        "linearisation per controller",
+    stability: choice("none", "n0", "full") = Field(
+        "n0",
+        description="design-time stability facts in metrics.json: 'n0' the stable-inverse "
+        "condition of every N = 0 NPGMV controller (cheap), 'full' also the frozen-loop "
+        "spectral radius of every NPGMV controller (one linearisation each), 'none'",
     )
 
 
