@@ -4,6 +4,11 @@
 ``e(t) = r(t) - zm(t)`` (the observation is the measured output), as in the paper's comparison.
 Optional amplitude and rate limits on the controller's own output (the closed loop applies the
 actuator limits too).
+
+It satisfies :class:`npgmv_jax.protocols.LoopController` (``correct_applied`` is ``None``: the PID
+takes no anti-windup information). Health: a non-finite observation or reference sets the status
+bits ``measurement_nonfinite`` / ``reference_nonfinite`` of :mod:`npgmv_jax.control` and the step
+holds its last output with its state unchanged (the integrator is not fed a NaN).
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+
+from .control.health import MEASUREMENT_NONFINITE, REFERENCE_NONFINITE
 
 
 class PIDParams(NamedTuple):
@@ -33,6 +40,10 @@ class PIDState(NamedTuple):
 class PIDDiagnostics(NamedTuple):
     e: Any  # (m,) error used
     v: Any  # (m,) unclipped output
+    residual: Any = 0.0  # () nothing is solved
+    qp_status: Any = 0  # () no QP
+    max_violation: Any = 0.0  # ()
+    status: Any = 0  # () int32 health bits (see the module docstring)
 
 
 @dataclass(frozen=True)
@@ -47,6 +58,7 @@ class PIDController:
     derivative_on: str = "error"  # "error": d(r - y)/dt, "measurement": -dy/dt (no set-point kick)
 
     preview_length = 1
+    correct_applied = None  # no anti-windup information taken (LoopController protocol)
 
     def make_params(self, kp, ki=0.0, kd=0.0, tf=0.0, dtype=None) -> PIDParams:
         dt = dtype or jnp.zeros(()).dtype
@@ -68,12 +80,18 @@ class PIDController:
 
     def step(self, params: PIDParams, state: PIDState, observation, r_preview, signals=None):
         r_t = jnp.asarray(r_preview).reshape(-1, self.m)[0]
-        e = r_t - observation
+        obs = jnp.asarray(observation)
+        obs_ok = jnp.all(jnp.isfinite(obs))
+        ref_ok = jnp.all(jnp.isfinite(r_t))
+        ok = obs_ok & ref_ok
+        obs = jnp.where(ok, obs, jnp.zeros((), obs.dtype))  # safe values (double where)
+        r_t = jnp.where(ok, r_t, jnp.zeros((), r_t.dtype))
+        e = r_t - obs
         Ts = self.Ts
         integ = state.integ + Ts * e
         # filtered derivative: d = (tf d_prev + (e - e_prev)) / (Ts + tf); first step: no kick.
         # On the measurement, e_prev stores -y so that the same difference gives -dy.
-        sig = e if self.derivative_on == "error" else -jnp.asarray(observation, e.dtype)
+        sig = e if self.derivative_on == "error" else -jnp.asarray(obs, e.dtype)
         first = state.t == 0
         de = jnp.where(first, 0.0, sig - state.e_prev)
         dfilt = (params.tf * state.dfilt + de) / (Ts + params.tf)
@@ -86,7 +104,15 @@ class PIDController:
             lo = -jnp.inf if self.u_min is None else jnp.asarray(self.u_min, u.dtype)
             hi = jnp.inf if self.u_max is None else jnp.asarray(self.u_max, u.dtype)
             u = jnp.clip(u, lo, hi)
-        return u, PIDState(integ, sig, dfilt, u, state.t + 1), PIDDiagnostics(e, v)
+        new = PIDState(integ, sig, dfilt, u, state.t + 1)
+        new = PIDState(*(jnp.where(ok, a, b) for a, b in zip(new, state, strict=True)))
+        new = new._replace(t=state.t + 1)
+        status = jnp.where(obs_ok, 0, MEASUREMENT_NONFINITE) | jnp.where(
+            ref_ok, 0, REFERENCE_NONFINITE
+        )
+        zero = jnp.zeros((), u.dtype)
+        diag = PIDDiagnostics(e, v, zero, jnp.zeros((), jnp.int32), zero, status.astype(jnp.int32))
+        return new.u_prev, new, diag
 
 
 def make_pid(

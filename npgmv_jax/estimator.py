@@ -15,6 +15,14 @@ Three kinds (static choice):
 
 The filter state holds the *predicted* estimate ``xhat(t|t-1)`` and ``P(t|t-1)``; a control step
 first corrects with ``zm(t)``, then (after the control is known) predicts to ``t+1``.
+
+A non-finite observation (any entry NaN or ±inf) carries no usable information:
+:func:`correct_if_finite` then skips the measurement update (``xhat(t|t) = xhat(t|t-1)``,
+``P(t|t) = P(t|t-1)``; the time update still runs, so the covariance stays finite and grows by one
+step of process noise). The observation is replaced by zeros *before* the update is computed (the
+double-``where`` pattern), so neither the value nor a derivative of the skipped update can be
+non-finite. The next finite observation is used as usual: the filter has no memory of the bad
+sample beyond the one skipped update.
 """
 
 from __future__ import annotations
@@ -75,6 +83,30 @@ def correct(
     IKC = jnp.eye(nf, dtype=P.dtype) - K @ Cf
     P = IKC @ P @ IKC.T + K @ Rf @ K.T
     return x, 0.5 * (P + P.T), innov
+
+
+def correct_if_finite(
+    kind: str,
+    aug: AugMatrices,
+    est: EstimatorState,
+    observation,
+    dm_t,
+    du0_delayed,
+    Rf,
+    n_meas_state: int,
+):
+    """:func:`correct` when every entry of ``observation`` is finite, otherwise no update.
+
+    Returns ``(xhat(t|t) (n,), P(t|t), innovation, ok)``: for a non-finite observation
+    ``xhat(t|t-1)``, ``P(t|t-1)``, a zero innovation and ``ok = False`` (``()`` bool).
+    """
+    ok = jnp.all(jnp.isfinite(observation))
+    safe = jnp.where(ok, observation, jnp.zeros((), observation.dtype))
+    x, P, innov = correct(kind, aug, est, safe, dm_t, du0_delayed, Rf, n_meas_state)
+    x = jnp.where(ok, x, est.xhat)
+    P = jnp.where(ok, P, est.P)
+    innov = jnp.where(ok, innov, jnp.zeros((), innov.dtype))
+    return x, P, innov, ok
 
 
 def time_update(aug: AugMatrices, x_tt, P_tt, du0_delayed, dx_t):
