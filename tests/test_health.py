@@ -169,7 +169,7 @@ def test_nan_measurement_in_vmapped_batch_flags_only_its_sample_and_recovers():
     assert tree_max_abs_diff(out["P"][2, T0], clean["P"][T0]) > 1e-6  # not the corrected one
     gap = np.max(np.abs(np.asarray(out["xhat"][2]) - np.asarray(clean["xhat"])), axis=1)
     assert gap[T0] > 1e-3, gap[T0]
-    assert np.all(gap[:T0] == 0.0)
+    assert np.all(gap[:T0] < 1e-12)  # batched vs unbatched round-off only
     peak = np.max(gap)
     assert gap[T0 + RECOVERY_STEPS] < 1e-3 * peak, gap[T0 : T0 + RECOVERY_STEPS + 1] / peak
     assert decode_status(status[2, T0]) == ("measurement_nonfinite",)

@@ -53,9 +53,11 @@ bit    name                      condition -> what the step does (fallback polic
 2      ``reference_nonfinite``   an entry of ``r_preview`` or ``signals`` is NaN/inf -> those
                                  entries are replaced by 0 (for the weighting-state update)
                                  and the last control is held, the previous plan kept
-4      ``params_nonfinite``      a leaf of ``params`` (theta or a weighting) is NaN/inf -> the
-                                 whole state is kept (only the step counter advances) and the
-                                 last control is held
+4      ``params_nonfinite``      the solve failed and a leaf of ``params`` (theta or a
+                                 weighting) is NaN/inf (checked only then: a leaf the step
+                                 uses breaks the solve) -> the last control is held, the
+                                 estimate and the ``Fc`` state are kept (with a nonlinear
+                                 ``W1`` its own state may turn non-finite)
 8      ``solve_nonfinite``       the solver returned a non-finite plan or residual -> the last
                                  control is held (``u(t) = u(t-1)``), the previous plan kept
 16     ``qp_max_iter``           the QP spent its iteration budget (``qp_status`` 1) -> its last
@@ -102,7 +104,7 @@ from .solvers import (
     register_solver,
     solver_names,
 )
-from .step import correct_applied, init, preview_window, step
+from .step import preview_window
 from .types import Controller, Diagnostics, NPGMVParams, NPGMVState
 
 _markov_toeplitz = markov_toeplitz  # former private name (benchmarks/run.py imports it)
@@ -122,15 +124,12 @@ __all__ = [
     "SolverEntry",
     "Spec",
     "check_options",
-    "correct_applied",
     "decode_status",
-    "init",
     "make_gpc",
     "make_npgmv",
     "make_params",
     "preview_window",
     "register_solver",
     "solver_names",
-    "step",
     "validate_params",
 ]

@@ -42,10 +42,8 @@ def all_finite(tree) -> jax.Array:
         for x in jax.tree_util.tree_leaves(tree)
         if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and jnp.size(x)
     ]
-    if not oks:
-        return jnp.ones((), bool)
-    out = oks[0]
-    for o in oks[1:]:
+    out = jnp.ones((), bool)
+    for o in oks:
         out = out & o
     return out
 

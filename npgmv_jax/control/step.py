@@ -218,9 +218,11 @@ def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_prev
     dt = params.Rf.dtype
     L = spec.preview_length
     r_preview = jnp.asarray(r_preview, dt).reshape(L, model.r)
-    sig = _fill_signals(signals, r_preview, L, model, dt)
-    sig_ok, par_ok = H.all_finite(sig), H.all_finite(params)
-    sig = H.zero_nonfinite(sig)
+    given = [r_preview]
+    if signals is not None:
+        given += [getattr(signals, f) for f in ("p", "d", "dm", "d0")]
+    sig_ok = H.all_finite(given)  # the zero signals filled in below are finite by construction
+    sig = H.zero_nonfinite(_fill_signals(signals, r_preview, L, model, dt))
     # delayed input Δu0(t-k) (proxy for k = 0: hold the last u0)
     if k:
         du0_d = state.buf[0]
@@ -238,27 +240,34 @@ def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_prev
     sig_h = Signals(*(s[k:] for s in sig))
     # 3-4. plan
     pred, sol = _plan(spec, params, state, x_tk, sig_h, sz)
-    solve_ok = H.all_finite((sol.V, sol.residual, sol.dU0))
-    hold = ~(solve_ok & sig_ok & par_ok)
+    # the residual (||M V + b||, ||Φ(V)||) is computed from V and ΔU0: finite iff the solve is
+    solve_ok = jnp.isfinite(sol.residual)
+    # the params are checked only when the solve failed (a non-finite leaf the step uses breaks
+    # the solve): a healthy step at batch 1 skips the check (under vmap both branches run)
+    par_ok = jax.lax.cond(solve_ok, lambda p: jnp.ones((), bool), lambda p: H.all_finite(p), params)
+    hold = ~(solve_ok & sig_ok)
     # 5. receding horizon: apply the first sample (or hold the last control)
     v = jnp.where(hold, jnp.zeros(m, dt) if beta else state.u_prev, sol.dU[0])
     u = state.u_prev + v if beta else v
     u0, s_w = spec.W1.apply(params.theta, state.s_w, u)
     du0 = u0 - state.u0_prev if beta else u0
-    # 6. filter time update to t+1 (the previous estimate kept if it turns non-finite)
+    # 6. filter time update to t+1 (the previous estimate kept if it turns non-finite or the
+    # params are non-finite)
     du0_now = state.buf[0] if k else du0
     aug_p = aug_t if k else eval_aug(model, params, sz, beta, x_tt, du0_now, sig.p[0])
     dx_t, _ = _offsets(aug_p, sz, sig, 0)
     est = est_mod.time_update(aug_p, x_tt, P_tt, du0_now, dx_t)
-    est_ok = H.all_finite(est)
-    est = H.select(est_ok, est, state.est)
-    B_last = jnp.where(est_ok, aug_p.B, state.B_last)
+    est_ok = H.all_finite(jnp.concatenate([est.xhat, est.P.reshape(-1)]))  # one fused check
+    keep_est = est_ok & par_ok
+    est = H.select(keep_est, est, state.est)
+    B_last = jnp.where(keep_est, aug_p.B, state.B_last)
     buf = jnp.concatenate([state.buf[1:], du0[None]], axis=0) if k else state.buf
     xf = params.Fc.Af @ state.xf + params.Fc.Bf @ v
+    if xf.size:
+        xf = jnp.where(par_ok, xf, state.xf)
     V = jnp.where(hold, state.V, sol.V)
     plan = jnp.where(hold, state.du0_plan, sol.dU0)
     new_state = NPGMVState(est, buf, u, u0, s_w, xf, V, plan, B_last, state.t + 1)
-    new_state = H.select(par_ok, new_state, state._replace(t=state.t + 1))
     status = H.flags(
         (~meas_ok, H.MEASUREMENT_NONFINITE),
         (~sig_ok, H.REFERENCE_NONFINITE),
@@ -284,7 +293,7 @@ def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_prev
         sol.soft_violation,
         status,
     )
-    return new_state.u_prev, new_state, diag
+    return u, new_state, diag
 
 
 # ------------------------------------------------------------------------------------------------
