@@ -31,6 +31,7 @@ the PID baseline): ``init``, ``step``, ``preview_length`` and ``correct_applied`
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -149,6 +150,17 @@ class Trajectory(NamedTuple):
     residual: Any  # (T,)  controller's optimality residual (0 if none)
     qp_status: Any  # (T,) controller's QP status (0 solved / unconstrained; 0 if none)
     status: Any  # (T,)   controller's health status bits (0: healthy)
+
+
+class _Env(NamedTuple):
+    """Traced context of one rollout shared by every step."""
+
+    sim: Any  # SimParams
+    ctrl_params: Any
+    reference: Any  # (T, ny)
+    k_w: Any  # key of the process disturbance
+    k_v: Any  # key of the measurement noise
+    safe: Any  # safe inputs of the wrapped controller and plant steps (see guarded_call)
 
 
 class RolloutResult(NamedTuple):
@@ -288,35 +300,41 @@ class ClosedLoop:
         dt = sim.x_init.dtype
         L = ctrl.preview_length
         reference = jnp.asarray(reference, dt)
-        m, nw, ny = plant.m, plant.nw, plant.ny
         measure = self.measure or plant.output
         cstate0 = ctrl.init(ctrl_params, **(ctrl_init_kwargs or {}))
         k_w, k_v = jax.random.split(key)
-
-        def noise(k, t, n):
-            return jax.random.normal(jax.random.fold_in(k, t), (n,), dt)
-
+        nw = plant.nw
         w0 = (
             sim.w_std * jax.random.normal(jax.random.fold_in(key, 7), (nw,), dt)
             if nw
             else jnp.zeros(0, dt)
         )
-        zeros_m = jnp.zeros(m, dt)
         zm0 = measure(sim.x_init, sim.theta)
         obs0 = zm0 if self.observe is None else self.observe(sim.x_init, sim.theta, zm0)
         safe = dict(
             ctrl=(cstate0, obs0, preview_window(reference, 0, L)),
-            plant=(sim.x_init, zeros_m, jnp.zeros_like(w0)),
+            plant=(sim.x_init, jnp.zeros(plant.m, dt), jnp.zeros_like(w0)),
         )
-        carry0 = dict(
+        env = _Env(sim, ctrl_params, reference, k_w, k_v, safe)
+        body = functools.partial(self._body, env)
+        c, traj = jax.lax.scan(
+            body, self._carry0(sim, cstate0, w0), jnp.arange(self.steps, dtype=jnp.int32)
+        )
+        return RolloutResult(self._metrics(c), traj)
+
+    def _carry0(self, sim: SimParams, cstate0, w0) -> dict:
+        plant = self.plant
+        dt = sim.x_init.dtype
+        zeros_m = jnp.zeros(plant.m, dt)
+        return dict(
             x=sim.x_init,
             cs=cstate0,
             w=w0,
             u_prev=zeros_m,
-            dbuf=jnp.zeros((self.io_delay, m), dt),
+            dbuf=jnp.zeros((self.io_delay, plant.m), dt),
             div=jnp.zeros((), bool),
             div_at=-jnp.ones((), jnp.int32),
-            se=jnp.zeros(ny, dt),
+            se=jnp.zeros(plant.ny, dt),
             su=zeros_m,
             su2=zeros_m,
             mr=zeros_m,
@@ -331,69 +349,77 @@ class ClosedLoop:
             cnt=jnp.zeros((), dt),
         )
 
-        def body(c, t):
-            x = c["x"]
-            y = plant.output(x, sim.theta)
-            zm = measure(x, sim.theta) + sim.v_std * noise(k_v, t, ny)
-            obs = zm if self.observe is None else self.observe(x, sim.theta, zm)
-            r_prev = preview_window(reference, t, L)
-            u_cmd, cs, diag = self._controller_step(ctrl_params, c["cs"], obs, r_prev, safe)
-            u_lim = jnp.clip(u_cmd, c["u_prev"] - sim.du_max, c["u_prev"] + sim.du_max)
-            u_lim = jnp.clip(u_lim, sim.u_min, sim.u_max)
-            if self.inform_controller and ctrl.correct_applied is not None:
-                cs = ctrl.correct_applied(ctrl_params, cs, u_lim)
-            if self.io_delay:
-                u_plant = c["dbuf"][0]
-                dbuf = jnp.concatenate([c["dbuf"][1:], u_lim[None]], axis=0)
-            else:
-                u_plant, dbuf = u_lim, c["dbuf"]
-            w_in = c["w"] + sim.w_const
-            x_next = self._plant_step(sim.theta, x, u_plant, w_in, safe)
-            a = sim.w_pole
-            w_next = (
-                a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * noise(k_w, t, nw) if nw else c["w"]
-            )
-            status = jnp.asarray(diag.status, jnp.int32)
-            bad = (
-                (~jnp.all(jnp.isfinite(x_next)))
-                | jnp.any(jnp.abs(x_next) > jnp.asarray(self.x_bound, dt))
-                | (~jnp.all(jnp.isfinite(u_cmd)))
-                | (jnp.max(jnp.abs(u_cmd)) > self.u_bound)
-                | ((status & int(self.diverge_on)) != 0)
-            )
-            div = c["div"] | bad
-            keep = lambda new, old: jax.tree_util.tree_map(
-                lambda a_, b_: jnp.where(div, b_, a_), new, old
-            )
-            e = reference[jnp.clip(t, 0, reference.shape[0] - 1)] - y
-            nc = dict(
-                x=keep(x_next, x),
-                cs=keep(cs, c["cs"]),
-                w=keep(w_next, c["w"]),
-                u_prev=keep(u_lim, c["u_prev"]),
-                dbuf=keep(dbuf, c["dbuf"]),
-                div=div,
-                div_at=jnp.where(bad & ~c["div"], t, c["div_at"]),
-                cmd_prev=u_cmd,
-            )
-            nc.update(self._accumulate(c, t, div, e, u_lim, u_cmd, diag, status))
-            out = None
-            if self.record == "full":
-                out = Trajectory(
-                    x,
-                    y,
-                    reference[jnp.clip(t, 0, reference.shape[0] - 1)],
-                    u_lim,
-                    u_cmd,
-                    zm,
-                    jnp.asarray(diag.residual, dt),
-                    jnp.asarray(diag.qp_status, jnp.int32),
-                    status,
-                )
-            return nc, out
+    def _body(self, env: _Env, c: dict, t):
+        """One sample of the loop: measure, control, limit, plant, divergence, metrics."""
+        plant, ctrl, sim = self.plant, self.controller, env.sim
+        dt = sim.x_init.dtype
+        reference = env.reference
+        measure = self.measure or plant.output
 
-        c, traj = jax.lax.scan(body, carry0, jnp.arange(self.steps, dtype=jnp.int32))
-        return RolloutResult(self._metrics(c), traj)
+        def noise(k, n):
+            return jax.random.normal(jax.random.fold_in(k, t), (n,), dt)
+
+        x = c["x"]
+        y = plant.output(x, sim.theta)
+        zm = measure(x, sim.theta) + sim.v_std * noise(env.k_v, plant.ny)
+        obs = zm if self.observe is None else self.observe(x, sim.theta, zm)
+        r_prev = preview_window(reference, t, ctrl.preview_length)
+        u_cmd, cs, diag = self._controller_step(env.ctrl_params, c["cs"], obs, r_prev, env.safe)
+        u_lim = jnp.clip(u_cmd, c["u_prev"] - sim.du_max, c["u_prev"] + sim.du_max)
+        u_lim = jnp.clip(u_lim, sim.u_min, sim.u_max)
+        if self.inform_controller and ctrl.correct_applied is not None:
+            cs = ctrl.correct_applied(env.ctrl_params, cs, u_lim)
+        if self.io_delay:
+            u_plant = c["dbuf"][0]
+            dbuf = jnp.concatenate([c["dbuf"][1:], u_lim[None]], axis=0)
+        else:
+            u_plant, dbuf = u_lim, c["dbuf"]
+        w_in = c["w"] + sim.w_const
+        x_next = self._plant_step(sim.theta, x, u_plant, w_in, env.safe)
+        a = sim.w_pole
+        w_next = (
+            a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * noise(env.k_w, plant.nw)
+            if plant.nw
+            else c["w"]
+        )
+        status = jnp.asarray(diag.status, jnp.int32)
+        bad = (
+            (~jnp.all(jnp.isfinite(x_next)))
+            | jnp.any(jnp.abs(x_next) > jnp.asarray(self.x_bound, dt))
+            | (~jnp.all(jnp.isfinite(u_cmd)))
+            | (jnp.max(jnp.abs(u_cmd)) > self.u_bound)
+            | ((status & int(self.diverge_on)) != 0)
+        )
+        div = c["div"] | bad
+        keep = lambda new, old: jax.tree_util.tree_map(
+            lambda a_, b_: jnp.where(div, b_, a_), new, old
+        )
+        r_t = reference[jnp.clip(t, 0, reference.shape[0] - 1)]
+        nc = dict(
+            x=keep(x_next, x),
+            cs=keep(cs, c["cs"]),
+            w=keep(w_next, c["w"]),
+            u_prev=keep(u_lim, c["u_prev"]),
+            dbuf=keep(dbuf, c["dbuf"]),
+            div=div,
+            div_at=jnp.where(bad & ~c["div"], t, c["div_at"]),
+            cmd_prev=u_cmd,
+        )
+        nc.update(self._accumulate(c, t, div, r_t - y, u_lim, u_cmd, diag, status))
+        out = None
+        if self.record == "full":
+            out = Trajectory(
+                x,
+                y,
+                r_t,
+                u_lim,
+                u_cmd,
+                zm,
+                jnp.asarray(diag.residual, dt),
+                jnp.asarray(diag.qp_status, jnp.int32),
+                status,
+            )
+        return nc, out
 
     def _accumulate(self, c, t, div, e, u_lim, u_cmd, diag, status) -> dict:
         """Running sums/maxima of the metrics over the counted steps (``t >= warmup`` and not

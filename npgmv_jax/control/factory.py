@@ -8,6 +8,31 @@ from .options import check_options
 from .types import Controller
 
 
+def _bind(spec):
+    """The four public callables of a controller, bound to its spec (with the pieces' docs)."""
+
+    def make_params(theta, **kw):
+        return params_mod.make_params(spec, theta, **kw)
+
+    def init(params, x0_hat=None, P0=None, u_prev=None, u0_prev=None):
+        return step_mod.init(spec, params, x0_hat, P0, u_prev, u0_prev)
+
+    def step(params, state, observation, r_preview, signals=None):
+        return step_mod.step(spec, params, state, observation, r_preview, signals)
+
+    def correct_applied(params, state, u_applied):
+        return step_mod.correct_applied(spec, params, state, u_applied)
+
+    for f, src in (
+        (make_params, params_mod.make_params),
+        (init, step_mod.init),
+        (step, step_mod.step),
+        (correct_applied, step_mod.correct_applied),
+    ):
+        f.__doc__ = src.__doc__
+    return make_params, init, step, correct_applied
+
+
 def make_npgmv(
     model,
     *,
@@ -67,25 +92,7 @@ def make_npgmv(
         diagnostics=diagnostics,
     )
 
-    def make_params(theta, **kw):
-        return params_mod.make_params(spec, theta, **kw)
-
-    def init(params, x0_hat=None, P0=None, u_prev=None, u0_prev=None):
-        return step_mod.init(spec, params, x0_hat, P0, u_prev, u0_prev)
-
-    def step(params, state, observation, r_preview, signals=None):
-        return step_mod.step(spec, params, state, observation, r_preview, signals)
-
-    def correct_applied(params, state, u_applied):
-        return step_mod.correct_applied(spec, params, state, u_applied)
-
-    for f, src in (
-        (make_params, params_mod.make_params),
-        (init, step_mod.init),
-        (step, step_mod.step),
-        (correct_applied, step_mod.correct_applied),
-    ):
-        f.__doc__ = src.__doc__
+    make_params, init, step, correct_applied = _bind(spec)
     return Controller(
         init=init,
         step=step,

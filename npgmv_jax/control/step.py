@@ -185,17 +185,29 @@ def _plan(spec: Spec, params, state, x_tk, sig_h, sz):
     return pred, sol
 
 
-def _predictions(spec: Spec, state, pred, sol, hold, sz):
-    """``(ep_pred, y_pred)`` at the applied plan (the held one when ``hold``); None if minimal."""
-    if spec.diagnostics != "full":
-        return None, None
-    N1, m = spec.N1, spec.m
-    dt = sol.dU0.dtype
-    held = jnp.zeros((N1, m), dt) if spec.beta else jnp.broadcast_to(state.u0_prev, (N1, m))
-    dU0 = jnp.where(hold, held, sol.dU0).reshape(-1)
-    ep_pred = pred.Dt + (pred.YP @ dU0).reshape(N1, sz.re)
-    y_pred = pred.y_free + (pred.Gy @ dU0).reshape(N1, spec.model.r)
-    return ep_pred, y_pred
+def _diagnostics(spec: Spec, pred, sol, sz, v, du0, x_tk, innov, status) -> Diagnostics:
+    """The step's :class:`Diagnostics`; ``ep_pred``/``y_pred`` at the solver's plan (also when
+    the step held the control: the status says so), None with ``diagnostics="minimal"``."""
+    ep_pred = y_pred = None
+    if spec.diagnostics == "full":
+        dU0 = sol.dU0.reshape(-1)
+        ep_pred = pred.Dt + (pred.YP @ dU0).reshape(spec.N1, sz.re)
+        y_pred = pred.y_free + (pred.Gy @ dU0).reshape(spec.N1, spec.model.r)
+    return Diagnostics(
+        sol.residual,
+        sol.iterations,
+        v,
+        du0,
+        ep_pred,
+        y_pred,
+        x_tk,
+        innov,
+        sol.qp_status,
+        sol.qp_iterations,
+        sol.max_violation,
+        sol.soft_violation,
+        status,
+    )
 
 
 def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_preview, signals=None):
@@ -277,22 +289,7 @@ def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_prev
         (sol.qp_status == 2, H.QP_FAILED) if spec.limits is not None else (False, 0),
         (~est_ok, H.ESTIMATE_NONFINITE),
     )
-    ep_pred, y_pred = _predictions(spec, state, pred, sol, hold, sz)
-    diag = Diagnostics(
-        sol.residual,
-        sol.iterations,
-        v,
-        du0,
-        ep_pred,
-        y_pred,
-        x_tk,
-        innov,
-        sol.qp_status,
-        sol.qp_iterations,
-        sol.max_violation,
-        sol.soft_violation,
-        status,
-    )
+    diag = _diagnostics(spec, pred, sol, sz, v, du0, x_tk, innov, status)
     return u, new_state, diag
 
 

@@ -52,8 +52,8 @@ class Diagnostics(NamedTuple):
     iterations: Any  # ()    Newton iterations (0 for a linear solve)
     v: Any  # (m,)           controller output v(t)
     du0: Any  # (m,)         Δu0(t) pushed into the delay buffer
-    ep_pred: Any  # (N+1, re)  predicted weighted error at the optimum (None: "minimal")
-    y_pred: Any  # (N+1, r)    predicted controlled output at the optimum (None: "minimal")
+    ep_pred: Any  # (N+1, re)  predicted weighted error at the solver's plan (None: "minimal")
+    y_pred: Any  # (N+1, r)    predicted controlled output at the solver's plan (None: "minimal")
     x_tk: Any  # (n,)        xhat(t+k|t)
     innovation: Any  # (rm,) zm - zhat (state error for "state"; 0 when the update was skipped)
     qp_status: Any  # ()     0 solved (or unconstrained), 1 max iterations, 2 failed
