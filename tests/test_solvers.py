@@ -176,3 +176,26 @@ def test_registry_accepts_a_solver_added_with_one_line():
         make_npgmv(MODEL, horizon=N, solver="lstsq_test")
     with pytest.raises(ValueError, match=r"qp_objective needs the normal-equations function"):
         S.register_solver("bad", S.SolverEntry(solve_lstsq, qp_objective="signal"))
+
+
+def test_public_names_of_the_former_module_remain():
+    """Names other modules import from ``npgmv_jax.control`` still resolve (the package split)."""
+    import npgmv_jax
+    from npgmv_jax import control
+
+    for name in (
+        "make_npgmv",
+        "make_gpc",
+        "Controller",
+        "Diagnostics",
+        "NPGMVParams",
+        "NPGMVState",
+        "preview_window",
+        "_markov_toeplitz",
+    ):
+        assert hasattr(control, name), name
+    assert npgmv_jax.make_npgmv is control.make_npgmv
+    assert control._markov_toeplitz is S.markov_toeplitz
+    import importlib
+
+    assert importlib.import_module("npgmv_jax.control.step").__name__ == "npgmv_jax.control.step"
