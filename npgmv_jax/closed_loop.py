@@ -22,8 +22,11 @@ rollout's initial state, a zero input) instead of at the point that overflowed: 
 double-``where`` pattern applied where the bad value is made, so reverse-mode ``jax.grad`` of a
 batch cost with diverging samples is finite and the diverged samples contribute exact zeros. The
 primal values are unchanged, and a rollout that is not differentiated pays nothing; under
-differentiation each wrapped call is evaluated twice. Metric accumulations use the same pattern
-(no ``0 * NaN``).
+differentiation each wrapped call is evaluated twice (measured on the arm, batch 16: reverse mode
+about 1.1x, forward mode with two directions about 1.35x the unwrapped time). Forward mode
+(``jax.jvp``/``jax.jacfwd``) is NaN-free without the wrapping (the freezing selects discard bad
+tangents), so a forward-mode-only user can pass ``safe_gradients=False``. Metric accumulations
+use the same pattern (no ``0 * NaN``).
 
 The controller is anything satisfying :class:`npgmv_jax.protocols.LoopController` (NPGMV, GPC,
 the PID baseline): ``init``, ``step``, ``preview_length`` and ``correct_applied`` (or ``None``).

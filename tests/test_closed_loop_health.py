@@ -177,6 +177,14 @@ GRAD = jax.jit(jax.grad(lambda lam, sims: _batch_cost(LOOP_G, lam, sims)[0]))
 GRAD_UNSAFE = jax.jit(jax.grad(lambda lam, sims: _batch_cost(LOOP_G_UNSAFE, lam, sims)[0]))
 
 
+def _jvp(loop):
+    cost = lambda lam, sims: _batch_cost(loop, lam, sims)[0]
+    return jax.jit(lambda lam, sims, d: jax.jvp(lambda l_: cost(l_, sims), (lam,), (d,))[1])
+
+
+JVP, JVP_UNSAFE = _jvp(LOOP_G), _jvp(LOOP_G_UNSAFE)
+
+
 def test_gradient_through_a_diverging_sample_is_finite_and_exact():
     """Sample 2 (reversed input) diverges: its controller's model breaks down (solve NaN on finite
     data, ``solve_nonfinite``). Reverse-mode ``jax.grad`` of the batch cost w.r.t. the shared
@@ -184,7 +192,8 @@ def test_gradient_through_a_diverging_sample_is_finite_and_exact():
 
     - is finite and equals the gradient of the batch without sample 2 (rtol 1e-12);
     - equals central finite differences of the batch cost along a random direction (rel 1e-6);
-    - without the safe-value wrapping (``safe_gradients=False``) it is NaN (so the test can fail).
+    - without the safe-value wrapping (``safe_gradients=False``) it is NaN (so the test can fail);
+    - forward mode gives the same directional derivative with and without the wrapping.
     """
     lam = PARAMS.lam
     cost, met = COST(lam, SIMS)
@@ -200,6 +209,11 @@ def test_gradient_through_a_diverging_sample_is_finite_and_exact():
     ad = float(np.sum(g * np.asarray(d)))
     assert abs(ad - fd) <= 1e-6 * abs(fd), (ad, fd)
     assert not np.all(np.isfinite(np.asarray(GRAD_UNSAFE(lam, SIMS))))
+    # forward mode (jax.jvp) is NaN-free with or without the wrapping (the freezing selects
+    # discard bad tangents) and gives the same directional derivative (rel 1e-10)
+    for f in (JVP, JVP_UNSAFE):
+        t = float(f(lam, SIMS, d))
+        assert abs(t - ad) <= 1e-10 * abs(ad), (t, ad)
 
 
 def test_guarded_call_derivatives():
