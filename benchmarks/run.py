@@ -35,7 +35,6 @@ kernels (the batched LU and Cholesky) go through SciPy's LAPACK, so this applies
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -1185,12 +1184,11 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
 
 
 def _cli(argv=None):
-    p = argparse.ArgumentParser(prog="npgmv bench", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default=None, help="output folder (default bench_out/)")
-    p.add_argument("--quick", action="store_true", help="fewer steps and batches (minutes)")
-    p.add_argument("--resume", action="store_true", help="keep the finished sections in --out")
-    args = p.parse_args(argv)
-    main(args.out, args.quick, args.resume)
+    """``python -m benchmarks.run [--out DIR] [--quick] [--resume | --force]``: the same as
+    ``npgmv bench`` (its output-folder checks, its handling of SIGINT/SIGTERM)."""
+    from experiments.cli import main as npgmv
+
+    return npgmv(["bench", *(sys.argv[1:] if argv is None else argv)], hard_exit=argv is None)
 
 
 if __name__ == "__main__":
@@ -1199,4 +1197,4 @@ if __name__ == "__main__":
         jax.config.update("jax_enable_x64", True)
         print("MEMORY " + json.dumps(_memory_probe(N, B, S)))
     else:
-        _cli()
+        sys.exit(_cli())

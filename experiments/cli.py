@@ -2,47 +2,76 @@
 
 ::
 
-    npgmv run   CONFIG [--out DIR] [--samples S] [--seed N] [--set PATH=VALUE ...]
-    npgmv tune  CONFIG [--out DIR] [--resume] [--set PATH=VALUE ...]
-    npgmv sweep CONFIG [--out DIR] [--resume] [--set PATH=VALUE ...]
-    npgmv bench [--out DIR] [--quick] [--resume]
+    npgmv run   CONFIG [--out DIR] [--resume | --force] [--samples S] [--seed N] [--set P=V ...]
+    npgmv tune  CONFIG [--out DIR] [--resume | --force] [--set PATH=VALUE ...]
+    npgmv sweep CONFIG [--out DIR] [--resume | --force] [--set PATH=VALUE ...]
+    npgmv bench [--out DIR] [--resume | --force] [--quick]
     npgmv check CONFIG [--kind auto|run|tune|sweep] [--set PATH=VALUE ...]
 
 Every command reads and validates its configuration first, before anything is imported from the
 numerical layers or compiled; overrides (``--samples``, ``--seed``, ``--set``) go through
-:func:`experiments.config.apply_overrides`, so they are validated too. A bad file, a bad override,
-a missing file or invalid YAML prints ``npgmv: error: ...`` (one line per problem, with the file and
-line) to stderr and exits with status 2, without a traceback. The resolved configuration (defaults
-filled) is written to ``DIR/config.yaml``, then the work is dispatched by a lazy import to
-``experiments.robot_arm.run_study``, ``experiments.tune.run_tune``, ``experiments.sweep.run_sweep`` or
-``benchmarks.run.main``; if that module is missing the command exits with status 1.
+:func:`experiments.config.apply_overrides`, so they are validated too. A user mistake (a bad
+file or override, a missing file, invalid YAML, an unusable output folder, a run too big for this
+machine) prints ``npgmv: error: ...`` (one line per problem, with the file and line where known)
+to stderr and exits with status 2, without a traceback.
 
-Without ``--out``, results go to a fresh ``runs/<name>-<timestamp>/``. ``--resume`` continues a
-tune/sweep in ``--out DIR`` and refuses to if the configuration differs from ``DIR/config.yaml``.
+Output folder (``--out DIR``; default a fresh ``runs/<name>-<timestamp>/``): created and checked
+for writability before anything is compiled. A folder that is not empty is refused unless
+
+- ``--resume``: continue the work found there (``run`` from its finished Monte-Carlo chunks,
+  ``tune``/``sweep`` from their checkpoints, ``bench`` from its finished sections); refused when
+  the configuration differs from ``DIR/config.yaml``;
+- ``--force``: delete what is there and start over; only a folder that holds an ``npgmv`` result
+  (``config.yaml``, or ``bench_partial.json``/``bench.json`` for ``bench``), never one holding the
+  config file being run, the current folder or one of its parents.
+
+Then the resolved configuration (defaults filled) is written to ``DIR/config.yaml`` and the work
+is dispatched by a lazy import to ``experiments.run.run_study``, ``experiments.tune.run_tune``,
+``experiments.sweep.run_sweep`` or ``benchmarks.run.main``; a missing module exits with status 1.
+``run`` first estimates the memory the samples need (:func:`experiments.execution.estimate_run`)
+and refuses what cannot fit; a long run says its measured time left once chunks are running.
+
+Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
+on disk (every result file, chunk and checkpoint is written atomically), the command to continue
+is printed, and the exit status is 130 (SIGINT) or 143 (SIGTERM). A second signal ends the process
+immediately. An inherited "ignore SIGINT" (a background job of a script) is kept: send SIGTERM.
+
+Why the process ends with ``os._exit`` after an interruption (when run as the program): the
+interrupt can land while XLA compiles on one of its worker threads; normal interpreter shutdown
+then destroys the XLA client (``PjRtClient``, its devices and thread pool) while that thread still
+runs, and the thread's next use of a destroyed device (``SingleDeviceSharding::Create``) jumps to
+a null pointer: the exit status 139 (segfault) seen after "interrupted". Skipping the shutdown
+(output flushed first; nothing else needs it) removes that race.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import shlex
+import shutil
+import signal
 import sys
+import tempfile
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from experiments.config import (
-    ConfigError,
-    StudyConfig,
-    apply_overrides,
-    format_path,
-    load_config,
-    load_yaml,
-    resolve,
-)
+if TYPE_CHECKING:
+    from experiments.config import StudyConfig
+
+# Nothing heavy is imported at module level, so that `python -m experiments.cli` installs its
+# signal handlers (in main) before pydantic, NumPy and JAX are imported (several seconds here).
 
 PROG = "npgmv"
 
-__all__ = ["main", "build_parser"]
+__all__ = ["CLIError", "Interrupted", "build_parser", "main"]
+
+_MARKERS = {"bench": ("bench_partial.json", "bench.json")}
+_DEFAULT_MARKERS = ("config.yaml",)
 
 
 class CLIError(Exception):
@@ -52,6 +81,110 @@ class CLIError(Exception):
         self.lines = [lines] if isinstance(lines, str) else list(lines)
         self.code = code
         super().__init__("\n".join(self.lines))
+
+
+# ---------------------------------------------------------------------------------------------
+# Signals
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM received (a ``KeyboardInterrupt``, so code that cleans up after Ctrl-C
+    cleans up after SIGTERM too)."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+
+class _Signals:
+    """SIGINT/SIGTERM -> :class:`Interrupted` raised in the main thread, until it is handled.
+
+    Python runs a signal handler between two bytecodes of the main thread, wherever it is, also
+    inside a garbage-collector callback (JAX registers one) or a ``__del__``, where an exception is
+    printed as "Exception ignored" and dropped: the run then went on as if nothing happened. So
+    after the first signal a watcher thread raises it again (``_thread.interrupt_main``) every
+    0.2 s until :meth:`handled` is called, and a dropped :class:`Interrupted` is not printed.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._handled = threading.Event()
+        self._old: dict[int, Any] = {}
+        self._old_hook = None
+        self._watcher: threading.Thread | None = None
+
+    def install(self) -> bool:
+        if threading.current_thread() is not threading.main_thread():
+            return False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old = signal.getsignal(sig)
+            if sig == signal.SIGINT and old is signal.SIG_IGN:
+                continue  # a background job of a non-interactive shell: keep ignoring Ctrl-C
+            self._old[sig] = old
+            signal.signal(sig, self._handler)
+        self._old_hook = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
+        return True
+
+    def restore(self) -> None:
+        self._handled.set()
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+        if self._old_hook is not None:
+            sys.unraisablehook = self._old_hook
+            self._old_hook = None
+
+    def handled(self) -> None:
+        """The interruption reached the top level: stop re-raising it."""
+        self._handled.set()
+
+    def _handler(self, signum, frame) -> None:
+        if self._handled.is_set():
+            if self.signum is not None:  # a second signal while stopping: stop now
+                _flush()
+                os._exit(128 + self.signum)
+            return
+        if self.signum is None:
+            self.signum = signum
+            self._watcher = threading.Thread(target=self._rearm, name="npgmv-stop", daemon=True)
+            self._watcher.start()
+        raise Interrupted(self.signum)
+
+    def _rearm(self) -> None:
+        import _thread
+
+        while not self._handled.wait(0.2):
+            _thread.interrupt_main(self.signum)
+
+    def _unraisable(self, args) -> None:
+        if isinstance(args.exc_value, Interrupted):
+            return  # dropped where it was raised; the watcher raises it again
+        (self._old_hook or sys.__unraisablehook__)(args)
+
+
+def _flush() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+
+
+class _Run:
+    """What the command in progress has set up (for the resume hint after an interruption)."""
+
+    def __init__(self) -> None:
+        self.command: str | None = None
+        self.out: Path | None = None
+        self.argv: list[str] = []
+
+
+_RUN = _Run()
 
 
 def _entry(module: str, attr: str, command: str):
@@ -74,6 +207,8 @@ def _entry(module: str, attr: str, command: str):
 
 def _parse_sets(items: Sequence[str] | None) -> dict[str, Any]:
     """``["a.b=3", "c=[1, 2]"]`` -> ``{"a.b": 3, "c": [1, 2]}`` (values parsed as YAML)."""
+    from experiments.config import ConfigError, load_yaml
+
     out: dict[str, Any] = {}
     for item in items or ():
         path, sep, text = item.partition("=")
@@ -88,6 +223,8 @@ def _parse_sets(items: Sequence[str] | None) -> dict[str, Any]:
 
 
 def _load(path: str, kind: str, overrides: dict[str, Any]) -> StudyConfig:
+    from experiments.config import ConfigError, apply_overrides, load_config
+
     config = load_config(path, kind)
     if overrides:
         try:
@@ -99,6 +236,8 @@ def _load(path: str, kind: str, overrides: dict[str, Any]) -> StudyConfig:
 
 def _diff(a: Any, b: Any, loc: tuple = ()) -> list[str]:
     """Dotted paths where two plain data trees differ."""
+    from experiments.config import format_path
+
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in list(dict.fromkeys([*a, *b])):
@@ -114,46 +253,144 @@ def _diff(a: Any, b: Any, loc: tuple = ()) -> list[str]:
     return [] if a == b else [format_path(loc) or "<top>"]
 
 
-def _out_dir(
-    out: str | None, config: StudyConfig, *, resume: bool = False, guard: bool = False
-) -> Path:
-    """The output folder: ``--out DIR`` (created), else a fresh ``runs/<name>-<timestamp>``."""
-    from experiments.io import make_run_dir, to_jsonable
+def _why(e: OSError) -> str:
+    return e.strerror or str(e)
 
+
+# ---------------------------------------------------------------------------------------------
+# Output folders
+
+
+def _check_resume(path: Path, config: StudyConfig | None, command: str) -> None:
+    """``--resume`` into ``path``: something to continue, with the same configuration."""
+    from experiments.config import ConfigError, load_yaml, resolve
+    from experiments.io import to_jsonable
+
+    markers = _MARKERS.get(command, _DEFAULT_MARKERS)
+    if not any((path / m).is_file() for m in markers):
+        raise CLIError(f"--resume: nothing to continue in {path} (no {markers[0]})")
+    if config is None:
+        return
+    saved = path / "config.yaml"
+    try:
+        old, _ = load_yaml(saved.read_text(encoding="utf-8"), saved)
+    except (OSError, UnicodeDecodeError, ConfigError) as e:
+        raise CLIError(f"--resume: cannot read {saved}: {e}") from None
+    diff = _diff(to_jsonable(old, "string"), to_jsonable(resolve(config), "string"))
+    if diff:
+        shown = ", ".join(diff[:10]) + (f" (and {len(diff) - 10} more)" if len(diff) > 10 else "")
+        raise CLIError(
+            f"--resume: the config differs from {saved} at: {shown} (continue with the same "
+            "config and options, or use --force to start over)"
+        )
+
+
+def _is_within(inner: Path, outer: Path) -> bool:
+    try:
+        inner.relative_to(outer)
+        return True
+    except ValueError:
+        return False
+
+
+def _clear(path: Path, command: str, config_file: str | None) -> None:
+    """``--force``: delete the previous results in ``path`` (an ``npgmv`` folder only)."""
+    if path.is_symlink():
+        raise CLIError(f"--force: {path} is a symbolic link; not clearing it")
+    real = path.resolve()
+    cwd = Path.cwd().resolve()
+    if real == Path(real.anchor) or real == Path.home().resolve() or _is_within(cwd, real):
+        raise CLIError(f"--force: refusing to clear {path} (the current folder or one above it)")
+    if config_file is not None and _is_within(Path(config_file).resolve(), real):
+        raise CLIError(
+            f"--force: {path} holds the config file {config_file} being run; not clearing it "
+            "(copy the config elsewhere first)"
+        )
+    markers = _MARKERS.get(command, _DEFAULT_MARKERS)
+    if not any((path / m).is_file() for m in markers):
+        raise CLIError(
+            f"--force: {path} does not look like an {PROG} {command} result (no {markers[0]}); "
+            "not clearing it: delete it yourself or choose another folder"
+        )
+    # Move it aside first (atomic), so that an interruption never leaves a half-cleared folder
+    # that could be mistaken for results; then delete the moved copy.
+    aside = real.with_name(f".{real.name}.cleared-{os.getpid()}-{time.time_ns()}")
+    try:
+        real.rename(aside)
+    except OSError as e:
+        raise CLIError(f"--force: cannot clear {path}: {_why(e)}") from None
+    shutil.rmtree(aside, ignore_errors=True)
+    if aside.exists():
+        print(f"{PROG}: warning: could not delete all of {aside}", file=sys.stderr)
+
+
+def _writable(path: Path, label: str) -> None:
+    """Create ``path`` (and parents) and prove a file can be written there."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".npgmv-write-test-")
+        try:
+            os.write(fd, b"ok")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as e:
+        raise CLIError(f"{label} {path}: cannot write there ({_why(e)})") from None
+
+
+def _out_dir(
+    out: str | None,
+    config: StudyConfig | None,
+    *,
+    command: str,
+    resume: bool = False,
+    force: bool = False,
+    config_file: str | None = None,
+    name: str = "run",
+) -> Path:
+    """The output folder, created, checked writable, and empty unless resumed (see module doc)."""
+    from experiments.io import make_run_dir
+
+    if resume and force:
+        raise CLIError("--resume and --force exclude each other")
     if out is None:
         if resume:
             raise CLIError("--resume needs --out DIR, the folder of the run to continue")
-        return make_run_dir("runs", config.name)
+        try:
+            path = make_run_dir("runs", name)
+        except OSError as e:
+            raise CLIError(f"cannot create a run folder under runs/: {_why(e)}") from None
+        _writable(path, "run folder")
+        return path
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise CLIError(f"--out {out}: exists and is not a folder")
-    saved = path / "config.yaml"
+    try:
+        entries = sorted(p.name for p in path.iterdir()) if path.is_dir() else []
+    except OSError as e:
+        raise CLIError(f"--out {out}: cannot read the folder ({_why(e)})") from None
     if resume:
-        if not saved.is_file():
-            raise CLIError(f"--resume: nothing to continue in {out} (no config.yaml)")
-        try:
-            old, _ = load_yaml(saved.read_text(encoding="utf-8"), saved)
-        except (OSError, ConfigError) as e:
-            raise CLIError(f"--resume: cannot read {saved}: {e}") from None
-        diff = _diff(to_jsonable(old, "string"), to_jsonable(resolve(config), "string"))
-        if diff:
-            shown = ", ".join(diff[:10]) + (
-                f" (and {len(diff) - 10} more)" if len(diff) > 10 else ""
-            )
-            raise CLIError(f"--resume: the config differs from {saved} at: {shown}")
-    elif guard and saved.exists():
+        _check_resume(path, config, command)
+    elif entries and force:
+        _clear(path, command, config_file)
+    elif entries:
+        shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
         raise CLIError(
-            f"--out {out} already holds a run (config.yaml): pass --resume to continue it, "
-            "or choose another folder"
+            f"--out {out} is not empty ({shown}): pass --resume to continue the run there, "
+            "--force to delete it and start over, or choose another folder"
         )
-    path.mkdir(parents=True, exist_ok=True)
+    _writable(path, "--out")
     return path
 
 
 def _write_config(out: Path, config: StudyConfig) -> None:
+    from experiments.config import resolve
     from experiments.io import write_yaml
 
-    write_yaml(out / "config.yaml", resolve(config))
+    try:
+        write_yaml(out / "config.yaml", resolve(config))
+    except OSError as e:
+        raise CLIError(f"cannot write {out / 'config.yaml'}: {_why(e)}") from None
 
 
 def _precision(config: StudyConfig) -> None:
@@ -165,6 +402,48 @@ def _precision(config: StudyConfig) -> None:
 
 def _rc(value: Any) -> int:
     return value if isinstance(value, int) and not isinstance(value, bool) else 0
+
+
+def _started(command: str, out: Path) -> None:
+    _RUN.command, _RUN.out = command, out
+
+
+def _check_size(config: StudyConfig, out: Path, created: bool) -> None:
+    """Refuse a run that cannot fit in this machine's memory or disk; warn when it is large."""
+    from experiments.execution import (
+        available_memory,
+        estimate_run,
+        fmt_bytes,
+        resource_problems,
+    )
+
+    est = estimate_run(config)
+    try:
+        free = shutil.disk_usage(out).free
+    except OSError:
+        free = None
+    errors, warnings = resource_problems(est, available_memory(), free)
+    for w in warnings:
+        print(f"{PROG}: warning: {w}", file=sys.stderr)
+    if errors:
+        if created:
+            try:
+                out.rmdir()  # ours and still empty
+            except OSError:
+                pass
+        raise CLIError(errors)
+    if est["samples"] > 1:
+        work = est["samples"] * est["jobs"] * est["steps"]
+        print(
+            f"{PROG}: {est['samples']} samples x {est['jobs']} controller runs x "
+            f"{est['steps']} steps ({work:.3g} sample-steps), about {fmt_bytes(est['total'])} "
+            "of memory; the time left is said once chunks run",
+            file=sys.stderr,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Commands
 
 
 def _cmd_run(args) -> int:
@@ -180,39 +459,58 @@ def _cmd_run(args) -> int:
     overrides.update(_parse_sets(args.set))
     config = _load(args.config, "run", overrides)
     run_study = _entry("experiments.run", "run_study", "run")
-    out = _out_dir(args.out, config)
+    existed = args.out is not None and Path(args.out).exists()
+    out = _out_dir(
+        args.out,
+        config,
+        command="run",
+        resume=args.resume,
+        force=args.force,
+        config_file=args.config,
+        name=config.name,
+    )
+    _started("run", out)
     _precision(config)
+    _check_size(config, out, created=not existed and not args.resume)
     _write_config(out, config)
     print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
-    return _rc(run_study(config, out, samples=config.scenario.samples, seed=config.seed))
+    extra = {"resume": True} if args.resume else {}
+    return _rc(run_study(config, out, samples=config.scenario.samples, seed=config.seed, **extra))
+
+
+def _cmd_study(args, command: str, module: str, attr: str) -> int:
+    config = _load(args.config, command, _parse_sets(args.set))
+    fn = _entry(module, attr, command)
+    out = _out_dir(
+        args.out,
+        config,
+        command=command,
+        resume=args.resume,
+        force=args.force,
+        config_file=args.config,
+        name=config.name,
+    )
+    _started(command, out)
+    _precision(config)
+    _write_config(out, config)
+    print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
+    return _rc(fn(config, out, args.resume))
 
 
 def _cmd_tune(args) -> int:
-    config = _load(args.config, "tune", _parse_sets(args.set))
-    run_tune = _entry("experiments.tune", "run_tune", "tune")
-    out = _out_dir(args.out, config, resume=args.resume, guard=True)
-    _precision(config)
-    _write_config(out, config)
-    print(f"{PROG}: tune {config.name!r}: results in {out}", file=sys.stderr)
-    return _rc(run_tune(config, out, args.resume))
+    return _cmd_study(args, "tune", "experiments.tune", "run_tune")
 
 
 def _cmd_sweep(args) -> int:
-    config = _load(args.config, "sweep", _parse_sets(args.set))
-    run_sweep = _entry("experiments.sweep", "run_sweep", "sweep")
-    out = _out_dir(args.out, config, resume=args.resume, guard=True)
-    _precision(config)
-    _write_config(out, config)
-    print(f"{PROG}: sweep {config.name!r}: results in {out}", file=sys.stderr)
-    return _rc(run_sweep(config, out, args.resume))
+    return _cmd_study(args, "sweep", "experiments.sweep", "run_sweep")
 
 
 def _cmd_bench(args) -> int:
-    from experiments.io import make_run_dir
-
     bench = _entry("benchmarks.run", "main", "bench")
-    out = Path(args.out) if args.out else make_run_dir("runs", "bench")
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(
+        args.out, None, command="bench", resume=args.resume, force=args.force, name="bench"
+    )
+    _started("bench", out)
     print(f"{PROG}: bench: results in {out}", file=sys.stderr)
     return _rc(bench(out, args.quick, args.resume))
 
@@ -220,6 +518,7 @@ def _cmd_bench(args) -> int:
 def _cmd_check(args) -> int:
     import yaml
 
+    from experiments.config import resolve
     from experiments.io import to_jsonable
 
     config = _load(args.config, args.kind, _parse_sets(args.set))
@@ -237,13 +536,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def common(p, resume: bool):
-        p.add_argument("config", metavar="CONFIG", help="YAML study file")
-        p.add_argument(
-            "--out", metavar="DIR", help="output folder (default: runs/<name>-<timestamp>)"
+    def out_options(p, default: str):
+        p.add_argument("--out", metavar="DIR", help=f"output folder (default: {default})")
+        g = p.add_mutually_exclusive_group()
+        g.add_argument(
+            "--resume", action="store_true", help="continue the unfinished work in --out DIR"
         )
-        if resume:
-            p.add_argument("--resume", action="store_true", help="continue the run in --out DIR")
+        g.add_argument(
+            "--force", action="store_true", help="delete the results in --out DIR, start over"
+        )
+
+    def common(p):
+        p.add_argument("config", metavar="CONFIG", help="YAML study file")
+        out_options(p, "runs/<name>-<timestamp>")
         p.add_argument(
             "--set",
             action="append",
@@ -252,7 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     p = sub.add_parser("run", help="simulate the controllers on the scenario (Table 1, Figs 6-7)")
-    common(p, resume=False)
+    common(p)
     p.add_argument(
         "--samples", type=int, metavar="S", help="Monte-Carlo samples (scenario.samples)"
     )
@@ -270,20 +575,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("tune", help="robust weight search and refinement (spec §10)")
-    common(p, resume=True)
+    p = sub.add_parser("tune", help="robust weight search and gradient refinement")
+    common(p)
     p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser("sweep", help="re-run a study over a grid of field values")
-    common(p, resume=True)
+    common(p)
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("bench", help="timing benchmarks")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/bench-<timestamp>)")
+    out_options(p, "runs/bench-<timestamp>")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
-    p.add_argument(
-        "--resume", action="store_true", help="keep the sections already finished in --out DIR"
-    )
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("check", help="validate a config and print it with defaults filled")
@@ -301,28 +603,97 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _fail(lines: Sequence[str], code: int):
+def _resume_hint(argv: Sequence[str]) -> str:
+    """The command line that continues the interrupted one (``--out DIR --resume``)."""
+    words, skip = [], False
+    for w in argv:
+        if skip:
+            skip = False
+        elif w == "--out":
+            skip = True
+        elif w.startswith("--out=") or w in ("--force", "--resume"):
+            continue
+        else:
+            words.append(w)
+    return shlex.join([PROG, *words, "--out", str(_RUN.out), "--resume"])
+
+
+def _interrupted(signum: int, argv: Sequence[str]) -> list[str]:
+    name = signal.Signals(signum).name
+    if _RUN.out is None:
+        return [f"interrupted ({name}) before any work started; nothing was written"]
+    try:
+        kept = sum(
+            1
+            for p in _RUN.out.rglob("*")
+            if p.is_file() and p.name != "config.yaml" and not p.name.startswith(".")
+        )
+    except OSError:
+        kept = 0
+    markers = _MARKERS.get(_RUN.command or "", _DEFAULT_MARKERS)
+    if not any((_RUN.out / m).is_file() for m in markers):
+        return [
+            f"interrupted ({name}) before any result was written to {_RUN.out}",
+            f"start again with: {shlex.join([PROG, *argv])}",
+        ]
+    return [
+        f"interrupted ({name}): the finished work is kept in {_RUN.out} ({kept} result file(s), "
+        "each written whole)",
+        f"continue with: {_resume_hint(argv)}",
+    ]
+
+
+def _report(lines: Sequence[str]) -> None:
     for line in lines:
         print(f"{PROG}: error: {line}", file=sys.stderr)
-    raise SystemExit(code)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, hard_exit: bool | None = None) -> int:
     """Run ``npgmv`` with ``argv`` (default ``sys.argv[1:]``); return 0 on success.
 
-    Errors raise ``SystemExit``: 2 for usage and configuration errors (messages on stderr, no
-    traceback), 1 when the module a command dispatches to is missing, 130 on Ctrl-C.
+    Errors raise ``SystemExit``: 2 for usage, configuration and output-folder errors (messages on
+    stderr, no traceback), 1 when the module a command dispatches to is missing or a file cannot
+    be written, 130 on SIGINT and 143 on SIGTERM. ``hard_exit`` (default: when ``argv`` is None,
+    i.e. run as the program) ends an interrupted process with ``os._exit`` (see the module doc).
     """
-    args = build_parser().parse_args(argv)
+    from_program = argv is None
+    hard = from_program if hard_exit is None else hard_exit
+    argv = list(sys.argv[1:] if argv is None else argv)
+    _RUN.__init__()
+    signals = _Signals()
+    signals.install()
+    code = 1
     try:
-        return args.func(args)
-    except ConfigError as e:
-        _fail(e.lines(), 2)
-    except CLIError as e:
-        _fail(e.lines, e.code)
-    except KeyboardInterrupt:
-        _fail(["interrupted"], 130)
-    return 1  # unreachable
+        args = build_parser().parse_args(argv)
+        from experiments.config import ConfigError
+
+        try:
+            return args.func(args)
+        except ConfigError as e:
+            _report(e.lines())
+            code = 2
+        except CLIError as e:
+            _report(e.lines)
+            code = e.code
+        except MemoryError:
+            _report(["out of memory (use fewer --samples or a smaller mc_chunk)"])
+            code = 1
+        except OSError as e:
+            if e.filename is None:
+                raise
+            _report([f"{e.filename}: {_why(e)}"])
+            code = 1
+    except KeyboardInterrupt as e:  # Interrupted, or Ctrl-C before the handlers were installed
+        signals.handled()
+        signum = e.signum if isinstance(e, Interrupted) else signal.SIGINT
+        _report(_interrupted(signum, argv))
+        code = 128 + signum
+        if hard:
+            _flush()
+            os._exit(code)
+    finally:
+        signals.restore()
+    raise SystemExit(code)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,24 @@
-"""Devices and hosts of a study's batched Monte-Carlo rollouts (the ``execution`` config block).
+"""Devices, hosts and resources of a study's batched Monte-Carlo rollouts (``execution`` block).
 
 ``execution.host_devices`` (CPU) and ``execution.distributed`` must act before JAX starts its
 backends; :func:`start` applies them (or says clearly that it is too late) and reports the
 devices the samples will be laid over. :func:`batched_rollout` returns the vmapped rollout, jitted
-plainly or sharded over every device (:mod:`npgmv_jax.sharding`), with NumPy results either way.
+plainly or sharded over the study's devices (:mod:`npgmv_jax.sharding`), with NumPy results
+either way. :func:`estimate_run` sizes a run's memory before anything is compiled (``npgmv run``
+refuses what cannot fit); :class:`ChunkTimer` gives the measured time left once chunks run.
+
+Forced host devices and the intra-op pool (why ``host_devices = N`` starts more than N): XLA:CPU
+runs the thunks of every device's program on one intra-op thread pool of ``max(CPU count, device
+count)`` threads, and jaxlib 0.10's batched LAPACK kernels (``lapack_dgetrf_ffi`` behind
+``jnp.linalg.solve``, ``dpotrf`` behind Cholesky) split their batch over that same pool and block
+until the parts are done (``ParallelBatchMap``: ``BlockingCounter::Wait``). When as many devices
+as pool threads each run such a kernel at once, every pool thread is blocked waiting for parts
+that no free thread can run: the process hangs at 0 % CPU. ``npgmv run --shard --devices 2`` on a
+2-core machine did exactly that in its first 64-sample NPGMV chunk (32 samples per device; small
+per-device batches are not split, so 8-sample chunks ran). The remedy here: ``N`` devices are
+used but ``N + max(N, CPU count)`` are started, so the pool has at least ``N`` threads more than
+the devices can block. (``--xla_cpu_enable_concurrency_optimized_scheduler=false`` does not
+help.)
 """
 
 from __future__ import annotations
@@ -17,6 +32,21 @@ import numpy as np
 from experiments.config import ConfigError, Problem
 
 _COUNT_FLAG = "--xla_force_host_platform_device_count"
+_USED: dict[str, int] = {}  # {"per_process": N} when host devices were started with spares
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on (the affinity mask; ``os.cpu_count()`` elsewhere)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def forced_device_count(n: int) -> int:
+    """Host devices started for ``host_devices = n``: ``n`` used plus spares that keep the
+    intra-op pool larger than what ``n`` devices can block (see the module doc)."""
+    return n + max(n, cpu_count())
 
 
 def start(execution) -> dict[str, Any]:
@@ -34,7 +64,9 @@ def start(execution) -> dict[str, Any]:
             import jax
 
             have = jax.local_device_count()
-            if have != n:
+            if have == forced_device_count(n):
+                _USED["per_process"] = n
+            elif have != n:
                 raise ConfigError(
                     [
                         Problem(
@@ -46,7 +78,8 @@ def start(execution) -> dict[str, Any]:
                 )
         else:
             flags = re.sub(rf"{_COUNT_FLAG}=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
-            os.environ["XLA_FLAGS"] = f"{flags} {_COUNT_FLAG}={n}".strip()
+            os.environ["XLA_FLAGS"] = f"{flags} {_COUNT_FLAG}={forced_device_count(n)}".strip()
+            _USED["per_process"] = n
     dist = execution.distributed
     if dist is not None:
         import jax
@@ -70,10 +103,25 @@ def start(execution) -> dict[str, Any]:
 
     return {
         "shard": bool(execution.shard),
-        "devices": jax.device_count() if execution.shard else 1,
+        "devices": len(study_devices()) if execution.shard else 1,
         "processes": jax.process_count(),
         "process_id": jax.process_index(),
     }
+
+
+def study_devices() -> list:
+    """The devices a sharded study uses: every device, or with spare host devices started
+    (:func:`forced_device_count`) the first ``host_devices`` of each process."""
+    import jax
+
+    n = _USED.get("per_process")
+    if n is None or jax.local_device_count() != forced_device_count(n):
+        return list(jax.devices())
+    return [
+        d
+        for p in range(jax.process_count())
+        for d in sorted(jax.local_devices(process_index=p), key=lambda d: d.id)[:n]
+    ]
 
 
 def batched_rollout(rollout, in_axes, shard: bool):
@@ -82,9 +130,9 @@ def batched_rollout(rollout, in_axes, shard: bool):
     import jax
 
     if shard:
-        from npgmv_jax.sharding import sharded_batched
+        from npgmv_jax.sharding import sample_mesh, sharded_batched
 
-        return sharded_batched(rollout, in_axes, gather=True)
+        return sharded_batched(rollout, in_axes, sample_mesh(study_devices()), gather=True)
     f = jax.jit(jax.vmap(rollout, in_axes=in_axes))
 
     def run(*args):
@@ -104,3 +152,198 @@ def use_precision(precision: str) -> None:
     if precision not in ("float64", "float32"):
         raise ValueError(f"precision: expected 'float64' or 'float32', got {precision!r}")
     jax.config.update("jax_enable_x64", precision == "float64")
+
+
+# ---------------------------------------------------------------------------------------------
+# Resources: memory before the run, time left while it runs
+
+GIB = 1024**3
+
+# Bytes per sample of the terms of :func:`estimate_run` (measured on the arm study, 24 columns of
+# samples.csv: ``report._samples_rows`` + ``io.write_csv`` peak at 3.5 KB per row under
+# tracemalloc, ~146 B per cell, and write ~16 B per cell to disk).
+_CSV_CELL_BYTES = 150
+_CSV_CELL_DISK = 16
+_PROCESS_BYTES = 1 * GIB  # JAX, the compiled programs, the nominal trajectories
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still allocate: ``MemAvailable`` of ``/proc/meminfo``, capped by
+    a cgroup memory limit; None where neither can be read (not Linux)."""
+    avail = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    for limit_f, usage_f in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        (
+            "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+            "/sys/fs/cgroup/memory/memory.usage_in_bytes",
+        ),
+    ):
+        try:
+            with open(limit_f, encoding="ascii") as f:
+                text = f.read().strip()
+            if text == "max":
+                continue
+            with open(usage_f, encoding="ascii") as f:
+                left = int(text) - int(f.read().strip())
+        except (OSError, ValueError):
+            continue
+        if left < 2**60:  # cgroup v1 writes a huge number for "no limit"
+            avail = left if avail is None else min(avail, left)
+    return avail
+
+
+def _theta_size(plant, params: dict) -> int:
+    """Numbers in one sample's model-unit ``theta`` (abstract evaluation, nothing compiled)."""
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        vals = {k: jnp.asarray(v, float) for k, v in params.items()}
+        shapes = jax.eval_shape(plant.theta, vals)
+        return sum(int(np.prod(s.shape)) for s in jax.tree_util.tree_leaves(shapes))
+    except Exception:  # noqa: BLE001 - an estimate: fall back to one number per parameter
+        return len(params)
+
+
+def estimate_run(config, samples: int | None = None) -> dict[str, Any]:
+    """Rough memory (bytes) and disk use of ``npgmv run`` with ``samples`` Monte-Carlo samples.
+
+    A model, not a measurement, counting what grows with the sample count S: each job's
+    per-sample statistics (kept per chunk, then concatenated: twice), the drawn parameters and
+    ``theta`` of all S samples (drawn up front, NumPy and JAX copies), ``samples.csv`` (built in
+    memory as one dict per row before it is written), the figures' copies of the statistics; plus
+    one chunk's working set (the largest controller's ``((N+1) m)^2`` horizon matrices, a few
+    copies per sample) and a fixed 1 GiB for JAX and the compiled programs.
+
+    Returns ``{"samples", "jobs", "steps", "parts": {name: bytes}, "total", "disk"}``.
+    """
+    from experiments.build import numeric_params
+    from experiments.config import plant_of
+
+    scn = config.scenario
+    S = scn.samples if samples is None else int(samples)
+    variants = list(config.plant.variants) or [None]
+    plant = plant_of(config, variants[0])
+    p, m = len(plant.outputs), len(plant.inputs)
+    params = numeric_params(dict(config.plant.params))
+    n_par, n_theta = len(params), _theta_size(plant, params)
+    per_variant = len(config.controllers) + len(scn.actuator.limited_copies)
+    jobs = per_variant * len(variants)
+    mc = S > 1
+    stats = 8 * (p + 3 * m) + 1 + 3 * 8  # rms p, std/rate/clip m each, diverged, 3 counters
+    cols = 2 + n_par + per_variant * (1 + p)
+    rows = S * len(variants) if mc else 0
+    horizon = max((getattr(c, "horizon", 0) for c in config.controllers.values()), default=0)
+    chunk = min(S, scn.mc_chunk) if mc else 1
+    parts = {
+        "per-sample statistics": 2 * jobs * S * stats if mc else 0,
+        "drawn parameters": 3 * 8 * (n_par + n_theta) * S * len(variants) + 16 * S if mc else 0,
+        "samples.csv": rows * cols * _CSV_CELL_BYTES,
+        "figures": 4 * 8 * jobs * S * (p + m) if mc and config.output.figures else 0,
+        "one chunk": 4 * 8 * chunk * ((horizon + 1) * m) ** 2 * per_variant,
+        "JAX and the compiled programs": _PROCESS_BYTES,
+    }
+    return {
+        "samples": S,
+        "jobs": jobs,
+        "steps": scn.steps,
+        "parts": parts,
+        "total": sum(parts.values()),
+        "disk": rows * cols * _CSV_CELL_DISK,
+    }
+
+
+def fmt_bytes(n: float) -> str:
+    """``1.5 GiB``, ``320 MiB``, ``12 KiB``."""
+    for unit, size in (("GiB", GIB), ("MiB", 1024**2), ("KiB", 1024)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{int(n)} B"
+
+
+def fmt_seconds(s: float) -> str:
+    """``45 s``, ``12 min``, ``3.5 h``, ``2.1 days``."""
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s / 60:.0f} min"
+    if s < 2 * 86400:
+        return f"{s / 3600:.1f} h"
+    return f"{s / 86400:.1f} days"
+
+
+def resource_problems(est: dict, available: int | None, free_disk: int | None):
+    """``(errors, warnings)``: one line each; errors when the estimate cannot fit (memory above
+    90 % of ``available``, or output above the free disk), warnings above half the memory."""
+    errors, warnings = [], []
+    total, S = est["total"], est["samples"]
+    big = sorted(est["parts"].items(), key=lambda kv: -kv[1])[:3]
+    detail = ", ".join(f"{k} {fmt_bytes(v)}" for k, v in big if v)
+    if available is not None and total > 0.9 * available:
+        fixed = est["parts"]["JAX and the compiled programs"] + est["parts"]["one chunk"]
+        per_sample = max(1.0, (total - fixed) / max(S, 1))
+        fit = int(max(0, 0.9 * available - fixed) / per_sample)
+        errors.append(
+            f"{S} samples need about {fmt_bytes(total)} of memory ({detail}), but this machine "
+            f"has {fmt_bytes(available)} available: use at most about {fit} samples here "
+            "(--samples), or split the study into several runs with different seeds"
+        )
+    elif available is not None and total > 0.5 * available:
+        warnings.append(
+            f"{S} samples need about {fmt_bytes(total)} of memory ({detail}); "
+            f"{fmt_bytes(available)} is available"
+        )
+    if free_disk is not None and est["disk"] > free_disk:
+        errors.append(
+            f"samples.csv for {S} samples needs about {fmt_bytes(est['disk'])} of disk, but the "
+            f"output folder's disk has {fmt_bytes(free_disk)} free"
+        )
+    return errors, warnings
+
+
+class ChunkTimer:
+    """The measured time left of a run's Monte-Carlo chunks, said once per job when it is long.
+
+    ``done(name, seconds, computed)`` after every chunk (``computed=False``: read back from a
+    resumed run). A job's first computed chunk includes its compilation and is not used; from its
+    second one on, the time left is (chunks left) x (the last chunk's time), the jobs not started
+    yet assumed to cost the same. Said on ``stream`` when above ``warn_after`` seconds.
+    """
+
+    def __init__(self, total_chunks: int, chunk_size: int, warn_after: float = 60.0, stream=None):
+        import sys
+
+        self.left = total_chunks
+        self.chunk_size = chunk_size
+        self.warn_after = warn_after
+        self.stream = stream if stream is not None else sys.stderr
+        self.computed: dict[str, int] = {}
+        self.said: set[str] = set()
+
+    def done(self, name: str, seconds: float, computed: bool = True) -> float | None:
+        """Record a chunk; return the estimated seconds left (None before a timed chunk)."""
+        self.left -= 1
+        if not computed:
+            return None
+        k = self.computed[name] = self.computed.get(name, 0) + 1
+        if k < 2:
+            return None
+        eta = self.left * seconds
+        if eta > self.warn_after and name not in self.said:
+            self.said.add(name)
+            print(
+                f"npgmv: estimate: {seconds:.2f} s per {self.chunk_size}-sample chunk of {name} "
+                f"(measured): about {fmt_seconds(eta)} left for {self.left} chunk(s), the other "
+                "controllers assumed alike; finished chunks are kept: stop with Ctrl-C and "
+                "continue with --resume",
+                file=self.stream,
+                flush=True,
+            )
+        return eta

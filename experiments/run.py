@@ -106,7 +106,7 @@ class _Chunks:
         io.write_bytes(p, buf.getvalue())
 
 
-def _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar):
+def _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar, timer=None):
     from experiments.execution import batched_rollout
 
     plant = study.plant
@@ -121,6 +121,7 @@ def _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar):
     ref = jnp.asarray(study.reference)
     for i, s0 in enumerate(range(0, S, C)):
         got = chunks.load(name, i, fp)
+        t_chunk = time.perf_counter()
         if got is None:
             idx = np.arange(s0, s0 + C) % S  # pad the last chunk (one compiled shape)
             sim_c = base._replace(theta=jax.tree_util.tree_map(lambda a, ix=idx: a[ix], thetas))
@@ -128,6 +129,10 @@ def _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar):
             n_real = min(C, S - s0)
             got = {k: v[:n_real] for k, v in sample_stats(met, plant).items()}
             chunks.save(name, i, fp, got)
+            if timer is not None:  # the measured time left (experiments.execution.ChunkTimer)
+                timer.done(name, time.perf_counter() - t_chunk)
+        elif timer is not None:
+            timer.done(name, 0.0, computed=False)
         parts.append(got)
         bar.update(1)
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -184,6 +189,9 @@ def run_study(
         total=len(jobs) * (1 + n_chunks), desc=config.name, disable=not progress, unit="batch"
     )
     mc_data = {}
+    from experiments.execution import ChunkTimer
+
+    timer = ChunkTimer(len(jobs) * n_chunks, scn.mc_chunk) if progress and mc else None
     if mc:
         from tuning.uncertainty import noise_keys
 
@@ -210,7 +218,7 @@ def run_study(
             continue
         thetas, _ = mc_data[v]
         fp = _fingerprint({"v": _VERSION, "config": relevant, "S": S, "seed": seed, "name": name})
-        st = _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar)
+        st = _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar, timer)
         results[name] = {"samples": st, "nominal": nominal}
     bar.close()
     plant0 = studies[variants[0]].plant
