@@ -104,6 +104,7 @@ class _Signals:
     printed as "Exception ignored" and dropped: the run then went on as if nothing happened. So
     after the first signal a watcher thread raises it again (``_thread.interrupt_main``) every
     0.2 s until :meth:`handled` is called, and a dropped :class:`Interrupted` is not printed.
+    Inside an ``import`` it is not raised at all (see :func:`_importing`), only after it.
     """
 
     def __init__(self) -> None:
@@ -149,6 +150,8 @@ class _Signals:
             self.signum = signum
             self._watcher = threading.Thread(target=self._rearm, name="npgmv-stop", daemon=True)
             self._watcher.start()
+        if _importing(frame):
+            return  # not inside an import (see _importing): the watcher raises it after
         raise Interrupted(self.signum)
 
     def _rearm(self) -> None:
@@ -161,6 +164,19 @@ class _Signals:
         if isinstance(args.exc_value, Interrupted):
             return  # dropped where it was raised; the watcher raises it again
         (self._old_hook or sys.__unraisablehook__)(args)
+
+
+def _importing(frame) -> bool:
+    """Whether the main thread is inside an ``import``. An exception raised there can land in an
+    extension module's initialisation (NumPy, jaxlib): NumPy turns it into an ``ImportError``,
+    jaxlib's nanobind code into ``std::terminate`` (exit -6), and a half-initialised module has
+    also ended in a segfault: so the signal waits until the import is done."""
+    depth = 0
+    while frame is not None and depth < 500:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame, depth = frame.f_back, depth + 1
+    return False
 
 
 def _flush() -> None:
@@ -636,16 +652,40 @@ def _interrupted(signum: int, argv: Sequence[str]) -> list[str]:
             f"interrupted ({name}) before any result was written to {_RUN.out}",
             f"start again with: {shlex.join([PROG, *argv])}",
         ]
-    return [
-        f"interrupted ({name}): the finished work is kept in {_RUN.out} ({kept} result file(s), "
-        "each written whole)",
-        f"continue with: {_resume_hint(argv)}",
-    ]
+    what = (
+        f"the finished work is kept in {_RUN.out} ({kept} result file(s), each written whole)"
+        if kept
+        else f"no result was finished yet in {_RUN.out}"
+    )
+    return [f"interrupted ({name}): {what}", f"continue with: {_resume_hint(argv)}"]
 
 
 def _report(lines: Sequence[str]) -> None:
     for line in lines:
         print(f"{PROG}: error: {line}", file=sys.stderr)
+
+
+def _dispatch(args) -> tuple[int | None, int]:
+    """Run the command; ``(its return value, 0)`` or ``(None, exit code)`` after a reported
+    user-facing error."""
+    from experiments.config import ConfigError
+
+    try:
+        return args.func(args), 0
+    except ConfigError as e:
+        _report(e.lines())
+        return None, 2
+    except CLIError as e:
+        _report(e.lines)
+        return None, e.code
+    except MemoryError:
+        _report(["out of memory (use fewer --samples or a smaller mc_chunk)"])
+        return None, 1
+    except OSError as e:
+        if e.filename is None:
+            raise
+        _report([f"{e.filename}: {_why(e)}"])
+        return None, 1
 
 
 def main(argv: Sequence[str] | None = None, *, hard_exit: bool | None = None) -> int:
@@ -655,37 +695,32 @@ def main(argv: Sequence[str] | None = None, *, hard_exit: bool | None = None) ->
     stderr, no traceback), 1 when the module a command dispatches to is missing or a file cannot
     be written, 130 on SIGINT and 143 on SIGTERM. ``hard_exit`` (default: when ``argv`` is None,
     i.e. run as the program) ends an interrupted process with ``os._exit`` (see the module doc).
+
+    Any exception raised once a signal has arrived is taken as its consequence (an interrupt
+    inside an extension module's import, for one, surfaces as an ``ImportError``).
     """
-    from_program = argv is None
-    hard = from_program if hard_exit is None else hard_exit
+    hard = argv is None if hard_exit is None else hard_exit
     argv = list(sys.argv[1:] if argv is None else argv)
     _RUN.__init__()
     signals = _Signals()
     signals.install()
-    code = 1
     try:
         args = build_parser().parse_args(argv)
-        from experiments.config import ConfigError
-
-        try:
-            return args.func(args)
-        except ConfigError as e:
-            _report(e.lines())
-            code = 2
-        except CLIError as e:
-            _report(e.lines)
-            code = e.code
-        except MemoryError:
-            _report(["out of memory (use fewer --samples or a smaller mc_chunk)"])
-            code = 1
-        except OSError as e:
-            if e.filename is None:
-                raise
-            _report([f"{e.filename}: {_why(e)}"])
-            code = 1
-    except KeyboardInterrupt as e:  # Interrupted, or Ctrl-C before the handlers were installed
+        value, code = _dispatch(args)
+        if signals.signum is not None:  # an error reported after (because of) a signal
+            raise Interrupted(signals.signum)
+        if code == 0:
+            return value
+    except (Exception, KeyboardInterrupt) as e:
+        if isinstance(e, Interrupted):
+            signum = e.signum
+        elif signals.signum is not None:
+            signum = signals.signum
+        elif isinstance(e, KeyboardInterrupt):  # before the handlers were installed
+            signum = signal.SIGINT
+        else:
+            raise
         signals.handled()
-        signum = e.signum if isinstance(e, Interrupted) else signal.SIGINT
         _report(_interrupted(signum, argv))
         code = 128 + signum
         if hard:

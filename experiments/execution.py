@@ -10,15 +10,18 @@ refuses what cannot fit); :class:`ChunkTimer` gives the measured time left once 
 Forced host devices and the intra-op pool (why ``host_devices = N`` starts more than N): XLA:CPU
 runs the thunks of every device's program on one intra-op thread pool of ``max(CPU count, device
 count)`` threads, and jaxlib 0.10's batched LAPACK kernels (``lapack_dgetrf_ffi`` behind
-``jnp.linalg.solve``, ``dpotrf`` behind Cholesky) split their batch over that same pool and block
-until the parts are done (``ParallelBatchMap``: ``BlockingCounter::Wait``). When as many devices
-as pool threads each run such a kernel at once, every pool thread is blocked waiting for parts
-that no free thread can run: the process hangs at 0 % CPU. ``npgmv run --shard --devices 2`` on a
-2-core machine did exactly that in its first 64-sample NPGMV chunk (32 samples per device; small
-per-device batches are not split, so 8-sample chunks ran). The remedy here: ``N`` devices are
-used but ``N + max(N, CPU count)`` are started, so the pool has at least ``N`` threads more than
-the devices can block. (``--xla_cpu_enable_concurrency_optimized_scheduler=false`` does not
-help.)
+``jnp.linalg.solve``, ``dpotrf`` behind Cholesky) split a large enough batch over that same pool
+and block until the parts are done (``ParallelBatchMap``: ``BlockingCounter::Wait``). When every
+pool thread is such a blocked kernel, the parts are never run: the process hangs at 0 % CPU.
+``npgmv run --shard --devices 2`` on a 2-core machine did that in its first 64-sample NPGMV chunk
+(two devices, two pool threads, each device's LU of its 32 samples blocking one; 4-sample
+batches are not split, so 8-sample chunks ran). The remedy here: ``N`` devices are used but
+``4 N + CPU count`` are started (:func:`forced_device_count`), so the pool has room for three
+blocked kernels per device besides the CPU count. A plain-JAX reproducer (independent batched
+solves, 2 forced devices, 2 cores) hung in 3 of 5 tries with 2 devices and in none with 10;
+``--xla_cpu_enable_concurrency_optimized_scheduler=false`` does not help. The same pool also
+serves an unsharded program: one that has several large batched LAPACK calls ready at once can
+hang on a 2-core machine with one device (the arm's rollouts do not).
 """
 
 from __future__ import annotations
@@ -44,9 +47,10 @@ def cpu_count() -> int:
 
 
 def forced_device_count(n: int) -> int:
-    """Host devices started for ``host_devices = n``: ``n`` used plus spares that keep the
-    intra-op pool larger than what ``n`` devices can block (see the module doc)."""
-    return n + max(n, cpu_count())
+    """Host devices started for ``host_devices = n``: ``n`` used plus idle spares, so that the
+    intra-op pool (one thread per device at least) stays larger than what ``n`` devices' blocked
+    LAPACK kernels can occupy (see the module doc)."""
+    return 4 * n + cpu_count()
 
 
 def start(execution) -> dict[str, Any]:
