@@ -23,7 +23,8 @@ for writability before anything is compiled. A folder that is not empty is refus
   the configuration differs from ``DIR/config.yaml``;
 - ``--force``: delete what is there and start over; only a folder that holds an ``npgmv`` result
   (``config.yaml``, or ``bench_partial.json``/``bench.json`` for ``bench``), never one holding the
-  config file being run, the current folder or one of its parents.
+  config file being run, the current folder, one of its parents or the home folder; the folder
+  is first renamed aside (atomically), then deleted.
 
 Then the resolved configuration (defaults filled) is written to ``DIR/config.yaml`` and the work
 is dispatched by a lazy import to ``experiments.run.run_study``, ``experiments.tune.run_tune``,
@@ -33,8 +34,10 @@ and refuses what cannot fit; a long run says its measured time left once chunks 
 
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue
-is printed, and the exit status is 130 (SIGINT) or 143 (SIGTERM). A second signal ends the process
-immediately. An inherited "ignore SIGINT" (a background job of a script) is kept: send SIGTERM.
+is printed, and the exit status is 130 (SIGINT) or 143 (SIGTERM). A second signal while it stops
+ends the process at once. An inherited "ignore SIGINT" (a background job of a script) is kept:
+send SIGTERM. The handling is :mod:`experiments.signals` (why an interrupt is re-raised, and never
+raised inside an ``import``).
 
 Why the process ends with ``os._exit`` after an interruption (when run as the program): the
 interrupt can land while XLA compiles on one of its worker threads; normal interpreter shutdown
@@ -54,11 +57,12 @@ import shutil
 import signal
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from experiments.signals import Interrupted, SignalGuard, flush_std
 
 if TYPE_CHECKING:
     from experiments.config import StudyConfig
@@ -84,110 +88,6 @@ class CLIError(Exception):
 
 
 # ---------------------------------------------------------------------------------------------
-# Signals
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM received (a ``KeyboardInterrupt``, so code that cleans up after Ctrl-C
-    cleans up after SIGTERM too)."""
-
-    def __init__(self, signum: int):
-        self.signum = signum
-        super().__init__(signal.Signals(signum).name)
-
-
-class _Signals:
-    """SIGINT/SIGTERM -> :class:`Interrupted` raised in the main thread, until it is handled.
-
-    Python runs a signal handler between two bytecodes of the main thread, wherever it is, also
-    inside a garbage-collector callback (JAX registers one) or a ``__del__``, where an exception is
-    printed as "Exception ignored" and dropped: the run then went on as if nothing happened. So
-    after the first signal a watcher thread raises it again (``_thread.interrupt_main``) every
-    0.2 s until :meth:`handled` is called, and a dropped :class:`Interrupted` is not printed.
-    Inside an ``import`` it is not raised at all (see :func:`_importing`), only after it.
-    """
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._handled = threading.Event()
-        self._old: dict[int, Any] = {}
-        self._old_hook = None
-        self._watcher: threading.Thread | None = None
-
-    def install(self) -> bool:
-        if threading.current_thread() is not threading.main_thread():
-            return False
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old = signal.getsignal(sig)
-            if sig == signal.SIGINT and old is signal.SIG_IGN:
-                continue  # a background job of a non-interactive shell: keep ignoring Ctrl-C
-            self._old[sig] = old
-            signal.signal(sig, self._handler)
-        self._old_hook = sys.unraisablehook
-        sys.unraisablehook = self._unraisable
-        return True
-
-    def restore(self) -> None:
-        self._handled.set()
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        self._old.clear()
-        if self._old_hook is not None:
-            sys.unraisablehook = self._old_hook
-            self._old_hook = None
-
-    def handled(self) -> None:
-        """The interruption reached the top level: stop re-raising it."""
-        self._handled.set()
-
-    def _handler(self, signum, frame) -> None:
-        if self._handled.is_set():
-            if self.signum is not None:  # a second signal while stopping: stop now
-                _flush()
-                os._exit(128 + self.signum)
-            return
-        if self.signum is None:
-            self.signum = signum
-            self._watcher = threading.Thread(target=self._rearm, name="npgmv-stop", daemon=True)
-            self._watcher.start()
-        if _importing(frame):
-            return  # not inside an import (see _importing): the watcher raises it after
-        raise Interrupted(self.signum)
-
-    def _rearm(self) -> None:
-        import _thread
-
-        while not self._handled.wait(0.2):
-            _thread.interrupt_main(self.signum)
-
-    def _unraisable(self, args) -> None:
-        if isinstance(args.exc_value, Interrupted):
-            return  # dropped where it was raised; the watcher raises it again
-        (self._old_hook or sys.__unraisablehook__)(args)
-
-
-def _importing(frame) -> bool:
-    """Whether the main thread is inside an ``import``. An exception raised there can land in an
-    extension module's initialisation (NumPy, jaxlib): NumPy turns it into an ``ImportError``,
-    jaxlib's nanobind code into ``std::terminate`` (exit -6), and a half-initialised module has
-    also ended in a segfault: so the signal waits until the import is done."""
-    depth = 0
-    while frame is not None and depth < 500:
-        if frame.f_code.co_filename.startswith("<frozen importlib"):
-            return True
-        frame, depth = frame.f_back, depth + 1
-    return False
-
-
-def _flush() -> None:
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-
-
-# ---------------------------------------------------------------------------------------------
 # Helpers
 
 
@@ -197,7 +97,6 @@ class _Run:
     def __init__(self) -> None:
         self.command: str | None = None
         self.out: Path | None = None
-        self.argv: list[str] = []
 
 
 _RUN = _Run()
@@ -316,7 +215,10 @@ def _clear(path: Path, command: str, config_file: str | None) -> None:
     real = path.resolve()
     cwd = Path.cwd().resolve()
     if real == Path(real.anchor) or real == Path.home().resolve() or _is_within(cwd, real):
-        raise CLIError(f"--force: refusing to clear {path} (the current folder or one above it)")
+        raise CLIError(
+            f"--force: refusing to clear {path} (the current folder, one above it, or the home "
+            "folder)"
+        )
     if config_file is not None and _is_within(Path(config_file).resolve(), real):
         raise CLIError(
             f"--force: {path} holds the config file {config_file} being run; not clearing it "
@@ -702,7 +604,7 @@ def main(argv: Sequence[str] | None = None, *, hard_exit: bool | None = None) ->
     hard = argv is None if hard_exit is None else hard_exit
     argv = list(sys.argv[1:] if argv is None else argv)
     _RUN.__init__()
-    signals = _Signals()
+    signals = SignalGuard()
     signals.install()
     try:
         args = build_parser().parse_args(argv)
@@ -724,7 +626,7 @@ def main(argv: Sequence[str] | None = None, *, hard_exit: bool | None = None) ->
         _report(_interrupted(signum, argv))
         code = 128 + signum
         if hard:
-            _flush()
+            flush_std()
             os._exit(code)
     finally:
         signals.restore()

@@ -424,7 +424,7 @@ def test_an_interrupt_dropped_in_a_gc_callback_is_raised_again(tmp_path):
     script = tmp_path / "gc_drop.py"
     script.write_text(
         "import gc, os, signal, sys, time\n"
-        "from experiments.cli import _Signals, Interrupted\n"
+        "from experiments.signals import SignalGuard as _Signals, Interrupted\n"
         "s = _Signals(); s.install()\n"
         "fired = []\n"
         "def cb(phase, info):\n"
