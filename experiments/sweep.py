@@ -22,7 +22,7 @@ point's ``seed``; ``samples: 1`` is the nominal arm. The points of a group share
 static settings give the same samples), so their objectives are paired comparisons.
 
 Per rollout the cost and per point the robust objective are those of ``npgmv tune``
-(:func:`experiments.tune.rollout_cost`, ``objective`` as in ``search.objective``).
+(:func:`experiments.tune_eval.rollout_cost`, ``objective`` as in ``search.objective``).
 
 On disk (``DIR``): ``groups/g<NNN>_<controller>/`` holds each group's chunk files and manifest; a
 ``--resume`` loads the finished chunks (a changed config is refused by the CLI and by the
@@ -66,7 +66,7 @@ from experiments.config import (
     resolve,
 )
 from experiments.reference import reference_signal
-from experiments.tune import (
+from experiments.tune_eval import (
     _sha,
     candidate_summary,
     draw_samples,

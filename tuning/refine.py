@@ -13,6 +13,23 @@ updates the final point is evaluated too, so the history has ``steps + 1`` entri
 goes wrong. The best point by *training* loss is kept (selection on held-out would leak it into
 training). A non-finite training loss or gradient stops the loop gracefully: the offending
 iteration is recorded, no update from it is applied, and the result says why it stopped.
+
+Validation guard (``validate``): a callback ``validate(i, params) -> StepCheck`` called at every
+evaluated iteration (after the training loss, before the update from it) may veto the point. The
+start (``i = 0``) is the reference and is never vetoed. A vetoed iteration ``i > 0`` ends the loop
+(status ``"vetoed"``); no update from it is applied and the iterations after the last accepted one
+are not used. The callback decides what worsening means (e.g. a validation objective above the
+last accepted point's by more than a tolerance, new divergences, a spectral radius above a
+bound). Which accepted point is returned (``select``): ``"best_train"`` (default: the lowest
+training loss among the accepted iterations) or ``"last_accepted"`` (the point the loop stopped
+at: every accepted step kept the validation loss within the callback's tolerance of the previous
+accepted point). Each check's ``value`` and ``info`` are recorded per iteration.
+
+Forward mode (:func:`forward_mode`): for a handful of parameters the gradient of a rollout loss is
+best computed by ``jax.jacfwd`` (memory O(1) in the rollout length; a diverged, frozen sample
+contributes an exact zero where reverse mode through ``jnp.where`` makes NaN of its non-finite
+intermediate values). The wrapper makes such a loss usable wherever a reverse-mode gradient is
+asked for (``jax.grad``, ``value_and_grad``), optionally with auxiliary outputs (``has_aux``).
 """
 
 from __future__ import annotations
@@ -20,16 +37,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 __all__ = [
     "OPTIMIZERS",
     "RefineResult",
+    "StepCheck",
+    "forward_mode",
     "from_log",
     "log_scaled",
     "make_schedule",
@@ -144,6 +164,46 @@ def make_schedule(
     return optax.exponential_decay(init, transition, rate, staircase=staircase, end_value=end)
 
 
+def forward_mode(
+    f: Callable[[Any], Any], template: Any, *, has_aux: bool = False
+) -> Callable[[Any], Any]:
+    """``f`` (pytree -> scalar, or ``(scalar, aux)`` with ``has_aux``) with its reverse-mode
+    derivative computed by forward mode (``jax.jacfwd`` over the flattened pytree, shaped like
+    ``template``); see the module docstring. ``aux`` is passed through, not differentiated."""
+    _, unravel = ravel_pytree(template)
+
+    def fv(v):
+        return f(unravel(v))
+
+    @jax.custom_vjp
+    def g(p):
+        return f(p)
+
+    def g_fwd(p):
+        v, _ = ravel_pytree(p)
+        if has_aux:
+            jac, out = jax.jacfwd(lambda u: (lambda y: (y[0], y))(fv(u)), has_aux=True)(v)
+        else:
+            jac, out = jax.jacfwd(lambda u: (lambda y: (y, y))(fv(u)), has_aux=True)(v)
+        return out, jac
+
+    def g_bwd(jac, ct):
+        ct = ct[0] if has_aux else ct
+        return (unravel(ct * jac),)
+
+    g.defvjp(g_fwd, g_bwd)
+    return g
+
+
+class StepCheck(NamedTuple):
+    """A validation callback's verdict on one refinement iteration (see the module docstring)."""
+
+    value: float  # validation loss at the point (recorded; NaN if none)
+    accept: bool  # False: veto (ignored at the start, i = 0)
+    reason: str = ""  # why it was vetoed
+    info: Mapping | None = None  # further values recorded for the iteration (JSON-able)
+
+
 @dataclass(frozen=True)
 class RefineResult:
     """Outcome of :func:`refine`; arrays have one entry per evaluated iteration (K)."""
@@ -157,8 +217,12 @@ class RefineResult:
     best_train_loss: float
     best_heldout_loss: float  # held-out loss at best_params
     final_params: Any  # params of the last evaluated iteration
-    status: str  # "completed" | "non_finite"
+    status: str  # "completed" | "non_finite" | "vetoed"
     message: str  # human-readable reason the loop ended
+    validation: np.ndarray | None = None  # (K,) StepCheck values (validate given)
+    accepted: np.ndarray | None = None  # (K,) bool: the point was accepted (validate given)
+    checks: list | None = None  # (K,) the StepCheck of every iteration (validate given)
+    aux: list | None = None  # (K,) the training loss's aux output per iteration (has_aux)
 
     @property
     def n_iterations(self) -> int:
@@ -179,35 +243,7 @@ def _finite_tree(tree: Any) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def refine(
-    loss_train: Callable[[Any], jax.Array],
-    loss_heldout: Callable[[Any], jax.Array] | None,
-    params0: Any,
-    *,
-    steps: int,
-    learning_rate: float | Mapping[str, Any] | optax.Schedule = 1e-2,
-    optimizer: str | Callable[..., optax.GradientTransformation] = "adam",
-    log_scale: bool = True,
-    clip_norm: float | None = None,
-) -> RefineResult:
-    """Minimise ``loss_train`` over a pytree of (log-scaled) parameters with optax.
-
-    Args:
-      loss_train: ``params -> scalar`` training loss (e.g. robust objective over training
-        samples of a differentiable rollout); differentiated.
-      loss_heldout: ``params -> scalar`` held-out loss, evaluated at every iteration, never
-        differentiated; ``None`` records NaN.
-      params0: initial pytree of parameters (every leaf > 0 when ``log_scale``).
-      steps: number of optimiser updates (>= 0).
-      learning_rate: float, schedule config mapping (see :func:`make_schedule`) or callable.
-      optimizer: ``"adam" | "adamw" | "sgd" | "rmsprop"`` or a factory ``lr -> optax transform``.
-      log_scale: optimise ``z = log(params)`` (default) instead of ``params``.
-      clip_norm: if given, clip the gradient to this global norm before the optimiser.
-
-    Returns:
-      :class:`RefineResult` (history on the host as NumPy arrays; params as JAX arrays).
-    """
-    steps = _int_field("refine.steps", steps, lo=0)
+def _transform(learning_rate, steps, optimizer, clip_norm):
     schedule = make_schedule(learning_rate, max(steps, 1))
     if isinstance(optimizer, str):
         if optimizer not in OPTIMIZERS:
@@ -225,7 +261,11 @@ def refine(
             optax.clip_by_global_norm(_float_field("refine.clip_norm", clip_norm, positive=True)),
             tx,
         )
+    return schedule, tx
 
+
+def _start(params0, log_scale: bool):
+    """``(z0, to_params)``: the optimised coordinates of ``params0`` and their inverse map."""
     if log_scale:
         bad = [
             jax.tree_util.keystr(p)
@@ -236,23 +276,68 @@ def refine(
             raise ValueError(
                 f"refine.params0: log_scale needs every leaf > 0; not so for {', '.join(bad)}"
             )
-        z0 = _strong(to_log(jax.tree_util.tree_map(_as_float, params0)))
-        to_params = from_log
-    else:
-        z0 = _strong(jax.tree_util.tree_map(_as_float, params0))
-        to_params = lambda z: z
+        return _strong(to_log(jax.tree_util.tree_map(_as_float, params0))), from_log
+    return _strong(jax.tree_util.tree_map(_as_float, params0)), (lambda z: z)
+
+
+def _host_aux(aux):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), aux)
+
+
+def refine(
+    loss_train: Callable[[Any], jax.Array],
+    loss_heldout: Callable[[Any], jax.Array] | None,
+    params0: Any,
+    *,
+    steps: int,
+    learning_rate: float | Mapping[str, Any] | optax.Schedule = 1e-2,
+    optimizer: str | Callable[..., optax.GradientTransformation] = "adam",
+    log_scale: bool = True,
+    clip_norm: float | None = None,
+    validate: Callable[[int, Any], StepCheck] | None = None,
+    select: str = "best_train",
+    has_aux: bool = False,
+) -> RefineResult:
+    """Minimise ``loss_train`` over a pytree of (log-scaled) parameters with optax.
+
+    Args:
+      loss_train: ``params -> scalar`` training loss (e.g. robust objective over training
+        samples of a differentiable rollout); differentiated. With ``has_aux`` it returns
+        ``(scalar, aux)`` and ``aux`` (e.g. divergence counts) is recorded per iteration.
+      loss_heldout: ``params -> scalar`` held-out loss, evaluated at every iteration, never
+        differentiated; ``None`` records NaN.
+      params0: initial pytree of parameters (every leaf > 0 when ``log_scale``).
+      steps: number of optimiser updates (>= 0).
+      learning_rate: float, schedule config mapping (see :func:`make_schedule`) or callable.
+      optimizer: ``"adam" | "adamw" | "sgd" | "rmsprop"`` or a factory ``lr -> optax transform``.
+      log_scale: optimise ``z = log(params)`` (default) instead of ``params``.
+      clip_norm: if given, clip the gradient to this global norm before the optimiser.
+      validate: optional ``(i, params) -> StepCheck`` guard (module docstring); called on the
+        host at every evaluated iteration with a finite training loss.
+      select: ``"best_train"`` or ``"last_accepted"``: which accepted iteration is returned.
+
+    Returns:
+      :class:`RefineResult` (history on the host as NumPy arrays; params as JAX arrays).
+    """
+    steps = _int_field("refine.steps", steps, lo=0)
+    if select not in ("best_train", "last_accepted"):
+        raise ValueError(f"refine.select: expected 'best_train' or 'last_accepted', got {select!r}")
+    schedule, tx = _transform(learning_rate, steps, optimizer, clip_norm)
+    z0, to_params = _start(params0, log_scale)
     f_train = lambda z: loss_train(to_params(z))
 
     @jax.jit
     def update(z, opt_state):
-        loss, g = jax.value_and_grad(f_train)(z)
+        (loss, aux), g = jax.value_and_grad(
+            f_train if has_aux else (lambda z: (f_train(z), None)), has_aux=True
+        )(z)
         gnorm = optax.tree.norm(g)
         ok = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         updates, new_state = tx.update(g, opt_state, z)
         new_z = optax.apply_updates(z, updates)
         # a non-finite step is not applied (the Python loop stops on it anyway)
         new_z = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new_z, z)
-        return new_z, new_state, loss, gnorm
+        return new_z, new_state, loss, gnorm, aux
 
     heldout = None
     if loss_heldout is not None:
@@ -260,19 +345,17 @@ def refine(
 
     opt_state = _strong(tx.init(z0))  # fixed (non-weak) types: the step compiles once
     z = z0
-    tr: list[float] = []
-    ho: list[float] = []
-    gn: list[float] = []
-    lr: list[float] = []
+    h = {"tr": [], "ho": [], "gn": [], "lr": [], "aux": [], "checks": []}
     best_i, best_loss, best_z = -1, math.inf, z0
     status, message = "completed", f"completed {steps} steps"
     for i in range(steps + 1):
-        new_z, new_state, loss, gnorm = update(z, opt_state)
+        new_z, new_state, loss, gnorm, aux = update(z, opt_state)
         loss_f, gnorm_f = float(loss), float(gnorm)
-        tr.append(loss_f)
-        gn.append(gnorm_f)
-        ho.append(float(heldout(z)) if heldout is not None else math.nan)
-        lr.append(float(schedule(i)))
+        h["tr"].append(loss_f)
+        h["gn"].append(gnorm_f)
+        h["ho"].append(float(heldout(z)) if heldout is not None else math.nan)
+        h["lr"].append(float(schedule(i)))
+        h["aux"].append(_host_aux(aux) if has_aux else None)
         if not (math.isfinite(loss_f) and math.isfinite(gnorm_f)):
             what = "loss" if not math.isfinite(loss_f) else "gradient"
             status = "non_finite"
@@ -281,7 +364,14 @@ def refine(
                 f"(loss={loss_f}, grad_norm={gnorm_f}); best iteration {best_i}"
             )
             break
-        if loss_f < best_loss:
+        if validate is not None:
+            check = validate(i, to_params(z))
+            h["checks"].append(check)
+            if i > 0 and not check.accept:
+                status = "vetoed"
+                message = f"vetoed at iteration {i} ({check.reason}); best iteration {best_i}"
+                break
+        if loss_f < best_loss or (select == "last_accepted" and validate is not None):
             best_i, best_loss, best_z = i, loss_f, z
         if i == steps:
             break
@@ -293,19 +383,27 @@ def refine(
             )
             break
         z, opt_state = new_z, new_state
+    return _result(h, best_i, best_loss, best_z, z, to_params, status, message, validate)
 
-    final_z = z
-    best_ho = ho[best_i] if best_i >= 0 else math.nan
+
+def _result(h, best_i, best_loss, best_z, final_z, to_params, status, message, validate):
+    checks = h["checks"] if validate is not None else None
     return RefineResult(
-        train_loss=np.asarray(tr),
-        heldout_loss=np.asarray(ho),
-        grad_norm=np.asarray(gn),
-        learning_rate=np.asarray(lr),
+        train_loss=np.asarray(h["tr"]),
+        heldout_loss=np.asarray(h["ho"]),
+        grad_norm=np.asarray(h["gn"]),
+        learning_rate=np.asarray(h["lr"]),
         best_params=to_params(best_z),
         best_iteration=best_i,
         best_train_loss=best_loss,
-        best_heldout_loss=best_ho,
+        best_heldout_loss=h["ho"][best_i] if best_i >= 0 else math.nan,
         final_params=to_params(final_z),
         status=status,
         message=message,
+        validation=None if checks is None else np.asarray([float(c.value) for c in checks]),
+        accepted=None
+        if checks is None
+        else np.asarray([bool(c.accept) or k == 0 for k, c in enumerate(checks)]),
+        checks=checks,
+        aux=h["aux"] if any(a is not None for a in h["aux"]) else None,
     )

@@ -8,6 +8,19 @@ Weights
 same pytree with a leading candidate axis ``C`` on every leaf (``jax.vmap`` over it).
 :func:`apply_scales` multiplies it per channel (traceable). :class:`GainBasis` writes a PID error
 weighting (and its PID-derived ``F0``) as a linear function of the gains, for gradient refinement.
+:func:`pad_weights` / :func:`stack_weights` realise weights of different state dimensions on a
+common one (extra states decoupled: zero ``A``, ``B``, ``C`` rows and columns, so every transfer
+function is unchanged), so that any candidates stack.
+
+The exact PID-derived map, traced (:func:`pid_gain_map`, :func:`pid_gain_weights`): ``Pc`` and
+``F0 = (Ep E0)'`` are linear in the gains, but for ``N > 0`` the row scale ``c`` of the control
+costing depends on them (below). The map holds the unit-gain sensitivities ``(Y_P T)_f`` so that
+``Y_P(g) T = sum_f (1 (x) diag g_f) (Y_P T)_f``, solves for ``c(g)`` by Newton's method inside the
+trace (stopped gradients) and takes one differentiable Newton step at the solution, so its
+derivative is the implicit function's ``dc/dg = -J^-1 dr/dg``. It equals
+:func:`tuning.pid.pid_start_weights` at every gain (the same function the run builder calls), so
+weights refined through it are exactly those that ``weights.error`` (the PID) with ``F0: auto``
+rebuilds.
 
 Horizon sensitivities (paper §6.2, eq (91); the PID-derived start for ``N > 0``)
 ---------------------------------------------------------------------------------
@@ -64,9 +77,10 @@ identities: the ``N > 0`` law is not the PID.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -76,15 +90,21 @@ from npgmv_jax.profiles import connection_matrix, validate_profile
 __all__ = [
     "GainBasis",
     "HorizonSensitivity",
+    "PIDGainMap",
     "Weights",
     "apply_scales",
     "control_scale",
+    "error_gain_basis",
     "first_move_gain",
     "gain_scale",
     "gain_weights",
     "hessian_ratio",
     "horizon_sensitivity",
+    "pad_weights",
     "pid_gain_basis",
+    "pid_gain_map",
+    "pid_gain_weights",
+    "stack_weights",
     "weighted_plant_markov",
 ]
 
@@ -367,3 +387,197 @@ def control_scale(hs: HorizonSensitivity, F0, *, method: str = "gain", weight: s
     if method == "gain":
         return gain_scale(hs, F0, weight=weight)
     return hessian_ratio(hs, weight=weight)
+
+
+# ----------------------------------------------------------------------------------------------
+# Padding and stacking
+# ----------------------------------------------------------------------------------------------
+
+
+def _pad_ss(A, B, C, n: int):
+    """``(A, B, C)`` of a state space padded to ``n`` states (decoupled zero states)."""
+    k = A.shape[-1]
+    if n < k:
+        raise ValueError(f"n: expected at least the {k} states of the weighting, got {n}")
+    if n == k:
+        return A, B, C
+    A2 = jnp.zeros((n, n), A.dtype).at[:k, :k].set(A)
+    B2 = jnp.zeros((n, B.shape[-1]), B.dtype).at[:k].set(B)
+    C2 = jnp.zeros((C.shape[0], n), C.dtype).at[:, :k].set(C)
+    return A2, B2, C2
+
+
+def pad_weights(w, n_p: int, n_f: int):
+    """``w`` (one candidate, no leading axis) with ``Pc`` on ``n_p`` states and ``Fc`` on ``n_f``.
+
+    The extra states have zero dynamics, input and output (``A``, ``B``, ``C`` padded with zeros):
+    they stay at zero and every transfer function is unchanged. Returns the type of ``w``."""
+    Pc, Fc, lam = w
+    Ap, Bp, Cp = _pad_ss(jnp.asarray(Pc.Ap), jnp.asarray(Pc.Bp), jnp.asarray(Pc.Cp), n_p)
+    Af, Bf, Cf = _pad_ss(jnp.asarray(Fc.Af), jnp.asarray(Fc.Bf), jnp.asarray(Fc.Cf), n_f)
+    return type(w)(
+        ErrorWeighting(Ap, Bp, Cp, jnp.asarray(Pc.Ep)),
+        ControlWeighting(Af, Bf, Cf, jnp.asarray(Fc.F0)),
+        jnp.asarray(lam),
+    )
+
+
+def weight_sizes(w) -> tuple[int, int]:
+    """``(n_p, n_f)``: the state dimensions of ``Pc`` and ``Fc`` of one candidate."""
+    return int(np.shape(w[0].Ap)[-1]), int(np.shape(w[1].Af)[-1])
+
+
+def stack_weights(ws: Sequence, sizes: tuple[int, int] | None = None) -> Weights:
+    """Stack candidates (each a ``(Pc, Fc, lam)`` tuple) into one :class:`Weights` with a leading
+    axis, padded (:func:`pad_weights`) to the largest state dimensions (or ``sizes``)."""
+    if not ws:
+        raise ValueError("ws: expected at least one candidate, got none")
+    n_p, n_f = sizes or tuple(max(s) for s in zip(*(weight_sizes(w) for w in ws), strict=True))
+    padded = [Weights(*pad_weights(w, n_p, n_f)) for w in ws]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gain bases and the exact PID-derived map (traced)
+# ----------------------------------------------------------------------------------------------
+
+
+def error_gain_basis(
+    tf, *, Ts: float, form: str = "absolute", integral=True, derivative=True, dtype=None
+) -> GainBasis:
+    """:class:`GainBasis` of the PID error weighting alone (``Pc = K`` or ``(1 - z^-1) K``,
+    :func:`tuning.pid.pid_error_weighting`) for a fixed filter constant ``tf`` (m,): ``F0`` is
+    ``None``, the control weighting is not a function of the gains (an explicit ``F0``)."""
+    from tuning.pid import PIDGains, pid_error_weighting
+
+    tf = np.atleast_1d(np.asarray(tf, float))
+    m = tf.shape[0]
+    fields = ["kp"] + (["ki"] if integral else []) + (["kd"] if derivative else [])
+    Bp, Ep, Pc = {}, {}, None
+    for f in fields:
+        unit = {g: np.zeros(m) for g in ("kp", "ki", "kd")}
+        unit[f] = np.ones(m)
+        g = PIDGains(unit["kp"], unit["ki"], unit["kd"], tf)
+        Pc = pid_error_weighting(
+            g, Ts, form=form, integral=integral, derivative=derivative, dtype=dtype
+        )
+        Bp[f], Ep[f] = Pc.Bp, Pc.Ep
+    return GainBasis(Pc.Ap, Pc.Cp, Bp, Ep, None, False)
+
+
+class PIDGainMap(NamedTuple):
+    """The exact PID-derived weights as a traceable function of the gains (module docstring)."""
+
+    basis: GainBasis  # Pc and the unscaled F0 = (Ep E0)' at unit gains (c = 1)
+    YT: dict  # gain -> ((N+1) m, nv m) Y_P T at unit gain (empty unless scaling gain/hessian)
+    T: Any  # ((N+1) m, nv m) connection matrix (None unless scaling gain/hessian)
+    weight: str  # "static" | "integral": the shape of the control costing over the horizon
+    scaling: str  # "gain" | "hessian" | "spread" | "none"
+    n1: int  # N + 1
+    tau: Any  # (m,) Hessian shape factors (scaling "hessian")
+    c0: Any  # (m,) start of Newton's method for c (scaling "gain")
+    pc_scale: float  # 1/sqrt(N+1) for "spread", else 1
+
+
+def pid_gain_map(
+    mats,
+    tf,
+    *,
+    Ts: float,
+    beta: int,
+    form: str | None = None,
+    horizon: int = 0,
+    profile=None,
+    scaling: str = "gain",
+    integral: bool = True,
+    derivative: bool = True,
+    c0=None,
+    dtype=None,
+) -> PIDGainMap:
+    """:class:`PIDGainMap` of :func:`tuning.pid.pid_start_weights` for the frozen model ``mats``
+    (``SDMatrices`` at the operating point, through term exposed), filter constants ``tf`` (m,),
+    and the controller's ``beta``, ``horizon``, ``profile``; ``scaling`` as ``pid_start_weights``.
+    ``c0`` (m,): where Newton's method for the row scale starts (e.g. the start's
+    :func:`tuning.pid.pid_row_scale`; default ``N + 1``)."""
+    if scaling not in ("gain", "hessian", "spread", "none"):
+        raise ValueError(f"scaling: expected gain, hessian, spread or none, got {scaling!r}")
+    basis = pid_gain_basis(
+        tf, Ts=Ts, E0=mats.E0, beta=beta, form=form, integral=integral,
+        derivative=derivative, dtype=dtype,
+    )  # fmt: skip
+    m = np.shape(mats.E0)[1]
+    weight = "integral" if basis.absolute else "static"
+    YT, T, tau = {}, None, None
+    if horizon > 0 and scaling in ("gain", "hessian"):
+        for f in basis.Bp:
+            Pc_f = ErrorWeighting(*(np.asarray(x, float) for x in (
+                basis.Ap, basis.Bp[f], basis.Cp, basis.Ep[f])))  # fmt: skip
+            hs = horizon_sensitivity(mats, Pc_f, beta=beta, horizon=horizon, profile=profile)
+            YT[f], T = jnp.asarray(hs.YT, dtype), jnp.asarray(hs.T, dtype)
+        tau = jnp.asarray(np.diag(_control_block(hs, np.eye(m), weight))[:m], dtype)
+    c0 = np.full(m, horizon + 1.0) if c0 is None else np.broadcast_to(np.asarray(c0, float), (m,))
+    s = 1.0 / np.sqrt(horizon + 1.0) if (scaling == "spread" and horizon > 0) else 1.0
+    return PIDGainMap(basis, YT, T, weight, scaling, horizon + 1, tau, jnp.asarray(c0, dtype), s)
+
+
+def _first_move_diag(YT, T, F, weight: str, n1: int, m: int):
+    """``diag G_N`` (m,) of :func:`first_move_gain` (traceable)."""
+    Phi = jnp.tril(jnp.ones((n1, n1), F.dtype)) if weight == "integral" else jnp.eye(n1)
+    M = YT.T @ YT + T.T @ jnp.kron(Phi, F) @ T
+    ones = jnp.kron(jnp.ones((n1, 1), F.dtype), jnp.eye(m, dtype=F.dtype))
+    return jnp.diagonal(-jnp.linalg.solve(M, YT.T @ ones)[:m])
+
+
+def _gain_row_scale(gm: PIDGainMap, YT, F0, iters: int = 30):
+    """``c`` (m,) with ``diag G_N(diag(c) F0) = diag G_0(F0)``: Newton on ``log c`` under
+    stopped gradients, then one differentiable step (the implicit-function derivative)."""
+    m = F0.shape[0]
+    Y0 = -F0.T
+    target = jnp.diagonal(-jnp.linalg.solve(Y0.T @ Y0 + F0, Y0.T))
+
+    def resid(logc, YT, F0, target):
+        g = _first_move_diag(YT, gm.T, jnp.exp(logc)[:, None] * F0, gm.weight, gm.n1, m)
+        return jnp.log(g) - jnp.log(target)
+
+    sg = jax.lax.stop_gradient
+    args = (sg(YT), sg(F0), sg(target))
+
+    def step(_, logc):
+        r = resid(logc, *args)
+        J = jax.jacfwd(resid)(logc, *args)
+        return jnp.clip(logc + jnp.clip(jnp.linalg.solve(J, -r), -2.0, 2.0), -27.6, 34.5)
+
+    logc = jax.lax.fori_loop(0, iters, step, jnp.log(gm.c0.astype(F0.dtype)))
+    J = jax.jacfwd(resid)(logc, *args)
+    return jnp.exp(logc - jnp.linalg.solve(J, resid(logc, YT, F0, target)))
+
+
+def pid_gain_weights(gm: PIDGainMap, gains: Mapping[str, Any], control_scale=1.0):
+    """``(Pc, Fc)`` of :func:`tuning.pid.pid_start_weights` at per-channel ``gains``
+    ``{"kp": (m,), ...}`` (traceable), ``Fc`` times ``control_scale``. A gain <= 0 where the
+    first-move gains need positive values gives non-finite weights (no exception)."""
+    b = gm.basis
+    g = {f: jnp.asarray(gains[f]) for f in b.Bp}
+    Bp = sum(b.Bp[f] * g[f][None, :] for f in b.Bp)
+    Ep = sum(b.Ep[f] * g[f][None, :] for f in b.Ep)
+    F0 = sum(b.F0[f] * g[f][None, :] for f in b.F0)
+    Pc = ErrorWeighting(b.Ap, Bp, b.Cp * gm.pc_scale, Ep * gm.pc_scale)
+    m = F0.shape[0]
+    if gm.YT:
+        YT = sum(jnp.tile(g[f], gm.n1)[:, None] * gm.YT[f] for f in gm.YT)
+        if gm.scaling == "gain":
+            c = _gain_row_scale(gm, YT, F0)
+        else:
+            n0 = jnp.sum(F0**2, axis=1)  # ||Y0 e_j||^2, Y0 = -F0'
+            c = jnp.sum(YT[:, :m] ** 2, axis=0) / (gm.tau * n0)
+        F0 = c[:, None] * F0
+    F0 = F0 * control_scale
+    if b.absolute:
+        eye = jnp.eye(m, dtype=F0.dtype)
+        Fc = ControlWeighting(eye, eye, F0, F0)
+    else:
+        dt = F0.dtype
+        Fc = ControlWeighting(
+            jnp.zeros((0, 0), dt), jnp.zeros((0, m), dt), jnp.zeros((m, 0), dt), F0
+        )
+    return Pc, Fc

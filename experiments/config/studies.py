@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, ValidationInfo, model_validator
+from pydantic import BeforeValidator, Discriminator, Field, Tag, ValidationInfo, model_validator
+from pydantic_core import PydanticCustomError
 
-from .errors import ConfigError, cross, num, parse_path, show
+from .errors import ConfigError, cross, expected, num, parse_path, show
 from .schema import NPGMVConfig, PIDWeight, RunConfig, StudyConfig, _kind_type
 from .types import (
     Bool,
@@ -27,7 +29,11 @@ from .types import (
 __all__ = [
     "AXES",
     "AxisRange",
+    "FAMILIES",
+    "GPCCandidates",
+    "GainRange",
     "GridCandidates",
+    "PIDCandidates",
     "ObjectiveConfig",
     "ObjectiveTerms",
     "RandomCandidates",
@@ -35,6 +41,7 @@ __all__ = [
     "SearchConfig",
     "SweepConfig",
     "TuneConfig",
+    "ValidationConfig",
 ]
 
 AXES = {
@@ -78,8 +85,10 @@ class AxisRange(Model):
 
 
 class GridCandidates(Model):
-    """Cartesian product of the axes' values (a value is a scalar or one per channel)."""
+    """Family ``scales``: the Cartesian product of the axes' values (a value is a scalar or one
+    per channel)."""
 
+    family: Literal["scales"] = Field("scales", description="candidate family")
     kind: Literal["grid"]
     axes: dict[AxisName, Annotated[tuple[per_any(NonNegFloat), ...], Field(min_length=1)]] = Field(
         default_factory=lambda: {"f0_scale": ((0.25,), (0.5,), (1.0,), (2.0,), (4.0,))},
@@ -88,14 +97,171 @@ class GridCandidates(Model):
 
 
 class RandomCandidates(Model):
-    """``n`` candidates drawn from the axes' ranges (reproducible from the study's seed)."""
+    """Family ``scales``: ``n`` candidates drawn from the axes' ranges (reproducible from the
+    study's seed)."""
 
+    family: Literal["scales"] = Field("scales", description="candidate family")
     kind: Literal["random"]
     n: PosInt = Field(256, description="number of candidates")
     axes: dict[AxisName, AxisRange] = Field(default_factory=dict, description="axis -> range")
 
 
-Candidates = Annotated[GridCandidates | RandomCandidates, Field(discriminator="kind")]
+class GainRange(Model):
+    """A range of PID gains for a random family (drawn log-uniformly with the family's
+    ``log: true``, else uniformly); ``low`` and ``high`` a scalar or one per output."""
+
+    low: per_any(NonNegFloat) = Field(description="lower end (scalar or per output)")
+    high: per_any(NonNegFloat) = Field(description="upper end (scalar or per output)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        n = max(len(self.low), len(self.high))
+        try:
+            pairs = list(zip(broadcast(self.low, n), broadcast(self.high, n), strict=True))
+        except ValueError:
+            return self
+        problems = [
+            ("high", f"expected >= low ({num(a)}), got {show(b)} (entry {j})")
+            for j, (a, b) in enumerate(pairs)
+            if a > b
+        ]
+        if problems:
+            raise cross(problems)
+        return self
+
+
+Gain = Annotated[
+    GainRange | tuple[per_any(NonNegFloat), ...],
+    Field(
+        description="a range {low, high} (kind: random) or values (kind: grid: the grid's values, "
+        "each a scalar or one per output; kind: random: one fixed value, a scalar or per output)"
+    ),
+]
+
+
+def _gain_values(v, kind: str) -> tuple:
+    """A :data:`Gain` as its list of values (grid) or its one fixed value (random)."""
+    if kind == "grid":
+        return tuple(v)
+    if len(v) == 1:
+        return (v[0],)
+    return (tuple(x[0] for x in v),) if all(len(x) == 1 for x in v) else tuple(v)
+
+
+class PIDCandidates(Model):
+    """Family ``pid`` (paper §6.2): PID gains per output, each screened on the frozen nominal
+    linearisation of the tuned controller's model (``screen``), the survivors mapped to NPGMV
+    weights (``Pc`` and ``Fc``, docs/algorithm.md: PID-derived weights). Needs the tuned
+    controller's ``weights.control.F0: auto``. Candidate 0 is the config's own PID."""
+
+    family: Literal["pid"]
+    kind: choice("random", "grid") = Field("random", description="random draws or a grid")
+    n: PosInt = Field(32, description="kind: random: number of candidates drawn")
+    kp: Gain = Field(description="proportional gain [input unit / output unit]")
+    ki: Gain = Field(((0.0,),), description="integral gain [1/s]")
+    kd: Gain = Field(((0.0,),), description="derivative gain [s]")
+    td: NonNegFloat = Field(0.0, description="derivative filter time constant [s] (fixed)")
+    log: Bool = Field(True, description="kind: random: draw log-uniformly (ranges need low > 0)")
+    per_channel: Bool = Field(True, description="kind: random: draw every output independently")
+    screen: choice("delay_free", "strict", "none") = Field(
+        "delay_free",
+        description="delay_free: paper §6.2 (the PID on the delay-free frozen plant); strict: "
+        "the loop delay, a damping floor (zeta_min); none: no screen",
+    )
+    rate_limit_screen: Bool = Field(
+        False,
+        description="add the describing-function test of the scenario's actuator rate limit "
+        "(needs the tuned controller in scenario.actuator.apply_to with a rate_limit)",
+    )
+    amplitude_factor: PosFloat = Field(
+        0.5, description="rate-limit screen: admissible command swing / the linear loop's peak"
+    )
+    zeta_min: NonNegFloat = Field(0.01, description="screen: strict: least pole damping ratio")
+    keep_start: Bool = Field(
+        True, description="keep candidate 0 (the config's PID) in the search even if screened out"
+    )
+
+    @model_validator(mode="after")
+    def _check(self):
+        problems = []
+        for name in ("kp", "ki", "kd"):
+            v = getattr(self, name)
+            if isinstance(v, GainRange) and self.kind == "grid":
+                problems.append((name, "expected a list of values for kind: grid, got a range"))
+            elif isinstance(v, GainRange) and self.log and min(v.low) <= 0:
+                problems.append(
+                    (f"{name}.low", f"expected > 0 for log: true, got {show(min(v.low))}")
+                )
+            elif not isinstance(v, GainRange) and self.kind == "random":
+                if len(_gain_values(v, "random")) != 1:
+                    problems.append(
+                        (name, "expected a range {low, high} or one value for kind: random")
+                    )
+        if problems:
+            raise cross(problems)
+        return self
+
+
+class GPCCandidates(Model):
+    """Family ``gpc_weights``: GPC costs (``F0 = 0``): error weightings ``Pc = K`` of PID gains
+    (``kp`` given) or the config's ``Pc`` times ``error_scale``, and ``Lambda`` times
+    ``lambda_scale``. Candidate 0 is the config's own weights."""
+
+    family: Literal["gpc_weights"]
+    kind: choice("random", "grid") = Field("random", description="random draws or a grid")
+    n: PosInt = Field(32, description="kind: random: number of candidates drawn")
+    kp: Gain | None = Field(
+        None, description="proportional gain of Pc = K; null: scale the config's Pc"
+    )
+    ki: Gain = Field(((0.0,),), description="integral gain [1/s] (with kp)")
+    kd: Gain = Field(((0.0,),), description="derivative gain [s] (with kp)")
+    td: NonNegFloat = Field(0.0, description="derivative filter time constant [s] (fixed)")
+    error_scale: Gain | None = Field(None, description="multiplier of Pc's rows (per output)")
+    lambda_scale: Gain | None = Field(
+        None, description="multiplier of Lambda's columns (per input)"
+    )
+    log: Bool = Field(True, description="kind: random: draw log-uniformly")
+    per_channel: Bool = Field(True, description="kind: random: draw every channel independently")
+
+
+FAMILIES = ("scales", "pid", "gpc_weights")
+
+
+def _candidates_tag(v):
+    if isinstance(v, (GridCandidates, RandomCandidates)):
+        return v.kind
+    if isinstance(v, (PIDCandidates, GPCCandidates)):
+        return v.family
+    if isinstance(v, Mapping):
+        fam = v.get("family", "scales")
+        return v.get("kind") if fam == "scales" else fam
+    return None
+
+
+def _check_candidates_tag(v):
+    if not isinstance(v, Mapping):
+        return v
+    fam = v.get("family", "scales")
+    if fam not in FAMILIES:
+        raise expected("one of " + ", ".join(repr(f) for f in FAMILIES), "family", fam)
+    if fam == "scales":
+        if "kind" not in v:
+            raise PydanticCustomError(
+                "config_message", "{message}", {"message": "field required", "relpath": "kind"}
+            )
+        if v["kind"] not in ("grid", "random"):
+            raise expected("'grid' or 'random'", "kind", v["kind"])
+    return v
+
+
+Candidates = Annotated[
+    Annotated[GridCandidates, Tag("grid")]
+    | Annotated[RandomCandidates, Tag("random")]
+    | Annotated[PIDCandidates, Tag("pid")]
+    | Annotated[GPCCandidates, Tag("gpc_weights")],
+    Discriminator(_candidates_tag),
+    BeforeValidator(_check_candidates_tag),
+]
 
 
 class ObjectiveTerms(Model):
@@ -127,9 +293,17 @@ class SearchConfig(Model):
     """Batched robust search over candidate weightings."""
 
     candidates: Candidates = Field(
-        default_factory=lambda: GridCandidates(kind="grid"), description="grid or random candidates"
+        default_factory=lambda: GridCandidates(kind="grid"),
+        description="the candidate family: scales (kind: grid or random over axes), pid "
+        "(§6.2's screened PIDs) or gpc_weights",
     )
-    chunk_size: PosInt = Field(64, description="candidates evaluated per vmapped batch")
+    chunk_size: PosInt = Field(64, description="candidates per resumable search chunk")
+    rollout_batch: PosInt = Field(
+        32,
+        description="rollouts per compiled call: every evaluation of the tune (search, report, "
+        "refinement steps, nominal runs) is cut into batches of this size, so the rollout "
+        "compiles once",
+    )
     objective: ObjectiveConfig = Field(default_factory=ObjectiveConfig, description="objective")
     n_train: PosInt = Field(64, description="Monte-Carlo samples used to rank candidates")
     n_heldout: NonNegInt = Field(64, description="fresh samples used to report the winners")
@@ -151,6 +325,29 @@ class RefineConfig(Model):
     top_k: PosInt = Field(1, description="number of best candidates refined")
 
 
+class ValidationConfig(Model):
+    """Validation samples: a wider or shifted plant uncertainty on which every stage is reported
+    and which guards the refinement (a step that worsens it is vetoed)."""
+
+    n: NonNegInt = Field(32, description="validation samples; 0 = none")
+    uncertainty: dict[Str, dict[Str, Any]] | None = Field(
+        None,
+        description="parameter -> distribution (the rules of plant.uncertainty); null = "
+        "plant.uncertainty",
+    )
+    veto: Bool = Field(True, description="stop the refinement at a step that worsens validation")
+    tolerance: NonNegFloat = Field(
+        0.0,
+        description="relative worsening of the validation objective a step may have: vetoed when "
+        "above the last accepted step's times (1 + tolerance)",
+    )
+    rho_max: PosFloat | None = Field(
+        None,
+        description="also veto a step whose frozen-loop spectral radius exceeds this at the "
+        "margin points (nominal, each validation parameter at its extremes); null = no check",
+    )
+
+
 class TuneConfig(StudyConfig):
     """``npgmv tune``: robust weight search (and refinement) for one NPGMV controller."""
 
@@ -158,6 +355,9 @@ class TuneConfig(StudyConfig):
     tune: Key = Field("npgmv", description="key of the controller (type npgmv) being tuned")
     search: SearchConfig = Field(default_factory=SearchConfig, description="candidate search")
     refine: RefineConfig = Field(default_factory=RefineConfig, description="gradient refinement")
+    validation: ValidationConfig = Field(
+        default_factory=ValidationConfig, description="validation samples and the refinement guard"
+    )
 
     @model_validator(mode="after")
     def _check_tuned(self, info: ValidationInfo):
@@ -175,37 +375,122 @@ class TuneConfig(StudyConfig):
             raise cross(
                 [("tune", f"expected an npgmv controller, got {self.tune!r} of type {ctrl.type!r}")]
             )
-        err = ctrl.weights.error
-        is_pid = all(isinstance(e, PIDWeight) for e in (err if isinstance(err, tuple) else (err,)))
-        problems = []
+        problems: list[tuple[str, str]] = []
         cands = self.search.candidates
-        for axis in cands.axes:
-            if axis in ("kp", "ki", "kd") and not is_pid:
-                problems.append(
-                    (
-                        f"search.candidates.axes.{axis}",
-                        f"needs a PID error weighting on controllers.{self.tune}",
-                    )
+        if isinstance(cands, (GridCandidates, RandomCandidates)):
+            _check_axes(self.tune, ctrl, cands, info, problems)
+        else:
+            _check_family(self, ctrl, cands, info, problems)
+        if ctrl.weights.control.along_state:
+            problems.append(
+                (
+                    f"controllers.{self.tune}.weights.control.along_state",
+                    "expected false: npgmv tune varies F0 per candidate, a state-dependent F0 "
+                    "is built for one PID",
                 )
-            names = channels_of(info, AXES[axis])
-            if names is None:
-                continue
-            values = cands.axes[axis]
-            rows = values if isinstance(cands, GridCandidates) else (values.low, values.high)
-            for i, v in enumerate(rows):
-                if len(v) not in (1, len(names)):
-                    where = f"search.candidates.axes.{axis}" + (
-                        f"[{i}]" if isinstance(cands, GridCandidates) else f".{('low', 'high')[i]}"
-                    )
-                    problems.append(
-                        (
-                            where,
-                            f"expected a scalar or {len(names)} values (one per {AXES[axis][:-1]}), got {len(v)}",
-                        )
-                    )
+            )
+        _check_validation(self, problems)
         if problems:
             raise cross(problems)
         return self
+
+
+def _is_pid(ctrl) -> bool:
+    err = ctrl.weights.error
+    return all(isinstance(e, PIDWeight) for e in (err if isinstance(err, tuple) else (err,)))
+
+
+def _check_axes(key, ctrl, cands, info, problems) -> None:
+    """Family ``scales``: gain axes need a PID error weighting; per-channel value counts."""
+    is_pid = _is_pid(ctrl)
+    for axis in cands.axes:
+        where = f"search.candidates.axes.{axis}"
+        if axis in ("kp", "ki", "kd") and not is_pid:
+            problems.append((where, f"needs a PID error weighting on controllers.{key}"))
+        names = channels_of(info, AXES[axis])
+        if names is None:
+            continue
+        values = cands.axes[axis]
+        rows = values if isinstance(cands, GridCandidates) else (values.low, values.high)
+        for i, v in enumerate(rows):
+            if len(v) not in (1, len(names)):
+                sub = f"[{i}]" if isinstance(cands, GridCandidates) else f".{('low', 'high')[i]}"
+                problems.append(
+                    (
+                        where + sub,
+                        f"expected a scalar or {len(names)} values (one per "
+                        f"{AXES[axis][:-1]}), got {len(v)}",
+                    )
+                )
+
+
+def _gain_entries(v):
+    """``(relative path, value)`` of every per-channel entry of a :data:`Gain`."""
+    if isinstance(v, GainRange):
+        return [("low", v.low), ("high", v.high)]
+    return [(f"[{i}]", x) for i, x in enumerate(v)]
+
+
+def _check_family(config, ctrl, cands, info, problems) -> None:
+    """Families ``pid`` and ``gpc_weights``: what the tuned controller must have; channel counts."""
+    where = "search.candidates"
+    key = config.tune
+    if isinstance(cands, PIDCandidates):
+        if ctrl.weights.control.F0 != "auto":
+            problems.append(
+                (
+                    f"{where}.family",
+                    f"family pid maps PIDs to (Pc, Fc) by F0: auto; controllers.{key}.weights"
+                    ".control.F0 is explicit (use family: scales with kp/ki/kd axes, or F0: auto)",
+                )
+            )
+        act = config.scenario.actuator
+        if cands.rate_limit_screen and (key not in act.apply_to or act.rate_limit is None):
+            problems.append(
+                (
+                    f"{where}.rate_limit_screen",
+                    f"needs scenario.actuator.rate_limit and {key!r} in scenario.actuator.apply_to",
+                )
+            )
+    outs = channels_of(info, "outputs")
+    ins = channels_of(info, "inputs")
+    fields = {"kp": outs, "ki": outs, "kd": outs, "error_scale": outs, "lambda_scale": ins}
+    for name, names in fields.items():
+        v = getattr(cands, name, None)
+        if v is None or names is None:
+            continue
+        if isinstance(v, tuple) and cands.kind == "random":
+            entries = [("", _gain_values(v, "random")[0])]
+        else:
+            entries = _gain_entries(v)
+        for sub, x in entries:
+            if len(x) not in (1, len(names)):
+                problems.append(
+                    (
+                        f"{where}.{name}{('.' + sub) if sub and sub[0] != '[' else sub}",
+                        f"expected a scalar or {len(names)} values (one per channel), got {len(x)}",
+                    )
+                )
+
+
+def _check_validation(config, problems) -> None:
+    """``validation.uncertainty``: the rules of ``plant.uncertainty`` (tuning.uncertainty)."""
+    spec = config.validation.uncertainty
+    if spec is None:
+        return
+    from tuning.uncertainty import UncertaintyError, supports_of_model, validate_spec
+
+    from .plant import build_plant
+
+    try:
+        nominal = build_plant(config.plant.spec, config.plant.params).nominal
+    except ValueError:
+        return  # reported by the plant's own validation
+    numeric = {k: v for k, v in nominal.items() if not (isinstance(v, (bool, str)) or v is None)}
+    try:
+        validate_spec(spec, numeric, supports_of_model(config.plant.spec.params))
+    except UncertaintyError as e:
+        problems.append((".".join(["validation.uncertainty", *map(str, e.path)]), e.message))
 
 
 _SWEEP_ONLY = ("kind", "grid", "mode", "objective", "evaluate", "chunk_size")
