@@ -79,8 +79,13 @@ def gain_map(problem, index: int):
     """The traced weight map of candidate ``index``'s PID (cached): a
     :class:`~tuning.weights.PIDGainMap` (``F0: auto``) or a :class:`~tuning.weights.GainBasis`."""
     key = ("gain_map", index)
-    if key in problem.cache:
-        return problem.cache[key]
+    if key not in problem.cache:
+        with jax.ensure_compile_time_eval():  # built on concrete values, even inside a trace
+            problem.cache[key] = _gain_map(problem, index)
+    return problem.cache[key]
+
+
+def _gain_map(problem, index: int):
     cand = problem.candidates[index]
     ccfg = problem.config.controllers[problem.key]
     integral, derivative = _structure(cand.gains)
@@ -110,7 +115,6 @@ def gain_map(problem, index: int):
             cand.gains["td"], Ts=Ts, form=cand.form, integral=integral, derivative=derivative,
             dtype=dt,
         )  # fmt: skip
-    problem.cache[key] = out
     return out
 
 
@@ -248,8 +252,22 @@ class StepGuard:
         if accept:
             self.accepted = rec
         self.records.append(rec)
+        _log(f"  step {i}: " + self._line(rec))
         value = val["objective"] if val else math.nan
         return StepCheck(value, accept, reason)
+
+    @staticmethod
+    def _line(rec) -> str:
+        parts = [
+            f"{n} {rec[n]['objective']:.4g} ({rec[n]['n_diverged']} diverged)"
+            for n in ("heldout", "validation")
+            if rec.get(n)
+        ]
+        if "rho" in rec:
+            parts.append(f"rho {rec['rho']:.4f}")
+        return ", ".join(parts) + (
+            "" if not rec["veto_reason"] else f"; vetoed: {rec['veto_reason']}"
+        )
 
     def _veto_reason(self, rec) -> str:
         ref, val = self.accepted, rec.get("validation")

@@ -1,4 +1,7 @@
-"""Gradient refinement: lowers quadratic / Rosenbrock losses, gradients vs finite differences."""
+"""Gradient refinement: lowers quadratic / Rosenbrock losses, gradients vs finite differences;
+the validation guard (a worsening validation loss stops the loop at the last accepted point);
+forward mode (with aux outputs) against reverse mode; the traced exact PID-derived weight map
+against :func:`tuning.pid.pid_start_weights` and its derivative against central differences."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +9,7 @@ import numpy as np
 import optax
 import pytest
 
-from tuning.refine import log_scaled, make_schedule, refine
+from tuning.refine import StepCheck, forward_mode, log_scaled, make_schedule, refine
 
 TARGET = {"lam": jnp.asarray([0.5, 2.0]), "f0": jnp.asarray(3.0)}
 
@@ -127,3 +130,100 @@ def test_validation():
         refine(lambda p: p["x"] ** 2, None, ok, steps=1, learning_rate=-1.0)
     with pytest.raises(ValueError, match=r"refine\.optimizer: expected one of"):
         refine(lambda p: p["x"] ** 2, None, ok, steps=1, optimizer="lbfgs")
+
+
+def test_veto_stops_at_the_last_accepted_point():
+    """A synthetic validation loss that falls for three steps, then rises: the refinement stops at
+    the first rising step (vetoed, not applied) and returns the point before it."""
+    p0 = {"lam": jnp.asarray([1.0, 1.0]), "f0": jnp.asarray(1.0)}
+    seen, last = [], []
+    values = [5.0, 4.0, 3.0, 2.5, 2.6, 1.0]  # worsens at iteration 4
+
+    def validate(i, p):
+        seen.append((i, {k: np.asarray(v) for k, v in p.items()}))
+        ok = not last or values[i] <= last[-1]
+        if ok:
+            last.append(values[i])
+        return StepCheck(values[i], ok, "worse")
+
+    res = refine(
+        quad, None, p0, steps=20, learning_rate=0.05, validate=validate, select="last_accepted"
+    )
+    assert res.status == "vetoed" and "vetoed at iteration 4 (worse)" in res.message
+    assert res.n_iterations == 5 and len(seen) == 5  # iterations 0..4 evaluated, none after
+    assert res.best_iteration == 3 and res.accepted.tolist() == [True] * 4 + [False]
+    np.testing.assert_allclose(res.validation, [5.0, 4.0, 3.0, 2.5, 2.6])
+    for k in p0:  # the returned point is the one validated at iteration 3
+        np.testing.assert_array_equal(np.asarray(res.best_params[k]), seen[3][1][k])
+    assert res.train_loss[3] < res.train_loss[0]  # it did refine before the veto
+    # without a veto the same loop runs to the end; "best_train" picks the lowest train loss
+    res2 = refine(quad, None, p0, steps=20, learning_rate=0.05,
+                  validate=lambda i, p: StepCheck(0.0, True))  # fmt: skip
+    assert res2.status == "completed" and res2.n_iterations == 21
+    assert res2.best_iteration == int(np.argmin(res2.train_loss))
+    # the start is never vetoed
+    res3 = refine(quad, None, p0, steps=3, learning_rate=0.05,
+                  validate=lambda i, p: StepCheck(1.0, i == 0 or i < 2, "no"))  # fmt: skip
+    assert res3.status == "vetoed" and res3.best_iteration == 1 and res3.n_iterations == 3
+
+
+def test_forward_mode_with_aux_equals_reverse_mode():
+    def f(p):
+        y = jnp.sum(jnp.sin(p["a"]) * p["b"]) + jnp.exp(p["b"][0])
+        return y, {"n": jnp.sum(p["a"] > 0.5).astype(jnp.int32)}
+
+    p = {"a": jnp.asarray([0.3, 0.9, 1.4]), "b": jnp.asarray([0.5, -0.2, 2.0])}
+    (v, aux), g = jax.jit(jax.value_and_grad(forward_mode(f, p, has_aux=True), has_aux=True))(p)
+    (v_ref, aux_ref), g_ref = jax.value_and_grad(f, has_aux=True)(p)
+    assert float(v) == pytest.approx(float(v_ref), rel=1e-14) and int(aux["n"]) == 2
+    for k in p:
+        np.testing.assert_allclose(g[k], g_ref[k], rtol=1e-12)
+    # refine records the aux per iteration
+    res = refine(lambda q: (quad(q), {"n": jnp.asarray(3)}), None,
+                 {"lam": jnp.ones(2), "f0": jnp.asarray(1.0)}, steps=2, has_aux=True)  # fmt: skip
+    assert res.aux == [{"n": 3}] * 3
+
+
+@pytest.mark.parametrize("scaling", ["gain", "hessian", "spread"])
+def test_pid_gain_map_equals_pid_start_weights(scaling):
+    """The traced map (tuning.weights.pid_gain_weights) against the NumPy construction of the
+    run builder (tuning.pid.pid_start_weights) on the arm (ZOH, through term exposed, N = 40 with
+    the study's profile), at the start's gains and at gains 30 % off (rel. 1e-9); for "gain" its
+    derivative dF0/dkp against central differences of pid_start_weights (rel. 1e-5)."""
+    from npgmv_jax.plants.arm import arm_model, arm_nominal
+    from npgmv_jax.transforms import expose_through_term
+    from tuning.pid import PIDGains, frozen_matrices, pid_row_scale, pid_start_weights
+    from tuning.weights import pid_gain_map, pid_gain_weights
+
+    theta = arm_nominal()
+    model = expose_through_term(arm_model(0.01, "zoh"), 1, theta)
+    mats = frozen_matrices(model, theta)
+    prof = [[1, 5], [4, 9]]
+    kw = dict(Ts=0.01, beta=1, horizon=40, profile=prof)
+    g0 = PIDGains(
+        np.array([200.0, 100.0]), np.array([2.0, 1.0]), np.array([20.0, 10.0]), np.full(2, 0.02)
+    )
+    c0 = pid_row_scale(g0, plant=mats, scaling="gain", **kw) if scaling == "gain" else None
+    gm = pid_gain_map(mats, g0.tf, scaling=scaling, c0=c0, **kw)
+    f = jax.jit(lambda g: pid_gain_weights(gm, g, 1.5))
+    for s in (1.0, 1.3, 0.7):
+        g = g0._replace(kp=g0.kp * np.array([s, 1 / s]), kd=g0.kd * s)
+        want = pid_start_weights(model, theta, g, scaling=scaling, **kw)
+        Pc, Fc = f({"kp": g.kp, "ki": g.ki, "kd": g.kd})
+        for a, b in zip((*Pc, *Fc), (*want.Pc, *want.Fc), strict=True):
+            b = np.asarray(b) * (1.5 if b is want.Fc.F0 or b is want.Fc.Cf else 1.0)
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-9, atol=1e-9 * np.max(np.abs(b)))
+    if scaling != "gain":
+        return
+    J = jax.jacfwd(lambda kp: pid_gain_weights(gm, {"kp": kp, "ki": g0.ki, "kd": g0.kd})[1].F0)(
+        jnp.asarray(g0.kp)
+    )
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = 1e-4 * g0.kp[j]
+        up = pid_start_weights(model, theta, g0._replace(kp=g0.kp + e), scaling="gain", **kw).Fc.F0
+        dn = pid_start_weights(model, theta, g0._replace(kp=g0.kp - e), scaling="gain", **kw).Fc.F0
+        fd = (np.asarray(up) - np.asarray(dn)) / (2 * e[j])
+        np.testing.assert_allclose(
+            np.asarray(J[:, :, j]), fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(fd))
+        )

@@ -1,11 +1,15 @@
-"""``npgmv tune`` (experiments.tune) on a tiny arm problem (20-step rollouts, 5 candidates, 3 + 3
-samples; float64 from conftest).
+"""``npgmv tune`` (experiments.tune and its modules) on a tiny arm problem (20-step rollouts, 5
+candidates, 3 + 3 samples; float64 from conftest).
 
 Checks: the batched search equals a loop of single rollouts (1e-10); chunked equals unchunked
 (1e-10) and an interrupted search resumed equals the uninterrupted one (exactly); the refinement's
 forward-mode gradient equals central finite differences (1e-4 relative) and the refinement lowers
-the train objective; PID-derived (spec §9) and scaled candidates written back to a run config
-rebuild the same weightings (transfer functions to 1e-9); ``npgmv tune`` end to end, and resumed.
+the train objective; PID-derived (docs/algorithm.md) and scaled candidates written back to a run
+config rebuild the same weightings (transfer functions to 1e-9), for the ``scales`` and the ``pid``
+family; ``npgmv tune`` end to end and resumed, and on a tiny §6.2 config (family ``pid``: the
+screened-out candidates counted in ``results.csv``, the screen's hit rate against independent
+nominal rollouts); the final choice follows its rule; the guard's veto rule; the margin points;
+the config rules of the new blocks.
 """
 
 from __future__ import annotations
@@ -21,10 +25,9 @@ import pytest
 import yaml
 
 from experiments import io
-from experiments.cli import main
-from experiments.config import apply_overrides, load_config, resolve, validate_config
 from experiments.build import build_controller, theta_of
-from experiments.config import plant_of
+from experiments.cli import main
+from experiments.config import apply_overrides, load_config, plant_of, resolve, validate_config
 from experiments.tune import (
     Weights,
     best_run_config,
@@ -35,12 +38,13 @@ from experiments.tune import (
     search,
     weights_config,
 )
+from experiments.tune_report import final_choice
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def tiny_data() -> dict:
-    data = yaml.safe_load((ROOT / "configs" / "tune_robot_arm.yaml").read_text())
+    data = yaml.safe_load((ROOT / "configs" / "tune_robot_arm_scales.yaml").read_text())
     data["precision"] = "float64"  # run_tune / run_sweep set jax_enable_x64 from it
     data["name"] = "tiny_tune"
     scn = data["scenario"]
@@ -65,7 +69,35 @@ def tiny_data() -> dict:
         },
     )
     data["refine"].update(steps=2, learning_rate=0.05, top_k=1, schedule="constant")
+    data["validation"] = {"n": 3, "veto": False}  # recorded, never vetoes (tests below veto)
     data["output"].update(dpi=50)
+    return data
+
+
+def pid_data() -> dict:
+    """The tiny problem with §6.2's family: F0: auto, random PD gains screened with the rate
+    limit (the wide ranges make the screen drop some), a wider validation uncertainty."""
+    data = tiny_data()
+    data["controllers"]["npgmv"]["weights"] = {
+        "error": {"kp": [200.0, 100.0], "kd": [20.0, 10.0]},
+        "control": {"F0": "auto"},
+        "lambda": 0.0,
+    }
+    data["search"]["candidates"] = {
+        "family": "pid",
+        "kind": "random",
+        "n": 8,
+        "kp": {"low": 20.0, "high": 20000.0},
+        "kd": {"low": 0.5, "high": 1500.0},
+        "rate_limit_screen": True,
+    }
+    data["search"]["rollout_batch"] = 4
+    data["refine"]["steps"] = 1
+    data["validation"] = {
+        "n": 2,
+        "uncertainty": {"me": {"kind": "uniform", "low": 0.8, "high": 2.8}},
+        "rho_max": 2.0,
+    }
     return data
 
 
@@ -149,15 +181,7 @@ def test_chunked_equals_unchunked_and_resume(problem, tmp_path):
     for k in ("rms_error", "u_std", "max_rate", "cost"):
         assert close(chunked[k], full[k], 1e-10), k
 
-    from experiments.tune import _merge_weights, make_evaluate
-
-    real, _ = make_evaluate(
-        problem.loop,
-        problem.sim,
-        problem.ref,
-        _merge_weights(problem.base_params),
-        problem.static_key,
-    )
+    real = problem.evaluator.grid
     calls = []
 
     def flaky(batch, samples):
@@ -339,8 +363,20 @@ def test_cli_tune_end_to_end_and_resume(tmp_path, capsys):
     assert weights == m["final_weights"]
     # the search best's train objective is the start's or lower; refinement did not raise it
     assert m["search_best"]["train"]["objective"] <= m["start"]["train"]["objective"]
-    final = m["search_best"] if m["final"] == "search_best" else m["refined"][0]
-    assert final["train"]["objective"] <= m["search_best"]["train"]["objective"] + 1e-12
+    assert m["refined"][0]["train"]["objective"] <= m["search_best"]["train"]["objective"] + 1e-12
+    # the final stage is the rule's minimum over the stages (held-out and validation, not train)
+    stages = {"start": m["start"], "search_best": m["search_best"], "refined_0": m["refined"][0]}
+    key = lambda n: (
+        stages[n]["validation"]["n_diverged"],
+        stages[n]["heldout"]["objective"],
+        stages[n]["validation"]["objective"],
+        list(stages).index(n),
+    )
+    assert m["final"] == min(stages, key=key)
+    for n, st in stages.items():  # every stage on every set, divergences counted
+        assert {s: st[s]["n_diverged"] for s in ("train", "heldout", "validation")} == m[
+            "divergences"
+        ][n]
     # resuming a finished run recomputes nothing and reproduces the results
     before = (out / "results.csv").read_text()
     assert main(["tune", str(cfg), "--out", str(out), "--resume"]) == 0
@@ -381,3 +417,218 @@ def test_single_pid_entry_with_per_joint_gains_builds_per_joint_pc(pid_form):
     w0 = jax.tree_util.tree_map(lambda a: a[0], problem.weights)
     base = problem.base_params
     assert_same_weights(w0, Weights(base.Pc, base.Fc, base.lam))
+
+
+# ---------------------------------------------------------------------------------------------
+# The §6.2 family
+
+
+@pytest.fixture(scope="module")
+def pid_problem():
+    return build_problem(validate_config(pid_data(), "tune"))
+
+
+def test_pid_family_weights_written_back_rebuild_the_refined_weights(pid_problem, tmp_path):
+    """weights -> best.yaml -> weights for the pid family: a kept candidate with refined gains
+    (kp, kd per joint) and control scale, written as weights.error (the PID) with F0: auto and
+    rebuilt by `npgmv run`'s builder, has the weights the refinement evaluated (1e-9): the row
+    scale c(g) of the N > 0 costing is recomputed by the builder from the written gains."""
+    problem = pid_problem
+    assert problem.family.name == "pid" and problem.candidates[0].label == "start"
+    theta = theta_of(plant_of(problem.config))
+    for i in (0, len(problem.candidates) - 1):
+        keys = refine_keys(problem, i)
+        assert set(keys) == {"kp", "kd", "control"}  # lambda = 0: nothing to scale there
+        extra = {"kp": jnp.asarray([1.15, 0.85]), "kd": jnp.asarray([0.9, 1.2]), "control": 1.3}
+        want = refined_weights(problem, i, extra)
+        # at the candidate itself the map reproduces the stacked weights
+        assert_same_weights(refined_weights(problem, i, {}), problem.weights_of(i), tol=1e-10)
+        run = best_run_config(problem, weights_config(problem, problem.candidates[i], extra))
+        path = tmp_path / f"best{i}.yaml"
+        io.write_yaml(path, resolve(run))
+        loaded = load_config(path, kind="run")
+        w = resolve(loaded)["controllers"]["npgmv"]["weights"]
+        assert w["control"]["F0"] == "auto"
+        b = build_controller(
+            "npgmv", loaded.controllers["npgmv"], loaded.scenario, plant_of(loaded), theta
+        )
+        assert_same_weights(Weights(b.params.Pc, b.params.Fc, b.params.lam), want)
+
+
+def nominal_bounded_reference(problem, weights):
+    """Independent reference: one jitted rollout per candidate on the nominal plant."""
+    merge = lambda w: problem.base_params._replace(Pc=w.Pc, Fc=w.Fc, lam=w.lam)
+    th = jax.tree_util.tree_map(lambda a: a[0], problem.nominal.theta)
+    key = problem.nominal.noise_key[0]
+    f = jax.jit(
+        lambda w: (
+            problem.loop.rollout(
+                problem.sim._replace(theta=th), merge(w), jnp.asarray(problem.ref), key
+            ).metrics.diverged
+        )
+    )
+    return [not bool(f(w)) for w in weights]
+
+
+def test_cli_tune_pid_family_end_to_end(tmp_path):
+    """`npgmv tune` on a tiny §6.2 config: the screened-out candidates are rows of results.csv
+    (with their reason) and counted in metrics.json; the screen's hit rate equals the agreement of
+    'passed' with 'bounded' in independent nominal rollouts; every stage on every set."""
+    import csv
+
+    from experiments.tune_eval import _record_weights
+
+    data = pid_data()
+    cfg = tmp_path / "pid.yaml"
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = tmp_path / "out"
+    assert main(["tune", str(cfg), "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    c = m["candidates"]
+    assert c["family"] == "pid" and c["n_generated"] == 8
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    dropped = [r for r in rows if r["screened_out"] == "True"]
+    ranked = [r for r in rows if r["screened_out"] == "False"]
+    assert len(dropped) == c["n_screened_out"] >= 1  # the wide ranges make the screen drop some
+    assert len(ranked) == m["n_candidates"] == 1 + c["n_kept"] == 1 + 8 - c["n_screened_out"]
+    assert all(r["screen_reason"] and r["rank"] == "" for r in dropped)
+    assert sum(c["dropped"].values()) == c["n_screened_out"]
+    # the hit rate against nominal rollouts computed here, one jitted rollout per candidate
+    problem = build_problem(validate_config(data, "tune"))
+    fam = problem.family
+    gen = [j for j in range(1, len(fam.records))]  # the start (record 0) is not counted
+    ws = [
+        problem.weights_of(fam.kept_index[j])
+        if j in fam.kept_index
+        else _record_weights(problem, fam.records[j])
+        for j in gen
+    ]
+    bounded = nominal_bounded_reference(problem, ws)
+    passed = [not fam.records[j]["reason"] for j in gen]
+    agree = np.mean([p == b for p, b in zip(passed, bounded, strict=True)])
+    assert c["screen_hit_rate"] == pytest.approx(agree, abs=1e-12)
+    assert c["hit_rate"]["kept_bounded"] == sum(
+        p and b for p, b in zip(passed, bounded, strict=True)
+    )
+    by_label = {r["label"]: r["nominal_bounded"] == "True" for r in dropped}
+    for j, b in zip(gen, bounded, strict=True):
+        if j not in fam.kept_index:
+            assert by_label[fam.records[j]["label"]] == b
+    # the interface: divergences of the start on each set, every stage and refinement step
+    for s in ("train", "heldout", "validation"):
+        assert m["start"][s]["n_diverged"] == 0
+        assert m["start"][s]["n_samples"] == {"train": 3, "heldout": 3, "validation": 2}[s]
+    steps = m["refined"][0]["steps"]
+    assert [st["iteration"] for st in steps] == list(range(len(steps)))
+    for st in steps:
+        assert {"train", "heldout", "validation", "rho", "accepted"} <= set(st)
+        assert st["rho"] > 0
+    assert m["stability"]["margins"]["start"]["max"] > 0
+    assert m["validation"]["margin_points"] == ["nominal", "me=low", "me=high"]
+    best = load_config(out / "best.yaml", kind="run")
+    assert (
+        m["final"] in best.description
+        and resolve(best)["controllers"]["npgmv"]["weights"] == m["final_weights"]
+    )
+    if m["final"].startswith("refined"):
+        assert "refined weights" in best.description
+    assert (out / "refinement.png").is_file()
+
+
+def test_final_choice_rule():
+    """Fewest validation divergences first, then the held-out objective; never train alone."""
+    s = lambda tr, ho, vo, vd: {  # noqa: E731
+        "train": {"objective": tr},
+        "heldout": {"objective": ho},
+        "validation": {"objective": vo, "n_diverged": vd},
+    }
+    summary = {"start": s(9, 5, 5, 0), "search_best": s(1, 4, 6, 1), "refined_0": s(0.5, 4.5, 9, 0)}
+    names = list(summary)
+    assert final_choice(summary, names)[0] == "refined_0"  # search_best diverged on validation
+    summary["refined_0"]["validation"]["n_diverged"] = 2
+    assert final_choice(summary, names)[0] == "start"
+    only_train = {
+        n: {"train": v["train"], "heldout": None, "validation": None} for n, v in summary.items()
+    }
+    assert final_choice(only_train, names) == ("refined_0", "train objective")
+
+
+def test_step_guard_veto_rule():
+    """The veto of a refinement step: validation objective above the last accepted one by more
+    than the tolerance, more validation divergences, or the spectral radius above rho_max."""
+    from types import SimpleNamespace
+
+    from experiments.tune_refine import StepGuard
+
+    g = StepGuard.__new__(StepGuard)
+    rec = lambda v, d, rho=0.9: {"validation": {"objective": v, "n_diverged": d}, "rho": rho}  # noqa: E731
+    g.vcfg = SimpleNamespace(tolerance=0.1, rho_max=None, veto=True)
+    g.accepted = rec(10.0, 1)
+    assert g._veto_reason(rec(10.9, 1)) == ""  # within the tolerance
+    assert "validation objective" in g._veto_reason(rec(11.1, 1))
+    assert "divergences" in g._veto_reason(rec(5.0, 2))
+    g.vcfg.rho_max = 1.0
+    assert g._veto_reason(rec(5.0, 0, 0.99)) == ""
+    assert "spectral radius" in g._veto_reason(rec(5.0, 0, 1.01))
+    g.accepted = rec(10.0, 1, 1.2)  # already above rho_max: a step may not push it further
+    assert g._veto_reason(rec(5.0, 0, 1.1)) == ""
+    assert "spectral radius" in g._veto_reason(rec(5.0, 0, 1.3))
+
+
+def test_margin_points_are_the_distribution_extremes():
+    """The nominal arm and each uncertain parameter at its low/high extreme, others nominal."""
+    from experiments.build import nominal_values
+    from experiments.tune_eval import margin_points
+
+    config = validate_config(tiny_data(), "tune")
+    plant = plant_of(config)
+    nom = nominal_values(plant)
+    spec = {
+        "me": {"kind": "uniform_frac", "frac": 0.25},
+        "d1": {"kind": "uniform", "low": 0.5, "high": 3.0},
+        "de": {"kind": "fixed"},
+    }
+    labels, theta = margin_points(plant, nom, spec)
+    assert labels == ["nominal", "me=low", "me=high", "d1=low", "d1=high"]
+    want = [
+        dict(nom),
+        {**nom, "me": 1.5},
+        {**nom, "me": 2.5},
+        {**nom, "d1": 0.5},
+        {**nom, "d1": 3.0},
+    ]
+    for p, w in enumerate(want):
+        ref = plant.theta({k: jnp.asarray(v) for k, v in w.items()})
+        got = jax.tree_util.tree_map(lambda a, p=p: a[p], theta)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref), strict=True
+        ):
+            np.testing.assert_allclose(a, b, rtol=1e-14)
+
+
+def test_family_config_rules():
+    from experiments.config import ConfigError
+
+    data = tiny_data()  # explicit F0: the pid family needs F0: auto
+    data["search"]["candidates"] = {"family": "pid", "kp": {"low": 10.0, "high": 100.0}}
+    with pytest.raises(ConfigError, match="search.candidates.family: family pid maps PIDs"):
+        validate_config(data, "tune")
+    data = pid_data()
+    data["scenario"]["actuator"]["apply_to"] = []
+    with pytest.raises(ConfigError, match="search.candidates.rate_limit_screen: needs"):
+        validate_config(data, "tune")
+    data = pid_data()
+    data["search"]["candidates"]["kd"] = [1.0, 2.0, 3.0]  # random: one fixed value
+    with pytest.raises(ConfigError, match="search.candidates.kd: expected a scalar or 2 values"):
+        validate_config(data, "tune")
+    data["search"]["candidates"].update(kind="grid", kd={"low": 1.0, "high": 2.0})
+    with pytest.raises(ConfigError, match="kd: expected a list of values for kind: grid"):
+        validate_config(data, "tune")
+    data = pid_data()
+    data["validation"]["uncertainty"] = {"me": {"kind": "uniform", "low": -1.0, "high": 2.0}}
+    with pytest.raises(ConfigError, match=r"validation.uncertainty.me.low: expected a value > 0"):
+        validate_config(data, "tune")
+    data = pid_data()
+    data["search"]["candidates"]["family"] = "pdi"
+    with pytest.raises(ConfigError, match="search.candidates.family: expected one of 'scales'"):
+        validate_config(data, "tune")

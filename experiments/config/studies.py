@@ -130,8 +130,19 @@ class GainRange(Model):
         return self
 
 
+def _range_or_values(v):
+    return "range" if isinstance(v, (Mapping, GainRange)) else "values"
+
+
+def _scalar_to_list(v):
+    return [v] if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+
+
 Gain = Annotated[
-    GainRange | tuple[per_any(NonNegFloat), ...],
+    Annotated[GainRange, Tag("range")]
+    | Annotated[tuple[per_any(NonNegFloat), ...], Field(min_length=1), Tag("values")],
+    Discriminator(_range_or_values),
+    BeforeValidator(_scalar_to_list),
     Field(
         description="a range {low, high} (kind: random) or values (kind: grid: the grid's values, "
         "each a scalar or one per output; kind: random: one fixed value, a scalar or per output)"
@@ -154,7 +165,7 @@ class PIDCandidates(Model):
     weights (``Pc`` and ``Fc``, docs/algorithm.md: PID-derived weights). Needs the tuned
     controller's ``weights.control.F0: auto``. Candidate 0 is the config's own PID."""
 
-    family: Literal["pid"]
+    family: Literal["pid"] = Field(description="must be 'pid'")
     kind: choice("random", "grid") = Field("random", description="random draws or a grid")
     n: PosInt = Field(32, description="kind: random: number of candidates drawn")
     kp: Gain = Field(description="proportional gain [input unit / output unit]")
@@ -207,7 +218,7 @@ class GPCCandidates(Model):
     (``kp`` given) or the config's ``Pc`` times ``error_scale``, and ``Lambda`` times
     ``lambda_scale``. Candidate 0 is the config's own weights."""
 
-    family: Literal["gpc_weights"]
+    family: Literal["gpc_weights"] = Field(description="must be 'gpc_weights'")
     kind: choice("random", "grid") = Field("random", description="random draws or a grid")
     n: PosInt = Field(32, description="kind: random: number of candidates drawn")
     kp: Gain | None = Field(
