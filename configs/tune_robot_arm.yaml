@@ -70,7 +70,7 @@ search:
       violation: 0.0
 
 refine:
-  steps: 4               # Adam steps on log kp, log kd per joint and log of the costing's scale
+  steps: 6               # Adam steps on log kp, log kd per joint and log of the costing's scale
   learning_rate: 0.1
   schedule: constant
   top_k: 1

@@ -75,6 +75,7 @@ from experiments.tune_report import (
     evaluate_stages,
     figures,
     final_choice,
+    known_summaries,
     metrics_dict,
     result_rows,
     stage_weights,
@@ -237,7 +238,8 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     t0 = time.perf_counter()
     best = order[0]
     names, weights = stage_weights(problem, best, refined)
-    summary = evaluate_stages(problem, names, weights, out, resume)
+    known = known_summaries(problem, res, best, refined)
+    summary = evaluate_stages(problem, names, weights, out, resume, known)
     margin_labels, margins = _margins(problem, names, weights)
     lap("report_s", t0)
     final, rule, cand, extra, label = _final(problem, summary, names, best, refined)

@@ -13,11 +13,15 @@ weighting parameters, optimised in log space by optax (Adam, :func:`tuning.refin
 - then ``control`` (the scale of ``Fc``; one scalar with ``F0: auto``) and ``lambda`` (the columns
   of ``Lambda``) where these are not zero.
 
-The train objective (the robust objective over the train samples, as in the search) is
-differentiated in forward mode (:func:`tuning.refine.forward_mode`); its divergence count is
-recorded at every step. Every step is also evaluated on the held-out and the validation samples
-(:class:`StepGuard`: objective and divergences, and with ``validation.rho_max`` the frozen-loop
-spectral radius at the margin points). With ``validation.veto`` a step is vetoed, and the
+Every step is first evaluated on the train, held-out and validation samples in one batched
+rollout (:class:`StepGuard`: objective and divergences on each set, and with
+``validation.rho_max`` the frozen-loop spectral radius at the margin points). The gradient of the
+train objective is then computed in forward mode (:func:`tuning.refine.forward_mode`) on the
+samples that carry it (:func:`tail_weights`): for ``cvar`` only the samples in the tail, with the
+objective's weights (``CVaR = sum_i w_i c_(i)`` over the sorted costs, ``w_i > 0`` only in the
+tail), for ``worst`` the worst sample, for ``mean`` and ``mean_std`` all of them. The value and
+the gradient are those of the objective over all train samples (the tail is found at the same
+point); the tail of ``alpha S`` samples costs a fraction ``alpha`` of the full forward-mode pass. With ``validation.veto`` a step is vetoed, and the
 refinement stops at the last accepted point, when its validation objective exceeds the last
 accepted step's by more than ``validation.tolerance`` (relative), when it has more validation
 divergences, or when its spectral radius exceeds ``rho_max`` (and the last accepted one's).
@@ -47,7 +51,7 @@ from experiments.tune_eval import (
     rollout_cost,
     spectral_radii,
 )
-from tuning.objectives import robust_objective
+from tuning.objectives import apply_divergence_penalty, robust_objective
 from tuning.refine import StepCheck, forward_mode, refine
 from tuning.weights import (
     Weights,
@@ -62,7 +66,8 @@ from tuning.weights import (
 __all__ = [
     "StepGuard",
     "make_losses",
-    "make_train_loss",
+    "make_tail_loss",
+    "tail_weights",
     "refine_candidate",
     "refine_keys",
     "refined_weights",
@@ -157,7 +162,7 @@ def refined_weights(problem, index: int, params: Mapping[str, Any]) -> Weights:
     return Weights(*pad_weights(w, *problem.sizes))
 
 
-def _objective_of(problem, index: int, with_aux: bool):
+def _objective_of(problem, index: int):
     ocfg = problem.config.search.objective
     kind, opts, penalty = objective_spec(ocfg)
     loop, sim, ref = problem.loop, problem.sim, jnp.asarray(problem.ref)
@@ -170,8 +175,7 @@ def _objective_of(problem, index: int, with_aux: bool):
         )
         res = _metrics_dict(met, problem.out_scale)
         cost = rollout_cost(res, ocfg.terms)
-        ov = robust_objective(cost, res["diverged"], kind, penalty=penalty, **opts)
-        return (ov.value, {"n_diverged": ov.n_diverged}) if with_aux else ov.value
+        return robust_objective(cost, res["diverged"], kind, penalty=penalty, **opts).value
 
     return objective
 
@@ -190,7 +194,7 @@ def make_losses(problem, index: int) -> tuple[Callable, Callable | None, dict]:
     robust objective over the train (held-out) samples as a function of the positive multipliers
     ``params = {key: (m,)}`` (:func:`refine_keys`; ``control`` is a scalar with ``F0: auto``),
     all 1 at the candidate. ``loss_train`` differentiates in forward mode."""
-    objective = _objective_of(problem, index, False)
+    objective = _objective_of(problem, index)
     params0 = _params0(problem, index)
     train, heldout = problem.train, problem.heldout
     loss_train = forward_mode(lambda p: objective(p, train), params0)
@@ -198,11 +202,46 @@ def make_losses(problem, index: int) -> tuple[Callable, Callable | None, dict]:
     return loss_train, loss_heldout, params0
 
 
-def make_train_loss(problem, index: int) -> tuple[Callable, dict]:
-    """``(loss, params0)``: the train objective with aux ``{"n_diverged"}`` (forward mode)."""
-    objective = _objective_of(problem, index, True)
+def tail_weights(costs, kind: str, opts: Mapping) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices, weights)`` of the samples that carry the robust objective of the penalised
+    ``costs`` (S,) (module docstring): ``objective = sum_j weights_j costs[indices_j]`` for
+    ``cvar`` and ``worst_case``; all samples with weights ``1/S`` otherwise. The number of samples
+    depends only on ``S`` and the objective, not on the costs (one compiled gradient)."""
+    c = np.asarray(costs, float)
+    S = c.shape[0]
+    if kind == "worst_case" or (kind == "cvar" and opts["alpha"] >= 1.0):
+        return np.array([int(np.argmax(c))]), np.ones(1)
+    if kind != "cvar":
+        return np.arange(S), np.full(S, 1.0 / S)
+    a = float(opts["alpha"])
+    w = np.clip(np.arange(1, S + 1) / S - a, 0.0, 1.0 / S) / (1.0 - a)
+    order = np.argsort(c, kind="stable")
+    keep = w > 0
+    return order[keep], w[keep]
+
+
+def make_tail_loss(problem, index: int) -> tuple[Callable, dict]:
+    """``(loss, params0)``: ``loss(params, (theta, keys, w))`` the train objective from the
+    samples given (:func:`tail_weights`), differentiable in forward mode."""
+    ocfg = problem.config.search.objective
+    kind, opts, penalty = objective_spec(ocfg)
+    loop, sim, ref, merge = problem.loop, problem.sim, jnp.asarray(problem.ref), problem.merge
+
+    def loss(params, data):
+        theta, keys, w = data
+        p = merge(refined_weights(problem, index, params))
+        met = jax.vmap(lambda th, k: loop.rollout(sim._replace(theta=th), p, ref, k).metrics)(
+            theta, keys
+        )
+        res = _metrics_dict(met, problem.out_scale)
+        cost = rollout_cost(res, ocfg.terms)
+        if kind in ("cvar", "worst_case"):
+            c, _ = apply_divergence_penalty(cost, res["diverged"], penalty=penalty)
+            return jnp.sum(jnp.asarray(w, c.dtype) * c)
+        return robust_objective(cost, res["diverged"], kind, penalty=penalty, **opts).value
+
     params0 = _params0(problem, index)
-    return forward_mode(lambda p: objective(p, problem.train), params0, has_aux=True), params0
+    return forward_mode(loss, params0), params0
 
 
 class StepGuard:
@@ -213,35 +252,56 @@ class StepGuard:
     def __init__(self, problem, index: int):
         self.problem, self.index = problem, index
         self.vcfg = problem.config.validation
+        if problem.candidates[index].gains is not None:
+            gain_map(problem, index)  # built outside the trace of weights_fn
         self.weights_fn = jax.jit(lambda p: refined_weights(problem, index, p))
-        sets = [s for s in (problem.heldout, problem.validation) if s is not None]
-        self.names = [n for n, s in (("heldout", problem.heldout), ("validation",
-                      problem.validation)) if s is not None]  # fmt: skip
+        named = (("train", problem.train), ("heldout", problem.heldout))
+        named += (("validation", problem.validation),)
+        self.names = [n for n, s in named if s is not None]
+        sets = [s for _, s in named if s is not None]
         self.sizes = [int(s.noise_key.shape[0]) for s in sets]
-        self.samples = (
-            jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *sets) if sets else None
-        )
+        self.samples = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *sets)
         self.points = margin_thetas(problem) if self.vcfg.rho_max is not None else None
         self.records: list[dict] = []
         self.accepted: dict | None = None
+        self.data: dict[int, Any] = {}
+        self.t0 = time.perf_counter()
 
-    def evaluate(self, w) -> dict:
-        """``{set: summary}`` of weights ``w`` on the held-out and validation samples."""
-        if self.samples is None:
-            return {}
+    def evaluate(self, w) -> tuple[dict, np.ndarray]:
+        """``({set: summary}, penalised train costs (S,))`` of weights ``w``."""
         p = self.problem
+        ocfg = p.config.search.objective
         res = p.evaluator.on(w, self.samples)
-        res["cost"] = rollout_cost(res, p.config.search.objective.terms)
-        out, a = {}, 0
+        res["cost"] = rollout_cost(res, ocfg.terms)
+        out, a, train_cost = {}, 0, None
         for name, n in zip(self.names, self.sizes, strict=True):
             part = {k: v[:, a : a + n] for k, v in res.items()}
-            out[name] = candidate_summary(part, 0, p.config.search.objective, p.m)
+            out[name] = candidate_summary(part, 0, ocfg, p.m)
+            if name == "train":
+                c, _ = apply_divergence_penalty(
+                    part["cost"][0], part["diverged"][0], penalty=ocfg.diverged_penalty
+                )
+                train_cost = np.asarray(c)
             a += n
-        return out
+        return out, train_cost
+
+    def batch(self, i: int, params):
+        """The train samples carrying iteration ``i``'s objective (:func:`tail_weights`)."""
+        return self.data.pop(i)
 
     def __call__(self, i: int, params) -> StepCheck:
         w = self.weights_fn(params)
-        rec: dict[str, Any] = {"iteration": i, **self.evaluate(w)}
+        sets, train_cost = self.evaluate(w)
+        kind, opts, _ = objective_spec(self.problem.config.search.objective)
+        idx, wts = tail_weights(train_cost, kind, opts)
+        tr = self.problem.train
+        sel = jnp.asarray(idx)
+        self.data[i] = (
+            jax.tree_util.tree_map(lambda a: a[sel], tr.theta),
+            tr.noise_key[sel],
+            jnp.asarray(wts, self.problem.base_params.lam.dtype),
+        )
+        rec: dict[str, Any] = {"iteration": i, **sets}
         rec["params"] = {k: np.asarray(v, float).tolist() for k, v in params.items()}
         if self.points is not None:
             rec["rho"] = float(np.nanmax(spectral_radii(self.problem, w, self.points[1])))
@@ -251,6 +311,7 @@ class StepGuard:
         rec["accepted"], rec["veto_reason"] = accept, reason
         if accept:
             self.accepted = rec
+        rec["elapsed_s"] = time.perf_counter() - self.t0
         self.records.append(rec)
         _log(f"  step {i}: " + self._line(rec))
         value = val["objective"] if val else math.nan
@@ -346,17 +407,15 @@ def refine_candidate(problem, index: int, path: Path | None, resume: bool) -> di
         old = io.read_json(path)
         if old.get("tag") == tag:
             return old
-    loss, params0 = make_train_loss(problem, index)
+    loss, params0 = make_tail_loss(problem, index)
     guard = StepGuard(problem, index)
     t0 = time.perf_counter()
     r = refine(
         loss, None, params0, steps=rcfg.steps, learning_rate=_schedule(rcfg), optimizer="adam",
-        log_scale=True, validate=guard, has_aux=True,
+        log_scale=True, validate=guard, batch=guard.batch,
         select="last_accepted" if vcfg.veto else "best_train",
     )  # fmt: skip
     steps = guard.records
-    for rec, tr, aux in zip(steps, r.train_loss, r.aux or [None] * len(steps), strict=False):
-        rec["train"] = {"objective": float(tr), "n_diverged": (aux or {}).get("n_diverged")}
     out = {
         "tag": tag,
         "index": index,

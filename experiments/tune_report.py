@@ -155,21 +155,49 @@ def stage_weights(problem, best: int, refined: list[dict]):
     return names, stack_weights(ws, problem.sizes)
 
 
-def evaluate_stages(problem, names, weights, out: Path, resume: bool) -> dict:
-    """``{stage: {set: summary or None}}`` on the train, held-out and validation samples (one
-    compiled rollout; resumable under ``out/report``)."""
+def known_summaries(problem, res, best: int, refined: list[dict]) -> dict:
+    """The stage summaries already evaluated, by the same compiled rollout: the start's and the
+    search best's on the train samples (the search), the search best's on every set (step 0 of
+    its refinement) and each refined stage's (the step it stopped at)."""
     ocfg = problem.config.search.objective
+    known = {
+        "start": {"train": candidate_summary(res, 0, ocfg, problem.m)},
+        "search_best": {"train": candidate_summary(res, best, ocfg, problem.m)},
+    }
+    for k, r in enumerate(refined):
+        by_it = {st["iteration"]: st for st in r["steps"]}
+        sel = by_it.get(r["selected_iteration"], {})
+        known[f"refined_{k}"] = {s: sel[s] for s in SETS if s in sel}
+        if r["index"] == best and 0 in by_it:
+            known["search_best"].update({s: by_it[0][s] for s in SETS if s in by_it[0]})
+    return known
+
+
+def evaluate_stages(problem, names, weights, out: Path, resume: bool, known=None) -> dict:
+    """``{stage: {set: summary or None}}`` on the train, held-out and validation samples: the
+    ``known`` ones (:func:`known_summaries`) reused, the others evaluated (one compiled rollout;
+    resumable under ``out/report``)."""
+    ocfg = problem.config.search.objective
+    known = known or {}
     summary = {n: {} for n in names}
     for sname in SETS:
         samples = getattr(problem, sname)
+        todo = [i for i, n in enumerate(names) if sname not in known.get(n, {})]
         res = None
-        if samples is not None:
+        if samples is not None and todo:
+            sel = jnp.asarray(todo)
+            sub = jax.tree_util.tree_map(lambda a, sel=sel: a[sel], weights)
             res = evaluate_weights(
-                problem, weights, samples, out_dir=out / "report" / sname, resume=resume,
-                chunk_size=len(names), tag=f"report-{sname}",
+                problem, sub, samples, out_dir=out / "report" / sname, resume=resume,
+                chunk_size=len(todo), tag=f"report-{sname}-{todo}",
             )  # fmt: skip
         for i, n in enumerate(names):
-            summary[n][sname] = candidate_summary(res, i, ocfg, problem.m) if res else None
+            if samples is None:
+                summary[n][sname] = None
+            elif i in todo:
+                summary[n][sname] = candidate_summary(res, todo.index(i), ocfg, problem.m)
+            else:
+                summary[n][sname] = known[n][sname]
     return summary
 
 

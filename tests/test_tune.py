@@ -75,8 +75,8 @@ def tiny_data() -> dict:
 
 
 def pid_data() -> dict:
-    """The tiny problem with §6.2's family: F0: auto, random PD gains screened with the rate
-    limit (the wide ranges make the screen drop some), a wider validation uncertainty."""
+    """The tiny problem with §6.2's family: F0: auto, random PD gains screened with the loop
+    delay (``strict``: it drops 5 of these 8), a wider validation uncertainty."""
     data = tiny_data()
     data["controllers"]["npgmv"]["weights"] = {
         "error": {"kp": [200.0, 100.0], "kd": [20.0, 10.0]},
@@ -87,9 +87,9 @@ def pid_data() -> dict:
         "family": "pid",
         "kind": "random",
         "n": 8,
-        "kp": {"low": 20.0, "high": 20000.0},
-        "kd": {"low": 0.5, "high": 1500.0},
-        "rate_limit_screen": True,
+        "kp": {"low": 20.0, "high": 400.0},
+        "kd": {"low": 0.5, "high": 40.0},
+        "screen": "strict",
     }
     data["search"]["rollout_batch"] = 4
     data["refine"]["steps"] = 1
@@ -496,13 +496,15 @@ def test_cli_tune_pid_family_end_to_end(tmp_path):
     # the hit rate against nominal rollouts computed here, one jitted rollout per candidate
     problem = build_problem(validate_config(data, "tune"))
     fam = problem.family
-    gen = [j for j in range(1, len(fam.records))]  # the start (record 0) is not counted
-    ws = [
-        problem.weights_of(fam.kept_index[j])
+    ws = {  # the start (record 0) is not counted; a candidate without weights is not simulated
+        j: problem.weights_of(fam.kept_index[j])
         if j in fam.kept_index
         else _record_weights(problem, fam.records[j])
-        for j in gen
-    ]
+        for j in range(1, len(fam.records))
+    }
+    gen = [j for j, w in ws.items() if w is not None]
+    assert sum(j not in fam.kept_index for j in gen) >= 3  # screened-out ones were simulated
+    ws = [ws[j] for j in gen]
     bounded = nominal_bounded_reference(problem, ws)
     passed = [not fam.records[j]["reason"] for j in gen]
     agree = np.mean([p == b for p, b in zip(passed, bounded, strict=True)])
@@ -614,6 +616,7 @@ def test_family_config_rules():
     with pytest.raises(ConfigError, match="search.candidates.family: family pid maps PIDs"):
         validate_config(data, "tune")
     data = pid_data()
+    data["search"]["candidates"]["rate_limit_screen"] = True
     data["scenario"]["actuator"]["apply_to"] = []
     with pytest.raises(ConfigError, match="search.candidates.rate_limit_screen: needs"):
         validate_config(data, "tune")
@@ -632,3 +635,28 @@ def test_family_config_rules():
     data["search"]["candidates"]["family"] = "pdi"
     with pytest.raises(ConfigError, match="search.candidates.family: expected one of 'scales'"):
         validate_config(data, "tune")
+
+
+def test_tail_loss_equals_the_full_objective_and_its_gradient(problem):
+    """The refinement's gradient from the CVaR tail alone: at a point, the tail samples found by
+    the step evaluation with the objective's weights give the CVaR over all train samples and its
+    forward-mode gradient (1e-10)."""
+    from experiments.tune_refine import StepGuard, make_tail_loss
+
+    config = apply_overrides(
+        problem.config, {"search.objective.kind": "cvar", "search.objective.alpha": 0.5}
+    )
+    cp = build_problem(config)
+    full, _, p0 = make_losses(cp, 2)
+    tail, _ = make_tail_loss(cp, 2)
+    guard = StepGuard(cp, 2)
+    p = {k: v * (1.1 if k == "kd" else 0.9) for k, v in p0.items()}
+    guard(0, p)
+    data = guard.batch(0, p)
+    assert data[2].shape == (2,)  # S = 3, alpha 0.5: the worst sample and half of the middle one
+    v_full, g_full = jax.value_and_grad(full)(p)
+    v_tail, g_tail = jax.value_and_grad(tail)(p, data)
+    assert float(v_tail) == pytest.approx(float(v_full), rel=1e-10)
+    assert float(v_full) == pytest.approx(guard.records[0]["train"]["objective"], rel=1e-10)
+    for k in p:
+        np.testing.assert_allclose(g_tail[k], g_full[k], rtol=1e-10, atol=1e-14)

@@ -15,10 +15,10 @@ training). A non-finite training loss or gradient stops the loop gracefully: the
 iteration is recorded, no update from it is applied, and the result says why it stopped.
 
 Validation guard (``validate``): a callback ``validate(i, params) -> StepCheck`` called at every
-evaluated iteration (after the training loss, before the update from it) may veto the point. The
-start (``i = 0``) is the reference and is never vetoed. A vetoed iteration ``i > 0`` ends the loop
-(status ``"vetoed"``); no update from it is applied and the iterations after the last accepted one
-are not used. The callback decides what worsening means (e.g. a validation objective above the
+iteration before its training loss and gradient may veto the point. The start (``i = 0``) is the
+reference and is never vetoed. A vetoed iteration ``i > 0`` ends the loop (status ``"vetoed"``);
+its gradient is not computed (its training loss is recorded as NaN) and no update from it is
+applied. The callback decides what worsening means (e.g. a validation objective above the
 last accepted point's by more than a tolerance, new divergences, a spectral radius above a
 bound). Which accepted point is returned (``select``): ``"best_train"`` (default: the lowest
 training loss among the accepted iterations) or ``"last_accepted"`` (the point the loop stopped
@@ -165,34 +165,41 @@ def make_schedule(
 
 
 def forward_mode(
-    f: Callable[[Any], Any], template: Any, *, has_aux: bool = False
-) -> Callable[[Any], Any]:
-    """``f`` (pytree -> scalar, or ``(scalar, aux)`` with ``has_aux``) with its reverse-mode
-    derivative computed by forward mode (``jax.jacfwd`` over the flattened pytree, shaped like
-    ``template``); see the module docstring. ``aux`` is passed through, not differentiated."""
+    f: Callable[..., Any], template: Any, *, has_aux: bool = False
+) -> Callable[..., Any]:
+    """``f(params, *args)`` (-> scalar, or ``(scalar, aux)`` with ``has_aux``) with its reverse-mode
+    derivative in ``params`` computed by forward mode (``jax.jacfwd`` over the flattened pytree,
+    shaped like ``template``); see the module docstring. ``aux`` and ``args`` (data, e.g. samples)
+    are passed through, not differentiated (zero cotangents)."""
     _, unravel = ravel_pytree(template)
 
-    def fv(v):
-        return f(unravel(v))
-
     @jax.custom_vjp
-    def g(p):
-        return f(p)
+    def g(p, *args):
+        return f(p, *args)
 
-    def g_fwd(p):
+    def g_fwd(p, *args):
         v, _ = ravel_pytree(p)
+        fv = lambda u: f(unravel(u), *args)  # noqa: E731
         if has_aux:
             jac, out = jax.jacfwd(lambda u: (lambda y: (y[0], y))(fv(u)), has_aux=True)(v)
         else:
             jac, out = jax.jacfwd(lambda u: (lambda y: (y, y))(fv(u)), has_aux=True)(v)
-        return out, jac
+        return out, (jac, args)
 
-    def g_bwd(jac, ct):
+    def g_bwd(res, ct):
+        jac, args = res
         ct = ct[0] if has_aux else ct
-        return (unravel(ct * jac),)
+        return (unravel(ct * jac), *(jax.tree_util.tree_map(_zero_ct, a) for a in args))
 
     g.defvjp(g_fwd, g_bwd)
     return g
+
+
+def _zero_ct(x):
+    x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.inexact):
+        return jnp.zeros_like(x)
+    return np.zeros(x.shape, jax.dtypes.float0)
 
 
 class StepCheck(NamedTuple):
@@ -297,6 +304,7 @@ def refine(
     validate: Callable[[int, Any], StepCheck] | None = None,
     select: str = "best_train",
     has_aux: bool = False,
+    batch: Callable[[int, Any], Any] | None = None,
 ) -> RefineResult:
     """Minimise ``loss_train`` over a pytree of (log-scaled) parameters with optax.
 
@@ -313,8 +321,11 @@ def refine(
       log_scale: optimise ``z = log(params)`` (default) instead of ``params``.
       clip_norm: if given, clip the gradient to this global norm before the optimiser.
       validate: optional ``(i, params) -> StepCheck`` guard (module docstring); called on the
-        host at every evaluated iteration with a finite training loss.
+        host at every iteration, before the training loss.
       select: ``"best_train"`` or ``"last_accepted"``: which accepted iteration is returned.
+      batch: optional ``(i, params) -> data`` (host) giving the data of iteration ``i``'s training
+        loss, then called as ``loss_train(params, data)`` (fixed shapes: one compile), e.g. the
+        samples in a CVaR's tail with their weights; called after ``validate``.
 
     Returns:
       :class:`RefineResult` (history on the host as NumPy arrays; params as JAX arrays).
@@ -324,13 +335,15 @@ def refine(
         raise ValueError(f"refine.select: expected 'best_train' or 'last_accepted', got {select!r}")
     schedule, tx = _transform(learning_rate, steps, optimizer, clip_norm)
     z0, to_params = _start(params0, log_scale)
-    f_train = lambda z: loss_train(to_params(z))
+    f_train = lambda z, data: (  # noqa: E731
+        loss_train(to_params(z)) if batch is None else loss_train(to_params(z), data)
+    )
 
     @jax.jit
-    def update(z, opt_state):
+    def update(z, opt_state, data):
         (loss, aux), g = jax.value_and_grad(
-            f_train if has_aux else (lambda z: (f_train(z), None)), has_aux=True
-        )(z)
+            f_train if has_aux else (lambda z, d: (f_train(z, d), None)), has_aux=True
+        )(z, data)
         gnorm = optax.tree.norm(g)
         ok = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         updates, new_state = tx.update(g, opt_state, z)
@@ -349,12 +362,23 @@ def refine(
     best_i, best_loss, best_z = -1, math.inf, z0
     status, message = "completed", f"completed {steps} steps"
     for i in range(steps + 1):
-        new_z, new_state, loss, gnorm, aux = update(z, opt_state)
+        h["ho"].append(float(heldout(z)) if heldout is not None else math.nan)
+        h["lr"].append(float(schedule(i)))
+        if validate is not None:
+            check = validate(i, to_params(z))
+            h["checks"].append(check)
+            if i > 0 and not check.accept:  # the vetoed point's gradient is not computed
+                h["tr"].append(math.nan)
+                h["gn"].append(math.nan)
+                h["aux"].append(None)
+                status = "vetoed"
+                message = f"vetoed at iteration {i} ({check.reason}); best iteration {best_i}"
+                break
+        data = batch(i, to_params(z)) if batch is not None else None
+        new_z, new_state, loss, gnorm, aux = update(z, opt_state, data)
         loss_f, gnorm_f = float(loss), float(gnorm)
         h["tr"].append(loss_f)
         h["gn"].append(gnorm_f)
-        h["ho"].append(float(heldout(z)) if heldout is not None else math.nan)
-        h["lr"].append(float(schedule(i)))
         h["aux"].append(_host_aux(aux) if has_aux else None)
         if not (math.isfinite(loss_f) and math.isfinite(gnorm_f)):
             what = "loss" if not math.isfinite(loss_f) else "gradient"
@@ -364,13 +388,6 @@ def refine(
                 f"(loss={loss_f}, grad_norm={gnorm_f}); best iteration {best_i}"
             )
             break
-        if validate is not None:
-            check = validate(i, to_params(z))
-            h["checks"].append(check)
-            if i > 0 and not check.accept:
-                status = "vetoed"
-                message = f"vetoed at iteration {i} ({check.reason}); best iteration {best_i}"
-                break
         if loss_f < best_loss or (select == "last_accepted" and validate is not None):
             best_i, best_loss, best_z = i, loss_f, z
         if i == steps:
