@@ -27,7 +27,13 @@
 # that study's scenario block and its npgmv controller (horizon, profile, weights) below; the
 # search ranges are about 1/4x..4x of the PD gains.
 #
-# Measured: see the closing numbers in metrics.json (the comment is updated with each retune).
+# Measured (float64, 2 CPU cores shared, 1-min load average 4.3-6.4, median 5.2; the job got 68 %
+# of a core-pair): 6.9 min wall (build 33 s, search 92 s, nominal runs 4 s, refinement 239 s,
+# report 25 s). 23 PD candidates generated, 2 dropped (no positive first-move gain for the N = 40
+# costing), 21 kept + the start; the screen's hit rate on the nominal arm 0.90 (19 kept bounded,
+# 2 kept diverged). CVaR (train / held-out / validation): start 8.79 / 8.86 / 10.45, search best
+# (kp = [415, 327], kd = [53.3, 15.5]) 6.44 / 6.39 / 7.49, refined (6 steps, none vetoed)
+# 4.99 / 5.04 / 5.67: held-out -43 %, validation -46 %; no sample diverged at any stage.
 #
 # Units: angles written as signals are degrees (reference, noise, initial output) and so is `de`;
 # torques N m; torque rates N m per sample; times s; gains act on rad (kp N m/rad, kd N m s/rad).

@@ -109,7 +109,6 @@ __all__ = [
     "weights_config",
 ]
 
-_sha = _sha  # re-exported for experiments.sweep's older imports
 
 
 def _descriptors(problem: TuneProblem) -> dict[str, np.ndarray]:

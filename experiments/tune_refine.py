@@ -321,7 +321,7 @@ class StepGuard:
     def _line(rec) -> str:
         parts = [
             f"{n} {rec[n]['objective']:.4g} ({rec[n]['n_diverged']} diverged)"
-            for n in ("heldout", "validation")
+            for n in ("train", "heldout", "validation")
             if rec.get(n)
         ]
         if "rho" in rec:

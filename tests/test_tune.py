@@ -660,3 +660,37 @@ def test_tail_loss_equals_the_full_objective_and_its_gradient(problem):
     assert float(v_full) == pytest.approx(guard.records[0]["train"]["objective"], rel=1e-10)
     for k in p:
         np.testing.assert_allclose(g_tail[k], g_full[k], rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("axes", ["gains", "scales"])
+def test_gpc_family_written_back_rebuilds_the_same_weights(axes, tmp_path):
+    """Family gpc_weights (F0 = 0): drawn PID gains as Pc = K, or the config's Pc scaled, with
+    Lambda scales; written back (F0 = 0 explicitly, even from an F0: auto start) and rebuilt by
+    the run builder with the refinement's multipliers applied (1e-9)."""
+    data = pid_data()  # the start has F0: auto; the family's candidates have F0 = 0
+    data["controllers"]["npgmv"]["weights"]["lambda"] = 0.1
+    fam = {"family": "gpc_weights", "kind": "random", "n": 2}
+    if axes == "gains":
+        fam.update(kp={"low": 50.0, "high": 300.0}, kd={"low": 1.0, "high": 5.0})
+    else:
+        data["controllers"]["npgmv"]["weights"] = {
+            "error": {"num": [100.0, -20.0], "den": [1.0, -0.5]},
+            "control": {"F0": [0.0, 0.0]},
+            "lambda": 0.1,
+        }
+        fam.update(error_scale={"low": 0.5, "high": 2.0})
+    fam["lambda_scale"] = {"low": 0.5, "high": 2.0}
+    data["search"]["candidates"] = fam
+    problem = build_problem(validate_config(data, "tune"))
+    theta = theta_of(plant_of(problem.config))
+    assert [c.source for c in problem.candidates] == ["start", "gpc_weights", "gpc_weights"]
+    for i in (1, 2):
+        w = problem.weights_of(i)
+        assert not np.any(np.asarray(w.Fc.F0)) and not np.any(np.asarray(w.Fc.Cf))
+        keys = refine_keys(problem, i)
+        assert set(keys) == ({"kp", "kd"} if axes == "gains" else {"error"}) | {"lambda"}
+        extra = {k: jnp.asarray([1.1, 0.8]) for k in keys}
+        want = refined_weights(problem, i, extra)
+        run = best_run_config(problem, weights_config(problem, problem.candidates[i], extra))
+        b = build_controller("npgmv", run.controllers["npgmv"], run.scenario, plant_of(run), theta)
+        assert_same_weights(Weights(b.params.Pc, b.params.Fc, b.params.lam), want)

@@ -335,8 +335,18 @@ def refine(
         raise ValueError(f"refine.select: expected 'best_train' or 'last_accepted', got {select!r}")
     schedule, tx = _transform(learning_rate, steps, optimizer, clip_norm)
     z0, to_params = _start(params0, log_scale)
+    update = _update_step(loss_train, to_params, tx, has_aux, batch is not None)
+    heldout = None
+    if loss_heldout is not None:
+        heldout = jax.jit(lambda z: loss_heldout(to_params(z)))
+    hooks = {"validate": validate, "batch": batch, "has_aux": has_aux, "select": select}
+    return _loop(update, heldout, tx, z0, to_params, schedule, steps, hooks)
+
+
+def _update_step(loss_train, to_params, tx, has_aux: bool, with_data: bool):
+    """The jitted ``(z, opt_state, data) -> (z', state', loss, grad norm, aux)``."""
     f_train = lambda z, data: (  # noqa: E731
-        loss_train(to_params(z)) if batch is None else loss_train(to_params(z), data)
+        loss_train(to_params(z), data) if with_data else loss_train(to_params(z))
     )
 
     @jax.jit
@@ -352,10 +362,12 @@ def refine(
         new_z = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new_z, z)
         return new_z, new_state, loss, gnorm, aux
 
-    heldout = None
-    if loss_heldout is not None:
-        heldout = jax.jit(lambda z: loss_heldout(to_params(z)))
+    return update
 
+
+def _loop(update, heldout, tx, z0, to_params, schedule, steps, hooks):
+    """The optimisation loop of :func:`refine` (history, guard, stopping rules)."""
+    validate, batch, select = hooks["validate"], hooks["batch"], hooks["select"]
     opt_state = _strong(tx.init(z0))  # fixed (non-weak) types: the step compiles once
     z = z0
     h = {"tr": [], "ho": [], "gn": [], "lr": [], "aux": [], "checks": []}
@@ -368,8 +380,8 @@ def refine(
             check = validate(i, to_params(z))
             h["checks"].append(check)
             if i > 0 and not check.accept:  # the vetoed point's gradient is not computed
-                h["tr"].append(math.nan)
-                h["gn"].append(math.nan)
+                for k in ("tr", "gn"):
+                    h[k].append(math.nan)
                 h["aux"].append(None)
                 status = "vetoed"
                 message = f"vetoed at iteration {i} ({check.reason}); best iteration {best_i}"
@@ -379,7 +391,7 @@ def refine(
         loss_f, gnorm_f = float(loss), float(gnorm)
         h["tr"].append(loss_f)
         h["gn"].append(gnorm_f)
-        h["aux"].append(_host_aux(aux) if has_aux else None)
+        h["aux"].append(_host_aux(aux) if hooks["has_aux"] else None)
         if not (math.isfinite(loss_f) and math.isfinite(gnorm_f)):
             what = "loss" if not math.isfinite(loss_f) else "gradient"
             status = "non_finite"
