@@ -1,8 +1,10 @@
-# Robust tuning of the unconstrained NPGMV weights on the uncertain two-link arm (spec §9-10).
+# Benchmark: the earlier robust search of the arm's NPGMV weights (family scales: GPC-type error
+# weightings, F0 = 0), kept beside configs/tune_robot_arm.yaml (the paper's §6.2 path) so the two
+# can be compared.
 #
-#   npgmv tune configs/tune_robot_arm.yaml --out runs/tune        # ~3 min on 2 CPU cores
-#   npgmv tune configs/tune_robot_arm.yaml --out runs/tune --resume   # continue an interrupted run
-#   npgmv run runs/tune/best.yaml                                 # the study with the tuned weights
+#   npgmv tune configs/tune_robot_arm_scales.yaml --out runs/tune_scales
+#   npgmv tune configs/tune_robot_arm_scales.yaml --out runs/tune_scales --resume
+#   npgmv run runs/tune_scales/best.yaml
 #
 # What it does: 48 candidate weightings (the weights below, then 47 random draws of the PID gains
 # kp, kd of the error weighting Pc per joint and of a per-joint scale of the move weights
@@ -20,8 +22,8 @@
 # Budget (2 CPU cores, float64, compile included): one 3 s rollout of this controller costs about
 # 0.03-0.1 s, a refinement step about 7x that per sample (forward mode, 6 parameters); the counts
 # below fit in 10 minutes with room for a loaded machine.
-# Measured (float64, 2 shared cores, load ~5): 2.8 min wall (search 48 s, stability 17 s,
-# refinement 82 s); held-out CVaR: start 1000 (14 of 32 samples diverged, each costing the
+# Measured before the validation guard (float64, 2 shared cores, load ~5): 2.8 min wall (search
+# 48 s, stability 17 s, refinement 82 s); held-out CVaR: start 1000 (14 of 32 samples diverged, each costing the
 # penalty), search best 5.22, refined 4.97 (none diverged).
 # The controller is robot_arm.yaml's unconstrained NPGMV as it was with N = 10 and no move
 # profile (robot_arm.yaml now uses N = 40 with a profile, ~2.4x the cost per step).
@@ -46,7 +48,7 @@ search:
   candidates:
     # Candidate 0 is always the weights written in controllers.npgmv (the start). Axes:
     #   error_scale  multiplies Pc per joint          f0_scale      multiplies F0 (+ dynamic part)
-    #   lambda_scale multiplies Lambda per joint      kp, ki, kd    PID gains of a PID Pc (spec §9)
+    #   lambda_scale multiplies Lambda per joint      kp, ki, kd    PID gains of a PID Pc
     # kind: grid takes the Cartesian product of value lists, e.g.
     #   {kind: grid, axes: {error_scale: [0.5, 1.0, 2.0], lambda_scale: [0.3, 1.0, 3.0]}}
     # kind: random draws n candidates; a per-joint range [lo1, lo2] draws each joint on its own.
@@ -107,7 +109,7 @@ scenario:
 
 plant:
   kind: two_link_arm
-  params:                # Slotine & Li's arm (spec §11); `de` in degrees
+  params:                # Slotine & Li's arm; `de` in degrees
     m1: 1.0
     l1: 1.0
     me: 2.0

@@ -117,7 +117,9 @@ def _descriptors(problem: TuneProblem) -> dict[str, np.ndarray]:
         for f in ("kp", "ki", "kd"):
             cols[f] = np.stack([c.gains[f] for c in problem.candidates])
     for k, name in (("error", "error_scale"), ("control", "f0_scale"), ("lambda", "lambda_scale")):
-        cols[name] = np.stack([c.scales[k] for c in problem.candidates])
+        col = np.stack([c.scales[k] for c in problem.candidates])
+        if problem.family.name != "pid" or np.any(col != 1.0):
+            cols[name] = col
     return cols
 
 

@@ -1,4 +1,4 @@
-"""Gradient refinement of continuous tuning parameters with optax (spec §10, beyond the paper).
+"""Gradient refinement of continuous tuning parameters with optax (beyond the paper: docs/algorithm.md).
 
 The tuned parameters (weights, scalings: all positive) are optimised in log space,
 ``z = log(params)``: the optimiser updates ``z`` and the losses see ``params = exp(z)``. This
