@@ -110,7 +110,6 @@ __all__ = [
 ]
 
 
-
 def _descriptors(problem: TuneProblem) -> dict[str, np.ndarray]:
     cols: dict[str, np.ndarray] = {}
     if all(c.gains is not None for c in problem.candidates):
