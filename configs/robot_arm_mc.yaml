@@ -1,4 +1,4 @@
-# Two-link robot arm study (spec §11), Monte-Carlo over uncertain arm parameters.
+# Two-link robot arm study (docs/algorithm.md §12), Monte-Carlo over uncertain arm parameters.
 #
 #   npgmv run configs/robot_arm_mc.yaml                 # 256 samples
 #   npgmv run configs/robot_arm_mc.yaml --samples 16    # quick look
@@ -53,7 +53,7 @@ scenario:
 
 plant:
   kind: two_link_arm
-  params:                # Slotine & Li's arm (spec §11); `de` in degrees
+  params:                # Slotine & Li's arm (docs/algorithm.md §12); `de` in degrees
     m1: 1.0              # link 1 mass [kg]
     l1: 1.0              # link 1 length [m]
     me: 2.0              # link 2 + end effector mass [kg]
@@ -93,11 +93,11 @@ controllers:
     scheduling: previous # frozen | previous | {iterate: 2}
     estimator: kalman    # kalman (reduced filter) | kalman_full | state
     discretisation: zoh  # the controller's model of the arm: zoh | euler
-    relative_degree: auto    # spec §9 re-parametrisation: auto = only with F0: auto (zoh 1, euler 2)
+    relative_degree: auto    # docs/algorithm.md §9 re-parametrisation: auto = only with F0: auto (zoh 1, euler 2)
     weights:
       error: {num: [100.0], den: [1.0]}   # Pc = 100 (static) on e = r - q [rad], both joints
       pid_form: auto
-      control:           # Fc = scale * (F0 + F1(z^-1)); F0: auto = PID-derived (spec §9)
+      control:           # Fc = scale * (F0 + F1(z^-1)); F0: auto = PID-derived (docs/algorithm.md §9)
         F0: [0.0, 0.0]
         scale: 1.0
         dynamic: null    # F1 per joint as {num: [0, ...], den: [1, ...]} in z^-1

@@ -67,7 +67,7 @@ scenario:
 
 plant:
   kind: two_link_arm
-  params:                # Slotine & Li's arm (spec §11); `de` in degrees
+  params:                # Slotine & Li's arm (docs/algorithm.md §12); `de` in degrees
     m1: 1.0
     l1: 1.0
     me: 2.0

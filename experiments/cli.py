@@ -447,11 +447,60 @@ def _cmd_check(args) -> int:
     return 0
 
 
+def _cmd_plants(args) -> int:
+    """List the registered plants (``plant.kind``) with their parameters."""
+    from npgmv_jax.plants import get_plant, plant_names
+
+    for name in plant_names():
+        spec = get_plant(name)
+        print(f"{name}: {spec.description or '(no description)'}")
+        for field, info in spec.params.model_fields.items():
+            default = "required" if info.is_required() else f"default {info.default!r}"
+            desc = f" - {info.description}" if info.description else ""
+            print(f"    {field} ({default}){desc}")
+    print("\nany other plant: plant: {kind: python, factory: 'module:function' | 'file.py:function'}")
+    return 0
+
+
+def _write_or_print(text: str, out: str | None) -> int:
+    if out is None:
+        sys.stdout.write(text)
+        return 0
+    from experiments.io import write_text
+
+    write_text(Path(out), text)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_schema(args) -> int:
+    from experiments.config.docs import schema_markdown
+
+    return _write_or_print(schema_markdown(), args.out)
+
+
+def _cmd_api(args) -> int:
+    from experiments.apidoc import api_markdown
+
+    return _write_or_print(api_markdown(), args.out)
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("npgmv-jax")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``npgmv`` (subcommands run, tune, sweep, bench, check)."""
+    """The argument parser of ``npgmv`` (subcommands run, tune, sweep, bench, check, plants,
+    schema, api)."""
     parser = argparse.ArgumentParser(
         prog=PROG, description="NPGMV predictive control studies (JAX)."
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def out_options(p, default: str):
@@ -518,6 +567,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", metavar="PATH=VALUE", help="override a field (repeatable)"
     )
     p.set_defaults(func=_cmd_check)
+
+    p = sub.add_parser("plants", help="list the registered plants (plant.kind) and their params")
+    p.set_defaults(func=_cmd_plants)
+    for name, what, func in (
+        ("schema", "the YAML config reference (docs/config.md)", _cmd_schema),
+        ("api", "the Python API reference (docs/api.md)", _cmd_api),
+    ):
+        p = sub.add_parser(name, help=f"print {what}")
+        p.add_argument("--out", metavar="FILE", help="write it to FILE instead of stdout")
+        p.set_defaults(func=func)
     return parser
 
 

@@ -1,4 +1,4 @@
-"""Time-varying Kalman filter in predictor-corrector form (spec §3, paper §3.4).
+"""Time-varying Kalman filter in predictor-corrector form (docs/algorithm.md §4, paper §3.4).
 
 Three kinds (static choice):
 

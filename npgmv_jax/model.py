@@ -1,4 +1,4 @@
-"""Model layer (spec §1): state-dependent plant, disturbance model, weightings, augmented system.
+"""Model layer (docs/algorithm.md §2): state-dependent plant, disturbance model, weightings, augmented system.
 
 Notation (fixed once for the package, the paper's symbols):
 
@@ -38,7 +38,7 @@ class SDMatrices(NamedTuple):
 
 @dataclass(frozen=True)
 class StateDependentModel:
-    """A state-dependent (LPV) output subsystem ``W0k`` (spec §1, eqs (1)-(3)).
+    """A state-dependent (LPV) output subsystem ``W0k`` (docs/algorithm.md §2, eqs (1)-(3)).
 
     Attributes:
       n0, m, r, rm, nw0: sizes of ``x0``, ``u0``, ``y``, ``ym`` and of the process noise ``zeta0``.
@@ -98,7 +98,7 @@ class ControlWeighting(NamedTuple):
 
 @dataclass(frozen=True)
 class InputSubsystem:
-    """Nonlinear input subsystem ``W1`` (a stateful operator ``u -> u0``), spec §1.
+    """Nonlinear input subsystem ``W1`` (a stateful operator ``u -> u0``), docs/algorithm.md §2.
 
     Attributes:
       init: ``theta -> s_w`` initial internal state (any pytree; may be empty ``()``).
@@ -297,7 +297,7 @@ def no_disturbance(r: int, rm: int, dtype=None) -> Disturbance:
 
 
 # ----------------------------------------------------------------------------------------------
-# Augmented system (spec §1, eqs (12)-(21))
+# Augmented system (docs/algorithm.md §2, eqs (12)-(21))
 # ----------------------------------------------------------------------------------------------
 
 
@@ -324,7 +324,7 @@ def _z(dtype, *shape):
 def augment(
     mats: SDMatrices, dist: Disturbance, Pc: ErrorWeighting, beta: int, D0_scale=None
 ) -> AugMatrices:
-    """Build the augmented matrices of spec §1 from the pieces.
+    """Build the augmented matrices of docs/algorithm.md §2 from the pieces.
 
     Args:
       mats: plant matrices at the current operating point.

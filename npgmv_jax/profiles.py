@@ -1,4 +1,4 @@
-"""Control profiles and connection matrices (spec §4, paper §4.1).
+"""Control profiles and connection matrices (docs/algorithm.md §5, paper §4.1).
 
 A profile is a list of rows ``[interval_length, repetitions]``. It defines ``nv = sum(repetitions)``
 moves covering ``N + 1 = sum(length * repetitions)`` samples, and the connection matrix ``T_u`` with

@@ -1,4 +1,4 @@
-"""Stability diagnostics of a frozen loop (spec §8, paper §6).
+"""Stability diagnostics of a frozen loop (docs/algorithm.md §8, paper §6).
 
 For a frozen (LTI) operating point, the closed loop of the true plant, the estimator (state feedback
 or Kalman filter with its covariance held at a fixed value) and the NPGMV controller is a linear
@@ -535,7 +535,7 @@ def hinf_norm(
 def small_gain_margin(
     loop: FrozenLoop, channel: str = "output", n_grid: int = 2048, tol: float = 1e-9
 ) -> float:
-    """``1 / ||S1||_inf``: the admissible gain of an additive uncertainty ``||ΔW||_inf`` (spec §8;
+    """``1 / ||S1||_inf``: the admissible gain of an additive uncertainty ``||ΔW||_inf`` (docs/algorithm.md §8;
     ``channel="input"``: of a multiplicative input uncertainty). 0 for an unstable nominal loop,
     ``inf`` when ``S1 = 0`` (e.g. state feedback: the measured output is never used)."""
     norm, _ = hinf_norm(loop, channel, n_grid, tol)

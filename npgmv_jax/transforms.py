@@ -1,4 +1,4 @@
-"""Model transforms: the relative-degree re-parametrisation of spec §9.
+"""Model transforms: the relative-degree re-parametrisation of docs/algorithm.md §9.
 
 A plant without a through term (``E0 = 0``, e.g. any ZOH- or Euler-sampled plant such as the arm of
 §11) makes the N = 0 through term ``Y0 = -Ep E0`` vanish, so the PID-derived weightings of §9 (and
@@ -18,7 +18,7 @@ i.e. a model with output map ``C0' = C0 A0^d``, through term ``E0' = C0 A0^(d-1)
 ``k + d``. :func:`expose_through_term` builds that model; use it with
 ``make_npgmv(..., delay=k+d)``.
 
-Conditions (spec §9), all the caller's responsibility except the first, which is checked:
+Conditions (docs/algorithm.md §9), all the caller's responsibility except the first, which is checked:
 
 1. The measured output ``ym`` must have relative degree ``>= d`` too (checked at a nominal point;
    ``ValueError`` otherwise); it is transformed the same way (``C0m' = C0m A0^d``,
@@ -112,7 +112,7 @@ def relative_degree(mats: SDMatrices, tol: float = 1e-9, output: str = "y") -> i
 def expose_through_term(
     model: StateDependentModel, d: int, theta, *, x0=None, u0=None, p=None, tol: float = 1e-9
 ) -> StateDependentModel:
-    """The re-parametrised model of spec §9: ``C0' = C0 A0^d``, ``E0' = C0 A0^(d-1) B0`` (and the
+    """The re-parametrised model of docs/algorithm.md §9: ``C0' = C0 A0^d``, ``E0' = C0 A0^(d-1) B0`` (and the
     same for the measured output); to be used with delay ``k + d``. See the module docstring for
     the conditions (state lags by ``d``; known disturbances shift; exact only when
     ``C0 A0^i D0 = 0`` for ``i < d``; state feedback must supply ``x0(t-d)``).

@@ -1,7 +1,7 @@
 """Shared test helpers: one ``tree_allclose``, small test models, independent reference loops.
 
 Nothing here calls the engine's augmentation or prediction code: the references below are written
-from the plant equations of spec §1 directly, so the tests compare two independent implementations.
+from the plant equations of docs/algorithm.md §2 directly, so the tests compare two independent implementations.
 """
 
 from __future__ import annotations
@@ -143,7 +143,7 @@ def lag_tanh(m: int) -> InputSubsystem:
 
 
 # ---------------------------------------------------------------------------------------------
-# Independent reference: one step of the un-augmented pieces (spec §1)
+# Independent reference: one step of the un-augmented pieces (docs/algorithm.md §2)
 # ---------------------------------------------------------------------------------------------
 
 

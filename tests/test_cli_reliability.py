@@ -372,7 +372,7 @@ def test_sigterm_during_compile_exits_143(tmp_path):
 
 
 def _tiny_tune(tmp_path) -> Path:
-    data = yaml.safe_load((CONFIGS / "tune_robot_arm.yaml").read_text())
+    data = yaml.safe_load((CONFIGS / "tune_robot_arm_scales.yaml").read_text())
     data["name"] = "tiny_tune"
     scn = data["scenario"]
     scn.update(duration=0.2, substeps=1)

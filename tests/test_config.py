@@ -329,11 +329,11 @@ def test_overrides_return_a_new_validated_config():
         {
             "controllers.npgmv.horizon": 20,
             "controllers.npgmv.profile": None,
-            "controllers.pd.kp[1]": 50.0,
+            "controllers.pd.kp[1]": 25.0,
             "seed": 7,
         },
     )
-    assert new.controllers["npgmv"].horizon == 20 and new.controllers["pd"].kp == (200.0, 50.0)
+    assert new.controllers["npgmv"].horizon == 20 and new.controllers["pd"].kp == (100.0, 25.0)
     assert new.seed == 7 and config.controllers["npgmv"].horizon == 40 and config.seed == 0
     with pytest.raises(
         ConfigError, match=re.escape("controllers.npgmv.horizon: expected int >= 0, got -2")
@@ -692,6 +692,30 @@ def test_generated_schema_reference_is_up_to_date():
     from experiments.config.docs import schema_markdown
 
     text = schema_markdown()
-    assert (ROOT / "docs" / "config.md").read_text() == text, "run: npgmv schema > docs/config.md"
+    assert (ROOT / "docs" / "config.md").read_text() == text, "run: npgmv schema --out docs/config.md"
     for field in ("`measurement_noise`", "`limited_copies`", "`relative_degree`", "`dpi`"):
         assert field in text
+
+
+def test_generated_api_reference_is_up_to_date():
+    """docs/api.md is generated from the docstrings (``npgmv api --out docs/api.md``)."""
+    from experiments.apidoc import api_markdown
+
+    text = api_markdown()
+    assert (ROOT / "docs" / "api.md").read_text() == text, "run: npgmv api --out docs/api.md"
+    for name in ("make_npgmv", "ClosedLoop", "from_ode", "register_plant", "build_study"):
+        assert f"`{name}" in text or f"{name}(" in text, name
+
+
+def test_cli_version_plants_schema(capsys):
+    from experiments.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("npgmv ")
+    assert main(["plants"]) == 0
+    out = capsys.readouterr().out
+    for kind in ("two_link_arm", "quadruple_tank", "lti", "lagged_pendulum", "kind: python"):
+        assert kind in out
+    assert main(["schema"]) == 0
+    assert capsys.readouterr().out == (ROOT / "docs" / "config.md").read_text()

@@ -1,4 +1,4 @@
-"""Constraint rows in the move vector and the constrained NPGMV step (spec §7)."""
+"""Constraint rows in the move vector and the constrained NPGMV step (docs/algorithm.md §7)."""
 
 import functools
 

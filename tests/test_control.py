@@ -1,4 +1,4 @@
-"""GPC and NPGMV controllers (spec §5, §6): cross-implementation equivalences, optimality residuals,
+"""GPC and NPGMV controllers (docs/algorithm.md §6.1, §6.2): cross-implementation equivalences, optimality residuals,
 batching, compilation, differentiation, dtypes and construction-time validation.
 
 Closed loops run on the true plant built from the model itself (tests/helpers.py ``make_rollout``,

@@ -1,4 +1,4 @@
-"""Kalman filters (spec §3): Riccati limits, reduced vs full filter in closed loop, and the
+"""Kalman filters (docs/algorithm.md §4): Riccati limits, reduced vs full filter in closed loop, and the
 covariance behaviour with an integrating error weighting.
 
 All scenarios share one LTI model (``y = ym``, a 2-state output disturbance, ``beta = 0``,

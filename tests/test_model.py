@@ -1,4 +1,4 @@
-"""Model layer (spec §1): the augmented system against its pieces simulated separately, and the
+"""Model layer (docs/algorithm.md §2): the augmented system against its pieces simulated separately, and the
 transfer-function helpers against ``scipy.signal.lfilter`` and the textbook PID recursion.
 
 Every assertion states its tolerance (float64; tests/conftest.py enables x64).

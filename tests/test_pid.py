@@ -1,4 +1,4 @@
-"""PID-derived weightings (spec §9): the exact Smith-predictor identity, constructor validation,
+"""PID-derived weightings (docs/algorithm.md §9): the exact Smith-predictor identity, constructor validation,
 families, the relative-degree transform and the arm.
 
 The identity tests write the closed loop directly (a ``lax.scan`` of the delayed LTI plant and
@@ -158,7 +158,7 @@ def _rel_err(a, b):
 @pytest.mark.parametrize("k", [0, 1, 3])
 @pytest.mark.parametrize("beta,form", [(0, None), (1, "velocity"), (1, "absolute")])
 def test_smith_predictor_identity(plant, k, beta, form):
-    """u_NPGMV(t) = u_PID(t) and y_NPGMV(t+k) = y_PID(t) to ID_TOL (spec §9, exact test)."""
+    """u_NPGMV(t) = u_PID(t) and y_NPGMV(t+k) = y_PID(t) to ID_TOL (docs/algorithm.md §9, exact test)."""
     u, y, u_pid, y_pid = _run_identity(plant, k, beta, form)
     assert np.max(np.abs(u_pid)) > 0.1  # the loop is excited
     assert _rel_err(u, u_pid) < ID_TOL

@@ -1,4 +1,4 @@
-"""True-plant integrators (npgmv_jax/simulate.py), the robot arm (spec §11) and example plants.
+"""True-plant integrators (npgmv_jax/simulate.py), the robot arm (docs/algorithm.md §12) and example plants.
 
 Every assertion states its tolerance. Jitted functions are module-level, shared across tests.
 """

@@ -1,4 +1,4 @@
-"""Prediction (spec §2): ``Y_P``, ``Dt``, ``Gy``, ``y_free`` and the k-step prediction against an
+"""Prediction (docs/algorithm.md §3): ``Y_P``, ``Dt``, ``Gy``, ``y_free`` and the k-step prediction against an
 independent step-by-step simulation of the un-augmented pieces (tests/helpers.py) on a nonlinear
 state-, input- and scheduling-dependent model; ``Y_P`` against ``jax.jacfwd`` of that simulation.
 

@@ -1,4 +1,4 @@
-"""Control profiles and connection matrices (spec §4, paper §4.1).
+"""Control profiles and connection matrices (docs/algorithm.md §5, paper §4.1).
 
 Every comparison is exact (the matrices hold 0/1 entries), stated as ``atol = 0``.
 """

@@ -1,4 +1,4 @@
-"""QP solver (spec §7): against OSQP at high accuracy, qpax as a second reference, batching,
+"""QP solver (docs/algorithm.md §7): against OSQP at high accuracy, qpax as a second reference, batching,
 warm starts, float32, failure statuses, and implicit derivatives against finite differences."""
 
 import jax

@@ -22,7 +22,7 @@ def tank_report():
     d["scenario"]["actuator"]["apply_to"] = list(keep)
     d["scenario"]["duration"] = 600.0
     d["scenario"]["reference"]["waypoints"] = [[[0.0, 0.0], [50.0, 1.0]], [[0.0, 0.0]]]
-    d["output"] = {"figures": False, "trajectories": False}
+    d["output"] = {"figures": False, "trajectories": False, "stability": "full"}
     return run_study(validate_config(d), None, progress=False)
 
 

@@ -1,4 +1,4 @@
-"""Frozen-loop stability diagnostics (spec §8): spectral radius by hand, stability vs simulation,
+"""Frozen-loop stability diagnostics (docs/algorithm.md §8): spectral radius by hand, stability vs simulation,
 the small-gain margin against an independent NumPy/SciPy frequency response, diverged_fraction."""
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Robust objectives over Monte-Carlo samples and per-rollout metrics (spec §8, §10).
+"""Robust objectives over Monte-Carlo samples and per-rollout metrics (docs/algorithm.md §8, §10).
 
 Notation: a candidate (one weighting) is evaluated on ``S`` Monte-Carlo samples, giving a cost
 array ``costs (..., S)`` (leading axes: candidates, or anything else) and a boolean mask
-``diverged (..., S)`` (spec §8: state or control left its bound, or became non-finite).
+``diverged (..., S)`` (docs/algorithm.md §8: state or control left its bound, or became non-finite).
 
 Diverged samples are never averaged in silently: before aggregation every sample that is flagged
 diverged *or* whose cost is non-finite is replaced by ``penalty`` (a finite configured value), and

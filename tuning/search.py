@@ -1,4 +1,4 @@
-"""Chunked, resumable batched evaluation of candidates over Monte-Carlo samples (spec §10).
+"""Chunked, resumable batched evaluation of candidates over Monte-Carlo samples (docs/algorithm.md §10).
 
 :func:`run_search` is controller-independent: it takes a user function
 

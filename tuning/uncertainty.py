@@ -1,4 +1,4 @@
-"""Distributions over named plant parameters and Monte-Carlo sampling (spec §10).
+"""Distributions over named plant parameters and Monte-Carlo sampling (docs/algorithm.md §10).
 
 A specification is a plain mapping, as it comes from YAML, from parameter name to a distribution::
 

@@ -1,4 +1,4 @@
-"""Two-link planar robot arm (spec §11; paper §8, data from Slotine & Li).
+"""Two-link planar robot arm (docs/algorithm.md §12; paper §8, data from Slotine & Li).
 
 Dynamics in the horizontal plane (no gravity), ``q = [q1, q2]`` joint angles, ``tau`` joint torques,
 ``w`` an additive torque disturbance::
@@ -50,7 +50,7 @@ class ArmParams(NamedTuple):
 
 
 def arm_nominal(dtype=None) -> ArmParams:
-    """Nominal Slotine & Li data (spec §11): ``de = 30 deg`` in radians, ``d1 = d2 = 0``.
+    """Nominal Slotine & Li data (docs/algorithm.md §12): ``de = 30 deg`` in radians, ``d1 = d2 = 0``.
 
     ``dtype=None`` gives JAX's default float (float64 when x64 is enabled).
     """
