@@ -5,6 +5,7 @@ from __future__ import annotations
 from . import params as params_mod
 from . import step as step_mod
 from .options import check_options
+from .solvers import solve_method
 from .types import Controller
 
 
@@ -114,6 +115,7 @@ def make_npgmv(
         constraints=spec.limits,
         diagnostics=spec.diagnostics,
         spec=spec,
+        solve_method=solve_method(spec),
     )
 
 

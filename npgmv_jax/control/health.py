@@ -17,6 +17,7 @@ SOLVE_NONFINITE = 8  # the solver returned a non-finite plan or residual: contro
 QP_MAX_ITER = 16  # the QP spent its iteration budget (qp_status 1): its iterate is applied
 QP_FAILED = 32  # the QP reported infeasible / non-finite data (qp_status 2)
 ESTIMATE_NONFINITE = 64  # the new estimate or covariance was non-finite: previous one kept
+QP_RELAXED = 128  # infeasible hard rows relaxed (qp_options relax; qp_status 3): QP iterate applied
 
 STATUS_BITS: dict[str, int] = {
     "measurement_nonfinite": MEASUREMENT_NONFINITE,
@@ -26,6 +27,7 @@ STATUS_BITS: dict[str, int] = {
     "qp_max_iter": QP_MAX_ITER,
     "qp_failed": QP_FAILED,
     "estimate_nonfinite": ESTIMATE_NONFINITE,
+    "qp_relaxed": QP_RELAXED,
 }
 
 

@@ -17,7 +17,10 @@ from ..profiles import connection_matrix, first_sample_selector, validate_profil
 
 SCHEDULING = ("frozen", "previous", "iterate")
 DIAGNOSTICS = ("full", "minimal")
-QP_OPTION_KEYS = ("iters", "tol")
+QP_OPTION_KEYS = ("iters", "tol", "compact", "relax", "warm_multipliers")
+# QP capacity under vmap when qp_options gives no "compact" (a fraction of the batch; see
+# solvers.solve_qp and benchmarks/bench_constrained.py for the measurement behind it)
+DEFAULT_COMPACT = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,8 +46,11 @@ class Spec:
     limits: Any  # constraints.Limits with at least one finite limit, or None
     cons_blocks: tuple  # hard limit blocks present ("u", "du", "v")
     cons_soft: bool  # output (soft) limits present
-    qp_options: dict
+    qp_options: dict  # passed to solve_constrained: "iters", "tol"
     diagnostics: str  # "full" | "minimal"
+    qp_compact: Any = None  # None (QP on every lane) | int >= 1 | float in (0, 1]
+    qp_relax: bool = False  # relax infeasible hard rows (status 3) instead of failing (2)
+    qp_warm_multipliers: bool = False  # carry the shifted QP multipliers in the state
 
     @property
     def N1(self) -> int:
@@ -129,9 +135,9 @@ def check_options(
     """Check the factory's static options (``ValueError`` naming the option) into a :class:`Spec`.
 
     The solver name is resolved against :data:`npgmv_jax.control.solvers.SOLVERS` (``"auto"``:
-    ``"special"`` for ``W1 = I``, ``"newton"`` otherwise).
+    :func:`npgmv_jax.control.solvers.auto_solver`).
     """
-    from .solvers import SOLVERS, solver_names
+    from .solvers import SOLVERS, auto_solver, solver_names
 
     if not isinstance(model, StateDependentModel):
         raise ValueError(f"model: expected a StateDependentModel, got {type(model).__name__}")
@@ -153,8 +159,15 @@ def check_options(
     W1 = input_subsystem if input_subsystem is not None else identity_input()
     if not isinstance(W1, InputSubsystem):
         raise ValueError(f"input_subsystem: expected an InputSubsystem, got {type(W1).__name__}")
+    m = model.m
+    T_np = connection_matrix(prof, m, incremental=bool(beta))
+    limits, blocks, soft = (None, (), False)
+    if constraints is not None:
+        limits, blocks, soft = _check_limits(constraints, model)
     if solver == "auto":
-        solver = "special" if W1.is_identity else "newton"
+        solver = auto_solver(
+            N, w1_identity=W1.is_identity, constrained=limits is not None, T_u=T_np, m=m
+        )
     entry = SOLVERS[solver]
     if entry.needs_identity_w1 and not W1.is_identity:
         raise ValueError(f"solver: {solver!r} needs W1 = I; use 'newton' for a nonlinear W1")
@@ -163,17 +176,9 @@ def check_options(
             f"constraints: the constrained QP needs W1 = I and a solver with a QP form "
             f"(solver 'special', 'cholesky' or 'gpc'), got solver {solver!r}"
         )
-    m = model.m
-    T_np = connection_matrix(prof, m, incremental=bool(beta))
     S_np = first_sample_selector(prof, m)
     T_identity = T_np.shape[0] == T_np.shape[1] and bool(np.all(T_np == np.eye(T_np.shape[0])))
-    qp_options = dict(qp_options or {})
-    bad_opts = set(qp_options) - set(QP_OPTION_KEYS)
-    if bad_opts:
-        raise ValueError(f"qp_options: unknown keys {sorted(bad_opts)}, expected 'iters', 'tol'")
-    limits, blocks, soft = (None, (), False)
-    if constraints is not None:
-        limits, blocks, soft = _check_limits(constraints, model)
+    qp_options, compact, relax, warm_y = _check_qp_options(qp_options)
     return Spec(
         model=model,
         N=N,
@@ -196,4 +201,45 @@ def check_options(
         cons_soft=soft,
         qp_options=qp_options,
         diagnostics=diagnostics,
+        qp_compact=compact,
+        qp_relax=relax,
+        qp_warm_multipliers=warm_y,
     )
+
+
+def _check_qp_options(qp_options):
+    """``(solve_constrained options, compact, relax, warm_multipliers)`` from ``qp_options``.
+
+    Keys: ``iters`` (int >= 1), ``tol`` (float > 0), ``compact`` (None: the QP on every lane of
+    a ``vmap`` batch; an int >= 1 or a float in (0, 1]: the QP only on the lanes that need it,
+    that many (or that fraction of the batch) at a time; default :data:`DEFAULT_COMPACT`),
+    ``relax`` (bool, default False), ``warm_multipliers`` (bool, default False).
+    """
+    opts = dict(qp_options or {})
+    bad = set(opts) - set(QP_OPTION_KEYS)
+    if bad:
+        raise ValueError(f"qp_options: unknown keys {sorted(bad)}, expected {QP_OPTION_KEYS}")
+    if "iters" in opts:
+        opts["iters"] = check_int("qp_options.iters", opts["iters"], 1)
+    if "tol" in opts and opts["tol"] is not None:
+        tol = opts["tol"]
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0:
+            raise ValueError(f"qp_options.tol: expected a float > 0, got {tol!r}")
+    compact = opts.pop("compact", DEFAULT_COMPACT)
+    if compact is not None:
+        ok_int = isinstance(compact, (int, np.integer)) and not isinstance(compact, bool)
+        ok_int = ok_int and compact >= 1
+        ok_frac = isinstance(compact, float) and 0.0 < compact <= 1.0
+        if not (ok_int or ok_frac):
+            raise ValueError(
+                f"qp_options.compact: expected None, an int >= 1 (lanes) or a float in (0, 1] "
+                f"(fraction of the batch), got {compact!r}"
+            )
+        compact = int(compact) if ok_int else float(compact)
+    flags = []
+    for key in ("relax", "warm_multipliers"):
+        val = opts.pop(key, False)
+        if not isinstance(val, (bool, np.bool_)):
+            raise ValueError(f"qp_options.{key}: expected true or false, got {val!r}")
+        flags.append(bool(val))
+    return opts, compact, flags[0], flags[1]

@@ -56,7 +56,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from ..constraints import constraint_rows, solve_constrained
+from ..constraints import constraint_rows, constraint_rows_relaxed, solve_constrained
+from ..predictor import dense_prediction
+from ..riccati import move_plan, solve_special_riccati
 from .options import Spec
 
 
@@ -70,6 +72,7 @@ class Problem(NamedTuple):
     x_tk: Any  # (n,)               xhat(t+k|t)
     sig_h: Any  # predictor.Signals with N+1 rows from t+k
     sizes: Any  # predictor.Sizes
+    y_warm: Any = None  # (nq,) QP multiplier warm start (shifted), None: moves only
 
 
 class Solution(NamedTuple):
@@ -84,6 +87,10 @@ class Solution(NamedTuple):
     qp_iterations: Any  # () int32
     max_violation: Any  # () hard-row violation
     soft_violation: Any  # () soft-row violation
+    ep_pred: Any = None  # (N+1, re) Dt + Y_P ΔU0 from the solver (None: the step forms it)
+    y_pred: Any = None  # (N+1, r)   y_free + Gy ΔU0 from the solver (None: the step forms it)
+    qp_relaxed: Any = None  # () bool: hard rows were infeasible and relaxed (qp_options relax)
+    qp_y: Any = None  # (nq,)       QP multipliers (warm start of the next step), None: no QP
 
 
 @dataclass(frozen=True)
@@ -95,6 +102,8 @@ class SolverEntry:
     qp_objective: str | None = None  # "signal" | "cost" | None (no constrained form)
     normal: Callable | None = None  # (spec, params, prob) -> (M, b) for the QP
     check_params: Callable | None = None  # (spec, params) -> None, ValueError naming the field
+    predictor: str = "dense"  # "dense": prob.pred is a Prediction (Y_P); "matrices": the
+    # per-step HorizonMatrices (predictor.predict_matrices), prob.TF / prob.f_free None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -208,11 +217,18 @@ def solve_gpc(spec: Spec, params, state, prob: Problem) -> Solution:
 
 def solve_qp(spec: Spec, params, state, prob: Problem) -> Solution:
     """The constrained step: the entry's normal equations and the QP of
-    :func:`npgmv_jax.constraints.solve_constrained` with the entry's objective."""
+    :func:`npgmv_jax.constraints.solve_constrained` with the entry's objective.
+
+    Static QP options (``spec``, from ``make_npgmv(qp_options=...)``): ``compact`` (the QP only
+    on the lanes whose special-form solution breaks a row, under ``vmap``), ``relax`` (infeasible
+    merged hard rows relaxed by :func:`~npgmv_jax.constraints.constraint_rows_relaxed`; reported
+    in ``Solution.qp_relaxed``), ``warm_multipliers`` (``prob.y_warm`` used, ``Solution.qp_y``
+    returned for the next step). ``Solution.qp_status`` is the QP's own 0/1/2 (the step turns a
+    relaxed step into status 3)."""
     entry = SOLVERS[spec.solver]
     M, b = entry.normal(spec, params, prob)
     pred = prob.pred
-    hard, soft = constraint_rows(
+    row_args = (
         spec.limits,
         spec.T_u,
         spec.beta,
@@ -220,21 +236,92 @@ def solve_qp(spec: Spec, params, state, prob: Problem) -> Solution:
         spec.m,
         pred.y_free if spec.cons_soft else None,
         pred.Gy if spec.cons_soft else None,
-        blocks=spec.cons_blocks,
     )
+    relaxed = None
+    if spec.qp_relax:
+        hard, soft, relaxed = constraint_rows_relaxed(*row_args, blocks=spec.cons_blocks)
+    else:
+        hard, soft = constraint_rows(*row_args, blocks=spec.cons_blocks)
+    y_warm = prob.y_warm if spec.qp_warm_multipliers else None
     V, ci = solve_constrained(
         M,
         b,
         hard.G,
         hard.lo,
         hard.hi,
-        (prob.V_warm, None),
+        (prob.V_warm, y_warm),
         soft=soft,
         objective=entry.qp_objective,
+        compact=spec.qp_compact,
         **spec.qp_options,
     )
     qp = (ci.status, ci.iterations, ci.max_violation, ci.soft_violation)
-    return _linear_solution(spec, M, b, V, qp)
+    sol = _linear_solution(spec, M, b, V, qp)
+    return sol._replace(qp_relaxed=relaxed, qp_y=ci.qp_y if spec.qp_warm_multipliers else None)
+
+
+# ------------------------------------------------------------------------------------------------
+# O(N) Riccati recursion of the special form (npgmv_jax.riccati)
+
+
+def _solve_riccati(spec: Spec, params, state, prob: Problem, symmetric: bool) -> Solution:
+    """Special form (94) by the backward Riccati sweep of
+    :func:`npgmv_jax.riccati.solve_special_riccati` on the per-step matrices ``prob.pred``
+    (:class:`~npgmv_jax.predictor.HorizonMatrices`); O(N) instead of the dense O(N³).
+
+    Move blocking (``T_u ≠ I``) is handled in the recursion (decisions only at the first sample
+    of each move; absolute moves held as an extra state). A ``T_u`` that is not a control
+    profile's (:func:`~npgmv_jax.riccati.move_plan` is None; never for the ``T_u`` of
+    ``make_npgmv``) falls back to the dense form from the same matrices
+    (:func:`~npgmv_jax.predictor.dense_prediction`, then Cholesky / LU as ``cholesky`` /
+    ``special``); :func:`solve_method` names the path. The predictions and the residual
+    ``||M V + b||`` come from the forward pass and an independent adjoint pass, without ``Y_P``.
+    """
+    plan = move_plan(spec.T_u, spec.m)
+    hm = prob.pred
+    if plan is None:  # dense fallback, same matrices
+        pred = dense_prediction(hm, prob.x_tk)
+        TF = markov_toeplitz(params.Fc, spec.N1, spec.m)
+        f_free = free_fc(params.Fc, state.xf, spec.N1).reshape(-1)
+        dense = prob._replace(pred=pred, TF=TF, f_free=f_free)
+        sol = (solve_cholesky if symmetric else solve_special_lu)(spec, params, state, dense)
+        dU0 = sol.dU0.reshape(-1)
+        ep = pred.Dt + (pred.YP @ dU0).reshape(spec.N1, -1)
+        y = pred.y_free + (pred.Gy @ dU0).reshape(spec.N1, -1)
+        return sol._replace(ep_pred=ep, y_pred=y)
+    r = solve_special_riccati(
+        hm, prob.x_tk, params.lam, params.Fc, state.xf, plan, symmetric=symmetric
+    )
+    zero = jnp.zeros((), jnp.int32)
+    fzero = jnp.zeros((), r.V.dtype)
+    return Solution(
+        r.V, r.dU, r.dU, r.residual, zero, zero, zero, fzero, fzero, ep_pred=r.ep, y_pred=r.y
+    )
+
+
+def solve_riccati(spec: Spec, params, state, prob: Problem) -> Solution:
+    """``riccati``: static symmetric PSD ``F0`` (Cholesky of each ``m x m`` stage matrix)."""
+    return _solve_riccati(spec, params, state, prob, symmetric=True)
+
+
+def solve_riccati_lu(spec: Spec, params, state, prob: Problem) -> Solution:
+    """``riccati_lu``: any linear ``Fc`` (LU of each stage matrix; it needs every stage matrix
+    nonsingular, guaranteed for a symmetric PSD ``F0`` with ``Λ > 0``; a breakdown shows as a
+    non-finite residual: status bit 8, control held)."""
+    return _solve_riccati(spec, params, state, prob, symmetric=False)
+
+
+def solve_method(spec: Spec) -> str:
+    """One line naming how a built controller solves its step (for logs and reports)."""
+    name = spec.solver
+    if spec.limits is not None:
+        return f"{name}: dense normal equations and the QP (constraints)"
+    if SOLVERS[name].predictor == "matrices":
+        if move_plan(spec.T_u, spec.m) is None:
+            return f"{name}: dense fallback (T_u is not a control profile's)"
+        blocked = "" if spec.T_identity else ", blocked recursion (T_u != I)"
+        return f"{name}: O(N) Riccati recursion{blocked}"
+    return name
 
 
 # ------------------------------------------------------------------------------------------------
@@ -331,6 +418,12 @@ SOLVERS: dict[str, SolverEntry] = {
     "cholesky": SolverEntry(solve_cholesky, True, "signal", normal_special, check_static_psd_fc),
     "gpc": SolverEntry(solve_gpc, True, "cost", normal_gpc, check_zero_fc),
     "newton": SolverEntry(solve_newton, needs_identity_w1=False),
+    "riccati": SolverEntry(
+        solve_riccati, True, "signal", normal_special, check_static_psd_fc, predictor="matrices"
+    ),
+    "riccati_lu": SolverEntry(
+        solve_riccati_lu, True, "signal", normal_special, predictor="matrices"
+    ),
 }
 
 
@@ -347,9 +440,48 @@ def register_solver(name: str, entry: SolverEntry) -> None:
     SOLVERS[name] = entry
 
 
+# Smallest horizon N from which ``solver="auto"`` takes the Riccati recursion (see auto_solver).
+RICCATI_MIN_N = {"batched": 20, "single": 60}
+
+
+def auto_solver(
+    N: int, *, w1_identity: bool = True, constrained: bool = False, T_u=None, m=None, batch=None
+) -> str:
+    """The solver ``solver="auto"`` resolves to (the one place of the rule).
+
+    - a nonlinear ``W1``: ``"newton"`` (the general form);
+    - with limits: ``"special"`` (the QP needs the dense normal equations);
+    - else ``"riccati_lu"`` (the O(N) recursion; any linear ``Fc``, like ``special``) when
+      ``N >= RICCATI_MIN_N[...]`` and ``T_u`` (if given, with ``m``) is a control profile's,
+      otherwise ``"special"`` (dense LU).
+
+    The threshold is ``RICCATI_MIN_N["batched"]`` unless ``batch == 1`` (``"single"``): the
+    controller does not know how it will be batched, and Monte-Carlo runs are batched, so
+    ``make_npgmv`` uses the batched one. Measured (``benchmarks/bench_riccati.py``, the wired
+    step, robot arm, float64, dense ``special`` against ``riccati_lu`` side by side in one
+    process on the 2-core CPU machine): see the numbers below.
+    """
+    if not w1_identity:
+        return "newton"
+    if constrained:
+        return "special"
+    key = "single" if batch == 1 else "batched"
+    if N < RICCATI_MIN_N[key]:
+        return "special"
+    if T_u is not None and move_plan(T_u, m) is None:
+        return "special"
+    return "riccati_lu"
+
+
 def solver_names() -> tuple[str, ...]:
     """Accepted values of ``make_npgmv(solver=...)``: ``"auto"`` and the table's keys."""
     return ("auto", *SOLVERS)
+
+
+def uses_matrices(spec: Spec) -> bool:
+    """Whether the step gives the solver per-step matrices (``predict_matrices``) instead of the
+    dense prediction: an unconstrained step of an entry with ``predictor="matrices"``."""
+    return spec.limits is None and SOLVERS[spec.solver].predictor == "matrices"
 
 
 def select_solver(spec: Spec) -> Callable:

@@ -16,16 +16,40 @@ import jax
 import jax.numpy as jnp
 
 from .. import estimator as est_mod
+from ..constraints import multiplier_shift
 from ..model import aug_offsets
-from ..predictor import Signals, Sizes, eval_aug, predict_horizon, predict_k_steps, sizes_of
+from ..predictor import (
+    Signals,
+    Sizes,
+    eval_aug,
+    predict_horizon,
+    predict_k_steps,
+    predict_matrices,
+    sizes_of,
+)
 from . import health as H
 from .options import Spec
 from .params import check_model_shapes, check_param_shapes, evaluate_model
-from .solvers import Problem, free_fc, markov_toeplitz, select_solver
+from .solvers import Problem, free_fc, markov_toeplitz, select_solver, uses_matrices
 from .types import Diagnostics, NPGMVParams, NPGMVState
 
 # ------------------------------------------------------------------------------------------------
 # init
+
+_SHIFT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def multiplier_index(spec: Spec):
+    """Static index map of the QP multipliers one step later (``constraints.multiplier_shift``),
+    or None when the state carries none (no limits or ``warm_multipliers`` off)."""
+    if spec.limits is None or not spec.qp_warm_multipliers:
+        return None
+    if spec not in _SHIFT:
+        r_soft = spec.model.r if spec.cons_soft else 0
+        _SHIFT[spec] = multiplier_shift(
+            spec.T_u, spec.beta, spec.m, blocks=spec.cons_blocks, r_soft=r_soft
+        )
+    return _SHIFT[spec]
 
 
 def init(
@@ -75,7 +99,13 @@ def init(
         du0_plan=jnp.asarray(plan),
         B_last=jnp.zeros((sz.n, m), dt),
         t=jnp.zeros((), jnp.int32),
+        qp_y=_qp_y0(spec, dt),
     )
+
+
+def _qp_y0(spec: Spec, dt):
+    idx = multiplier_index(spec)
+    return jnp.zeros(0 if idx is None else idx.shape[0], dt)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -134,6 +164,7 @@ def check_step_args(spec: Spec, params, state, observation, r_preview, signals) 
         ("state.V", state.V, (spec.nv * m,)),
         ("state.du0_plan", state.du0_plan, (spec.N1, m)),
         ("state.xf", state.xf, (params.Fc.Af.shape[0],)),
+        ("state.qp_y", state.qp_y, tuple(_qp_y0(spec, params.Rf.dtype).shape)),
     ):
         if tuple(jnp.shape(val)) != shape:
             raise ValueError(
@@ -163,36 +194,56 @@ def _offsets(aug, sz: Sizes, sig: Signals, i: int):
 
 
 def _plan(spec: Spec, params, state, x_tk, sig_h, sz):
-    """Steps 3-4: control-weighting pieces, scheduling trajectory, prediction and solve."""
+    """Steps 3-4: control-weighting pieces, scheduling trajectory, prediction and solve.
+
+    The prediction is the dense one (``predict_horizon``: ``Y_P``) or, for a solver that takes
+    per-step matrices (``riccati``), ``predict_matrices`` (O(N), no Toeplitz of ``Fc``)."""
     model, N1, m, beta = spec.model, spec.N1, spec.m, spec.beta
     dt = params.Rf.dtype
-    TF = markov_toeplitz(params.Fc, N1, m)
-    f_free = free_fc(params.Fc, state.xf, N1).reshape(-1)
+    matrices = uses_matrices(spec)
+    predict = predict_matrices if matrices else predict_horizon
+    TF = f_free = None
+    if not matrices:
+        TF = markov_toeplitz(params.Fc, N1, m)
+        f_free = free_fc(params.Fc, state.xf, N1).reshape(-1)
     shifted = jnp.concatenate([state.du0_plan[1:], state.du0_plan[-1:]], axis=0)
     T = jnp.asarray(spec.T_u, dt)
     Sm = jnp.asarray(spec.S, dt)
     V_prev_full = (T @ state.V).reshape(N1, m)
     V_warm = Sm @ jnp.concatenate([V_prev_full[1:], V_prev_full[-1:]], axis=0).reshape(-1)
+    idx = multiplier_index(spec)
+    y_warm = None
+    if idx is not None:
+        y_warm = jnp.where(idx >= 0, state.qp_y[jnp.maximum(idx, 0)], 0.0)
     frozen_du = None
     if spec.scheduling == "frozen":
         frozen_du = jnp.zeros(m, dt) if beta else state.u0_prev
     solve = select_solver(spec)
-    pred = predict_horizon(model, params, sz, beta, x_tk, shifted, sig_h, frozen_du)
-    sol = solve(spec, params, state, Problem(pred, TF, f_free, V_warm, x_tk, sig_h, sz))
+    pred = predict(model, params, sz, beta, x_tk, shifted, sig_h, frozen_du)
+    sol = solve(spec, params, state, Problem(pred, TF, f_free, V_warm, x_tk, sig_h, sz, y_warm))
     for _ in range(spec.n_iter):
-        pred = predict_horizon(model, params, sz, beta, x_tk, sol.dU0, sig_h, None)
-        sol = solve(spec, params, state, Problem(pred, TF, f_free, sol.V, x_tk, sig_h, sz))
+        pred = predict(model, params, sz, beta, x_tk, sol.dU0, sig_h, None)
+        prob = Problem(pred, TF, f_free, sol.V, x_tk, sig_h, sz, y_warm)
+        sol = solve(spec, params, state, prob)
     return pred, sol
 
 
 def _diagnostics(spec: Spec, pred, sol, sz, v, du0, x_tk, innov, status) -> Diagnostics:
     """The step's :class:`Diagnostics`; ``ep_pred``/``y_pred`` at the solver's plan (also when
-    the step held the control: the status says so), None with ``diagnostics="minimal"``."""
+    the step held the control: the status says so), None with ``diagnostics="minimal"``; a
+    solver that computes them itself (Riccati: forward pass, no ``Y_P``) gives them in the
+    :class:`Solution`. ``qp_status`` 3 where the rows were relaxed (and the QP did not fail)."""
     ep_pred = y_pred = None
     if spec.diagnostics == "full":
-        dU0 = sol.dU0.reshape(-1)
-        ep_pred = pred.Dt + (pred.YP @ dU0).reshape(spec.N1, sz.re)
-        y_pred = pred.y_free + (pred.Gy @ dU0).reshape(spec.N1, spec.model.r)
+        if sol.ep_pred is not None:
+            ep_pred, y_pred = sol.ep_pred, sol.y_pred
+        else:
+            dU0 = sol.dU0.reshape(-1)
+            ep_pred = pred.Dt + (pred.YP @ dU0).reshape(spec.N1, sz.re)
+            y_pred = pred.y_free + (pred.Gy @ dU0).reshape(spec.N1, spec.model.r)
+    qp_status = sol.qp_status
+    if sol.qp_relaxed is not None:
+        qp_status = jnp.where(sol.qp_relaxed & (qp_status != 2), jnp.int32(3), qp_status)
     return Diagnostics(
         sol.residual,
         sol.iterations,
@@ -202,7 +253,7 @@ def _diagnostics(spec: Spec, pred, sol, sz, v, du0, x_tk, innov, status) -> Diag
         y_pred,
         x_tk,
         innov,
-        sol.qp_status,
+        qp_status,
         sol.qp_iterations,
         sol.max_violation,
         sol.soft_violation,
@@ -279,7 +330,8 @@ def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_prev
         xf = jnp.where(par_ok, xf, state.xf)
     V = jnp.where(hold, state.V, sol.V)
     plan = jnp.where(hold, state.du0_plan, sol.dU0)
-    new_state = NPGMVState(est, buf, u, u0, s_w, xf, V, plan, B_last, state.t + 1)
+    qp_y = state.qp_y if sol.qp_y is None else jnp.where(hold, state.qp_y, sol.qp_y)
+    new_state = NPGMVState(est, buf, u, u0, s_w, xf, V, plan, B_last, state.t + 1, qp_y)
     status = H.flags(
         (~meas_ok, H.MEASUREMENT_NONFINITE),
         (~sig_ok, H.REFERENCE_NONFINITE),
@@ -287,6 +339,7 @@ def step(spec: Spec, params: NPGMVParams, state: NPGMVState, observation, r_prev
         (~solve_ok, H.SOLVE_NONFINITE),
         (sol.qp_status == 1, H.QP_MAX_ITER) if spec.limits is not None else (False, 0),
         (sol.qp_status == 2, H.QP_FAILED) if spec.limits is not None else (False, 0),
+        (sol.qp_relaxed, H.QP_RELAXED) if sol.qp_relaxed is not None else (False, 0),
         (~est_ok, H.ESTIMATE_NONFINITE),
     )
     diag = _diagnostics(spec, pred, sol, sz, v, du0, x_tk, innov, status)

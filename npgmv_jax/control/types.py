@@ -41,6 +41,7 @@ class NPGMVState(NamedTuple):
     du0_plan: Any  # (N+1, m)  previous optimal Δu0(t) .. Δu0(t+N) (scheduling)
     B_last: Any  # (n, m)    input matrix of the last time update (for correct_applied, k = 0)
     t: Any  # ()             step counter
+    qp_y: Any = None  # (nq,) last QP multipliers (qp_options warm_multipliers; else (0,))
 
 
 class Diagnostics(NamedTuple):
@@ -56,7 +57,9 @@ class Diagnostics(NamedTuple):
     y_pred: Any  # (N+1, r)    predicted controlled output at the solver's plan (None: "minimal")
     x_tk: Any  # (n,)        xhat(t+k|t)
     innovation: Any  # (rm,) zm - zhat (state error for "state"; 0 when the update was skipped)
-    qp_status: Any  # ()     0 solved (or unconstrained), 1 max iterations, 2 failed
+    qp_status: Any  # ()     0 solved (or unconstrained), 1 max iterations, 2 failed, 3 relaxed
+    # (3: qp_options relax, the hard rows were infeasible and relaxed amplitude first, then the
+    # QP solved or its budget spent; status bit 128 qp_relaxed; npgmv_jax.control documents it)
     qp_iterations: Any  # ()
     max_violation: Any  # () hard-constraint violation at the solution
     soft_violation: Any  # () output-limit (soft) violation
@@ -90,6 +93,7 @@ class Controller:
     constraints: Any = None
     diagnostics: str = "full"
     spec: Any = field(default=None, repr=False, compare=False)  # the options.Spec
+    solve_method: str = ""  # how the step solves (solvers.solve_method), e.g. the Riccati path
 
     @property
     def preview_length(self) -> int:
