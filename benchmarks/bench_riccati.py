@@ -1,5 +1,13 @@
 """Dense Cholesky special form against the O(N) Riccati solve, across the horizon N (robot arm).
 
+Default (``--mode step``): the *wired* control step, ``jax.jit(jax.vmap(ctrl.step))`` (batch 1:
+``jax.jit(ctrl.step)``) of ``make_npgmv(..., solver=s)`` for ``s`` in ``STEP_SOLVERS`` (dense
+``special`` LU, dense ``cholesky``, ``riccati`` and ``riccati_lu``), side by side in one process,
+N in ``STEP_HORIZONS``, batch 1 and 64, pinned to one core and unpinned; the controls of every
+solver are checked equal to ``special``'s (``CHECK_TOL`` relative). This is the measurement behind
+``npgmv_jax.control.solvers.auto_solver``. ``--mode parts`` runs the older comparison below (the
+prediction and solve parts outside the step).
+
 The two unconstrained solves of the NPGMV special form with ``W1 = I`` and a static symmetric
 ``F0`` (the ``cholesky`` solver's case), each *with the horizon prediction it needs* and the
 diagnostics the step reports (predicted weighted error and output at the optimum, residual):
@@ -306,18 +314,160 @@ def render(res: dict) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------------------------
+# The wired step
+
+STEP_HORIZONS = (10, 20, 40, 60)
+STEP_SOLVERS = ("special", "cholesky", "riccati", "riccati_lu")
+
+
+def _step_case(N: int, B: int, solver: str, profile=None, seed: int = 0):
+    """``(compiled step, args, controller)`` for one solver at (N, B): B different controller
+    states (random estimates, previous plans and observations), the arm's reference windows."""
+    from npgmv_jax.control import make_npgmv
+    from npgmv_jax.model import error_weighting_static
+    from npgmv_jax.plants.arm import arm_model, arm_nominal
+
+    model = arm_model(0.01)
+    prof = [list(r) for r in profile] if profile else None
+    ctrl = make_npgmv(model, horizon=N, delay=1, beta=1, profile=prof, solver=solver)
+    params = ctrl.make_params(
+        arm_nominal(jnp.float64), Pc=error_weighting_static(100.0 * np.eye(2)), lam=0.1, Rf=1e-6
+    )
+    rng = np.random.default_rng(seed)
+    L, nb = ctrl.preview_length, max(B, 1)
+    states = []
+    for _ in range(nb):
+        s = ctrl.init(params, x0_hat=jnp.asarray(rng.uniform(-0.5, 0.5, 4) * [1, 1, 4, 4]))
+        plan = jnp.asarray(rng.normal(0, 1, s.du0_plan.shape))
+        states.append(s._replace(du0_plan=plan))
+    state = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    obs = jnp.asarray(rng.uniform(-0.5, 0.5, (nb, 2)))
+    r = np.radians([30.0, -40.0]) + 0.1 * rng.standard_normal((nb, 1, 2))
+    ref = jnp.asarray(np.broadcast_to(r, (nb, L, 2)).copy())
+    if B == 1:
+        args = jax.tree_util.tree_map(lambda a: a[0], (state, obs, ref))
+        fn = ctrl.step
+    else:
+        args = (state, obs, ref)
+        fn = jax.vmap(ctrl.step, in_axes=(None, 0, 0, 0))
+    comp, t_c = _compile(lambda p, *a: fn(p, *a), 1, params, *args)
+    return comp, (params, *args), t_c
+
+
+def run_step(quick: bool = False, horizons=None, batches=BATCHES, progress=print) -> dict:
+    """The wired step, dense against Riccati; returns the results dictionary."""
+    jax.config.update("jax_enable_x64", True)
+    from benchmarks.numpy_ref import limit_blas_threads
+
+    limit_blas_threads(1)
+    horizons = tuple(horizons or STEP_HORIZONS)
+    reps = (QUICK if quick else FULL)["repeats"]
+    mask = os.sched_getaffinity(0)
+    core = {min(mask)}
+    groups, meta = {}, {}
+    specs = [(N, B, None) for N in horizons for B in batches]
+    if 40 in horizons:
+        specs += [(40, B, STUDY_PROFILE) for B in batches]
+    for N, B, prof in specs:
+        key = f"N{N}_B{B}" + ("_study_profile" if prof else "")
+        cases, comp = {}, {}
+        for solver in STEP_SOLVERS:
+            progress(f"compile {key} {solver}")
+            c, args, comp[solver] = _step_case(N, B, solver, prof)
+            cases[solver] = (c, args)
+        u_ref = np.asarray(cases["special"][0](*cases["special"][1])[0])
+        scale = max(1.0, float(np.max(np.abs(u_ref))))
+        errs = {}
+        for solver, (c, args) in cases.items():
+            u, _, d = c(*args)
+            errs[solver] = float(np.max(np.abs(np.asarray(u) - u_ref))) / scale
+            if not errs[solver] <= CHECK_TOL:
+                raise RuntimeError(f"{key}: {solver} != special: {errs[solver]:.3e} relative")
+        groups[key] = cases
+        meta[key] = dict(N=N, batch=B, profile=prof, compile_s=comp, rel_err_vs_special=errs)
+    out = {k: dict(v) for k, v in meta.items()}
+    for label, cpus in (("pinned", core), ("unpinned", mask)):
+        set_affinity(cpus)
+        progress(f"timing {label} ({len(cpus)} cpus)")
+        for key, cases in groups.items():
+            t = _timed(cases, reps)
+            for name, (sec, cpu) in t.items():
+                out[key][f"{label}_{name}_us"] = sec * 1e6
+                out[key][f"{label}_{name}_cpu_us"] = cpu * 1e6
+            for name in STEP_SOLVERS:
+                out[key][f"{label}_speedup_{name}"] = t["special"][0] / t[name][0]
+    set_affinity(mask)
+    crossover = {}
+    for label in ("pinned", "unpinned"):
+        for solver in ("riccati", "riccati_lu"):
+            for B in batches:
+                faster = [
+                    meta[k]["N"]
+                    for k in meta
+                    if meta[k]["batch"] == B
+                    and not meta[k]["profile"]
+                    and out[k][f"{label}_speedup_{solver}"] > 1
+                ]
+                crossover[f"{label}_{solver}_B{B}"] = min(faster) if faster else None
+    return dict(
+        mode="step",
+        machine=dict(
+            platform=platform.platform(),
+            cpus=len(mask),
+            jax=jax.__version__,
+            backend=jax.default_backend(),
+            loadavg=list(os.getloadavg()),
+        ),
+        dtype="float64",
+        repeats=reps,
+        solvers=list(STEP_SOLVERS),
+        cases=out,
+        smallest_N_where_faster_than_special=crossover,
+    )
+
+
+def render_step(res: dict) -> str:
+    sol = res["solvers"]
+    lines = [
+        "wired step µs (median wall) and speedup over special, " + ", ".join(sol),
+        "",
+        "| case | affinity | "
+        + " | ".join(f"{s} µs" for s in sol)
+        + " | "
+        + " | ".join(f"{s} speedup" for s in sol[1:])
+        + " |",
+        "|---|---|" + "---|" * (2 * len(sol) - 1),
+    ]
+    for key, c in res["cases"].items():
+        for lab in ("pinned", "unpinned"):
+            row = [key, lab] + [f"{c[f'{lab}_{s}_us']:.1f}" for s in sol]
+            row += [f"{c[f'{lab}_speedup_{s}']:.2f}" for s in sol[1:]]
+            lines.append("| " + " | ".join(row) + " |")
+    lines += ["", f"smallest N where faster: {res['smallest_N_where_faster_than_special']}"]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="bench_out")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--horizons", default=None, help="comma-separated N values")
+    ap.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64)")
+    ap.add_argument("--mode", choices=("step", "parts"), default="step")
     a = ap.parse_args(argv)
     hz = tuple(int(s) for s in a.horizons.split(",")) if a.horizons else None
-    res = run(quick=a.quick, horizons=hz)
+    bs = tuple(int(s) for s in a.batches.split(",")) if a.batches else BATCHES
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_riccati.json").write_text(json.dumps(res, indent=2))
-    print(render(res))
+    if a.mode == "step":
+        res = run_step(quick=a.quick, horizons=hz, batches=bs)
+        (out / "bench_riccati_step.json").write_text(json.dumps(res, indent=2))
+        print(render_step(res))
+    else:
+        res = run(quick=a.quick, horizons=hz, batches=bs)
+        (out / "bench_riccati.json").write_text(json.dumps(res, indent=2))
+        print(render(res))
     return res
 
 

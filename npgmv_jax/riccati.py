@@ -256,6 +256,42 @@ def _spd_solve(H, rhs):
     return jnp.stack(x)
 
 
+def _lu_solve(H, rhs):
+    """``H^-1 rhs`` for a general (m, m) ``H``: Gaussian elimination with partial pivoting,
+    unrolled into elementwise operations for ``m <= SMALL_M`` (row swaps are selects: the
+    largest remaining pivot by a compare-and-swap pass), ``jnp.linalg.solve`` above."""
+    m = H.shape[0]
+    if m > SMALL_M:
+        return jnp.linalg.solve(H, rhs)
+    rows = [([H[i, j] for j in range(m)], rhs[i]) for i in range(m)]
+    for j in range(m):
+        for i in range(j + 1, m):  # bring the largest |pivot| of column j to row j
+            swap = jnp.abs(rows[i][0][j]) > jnp.abs(rows[j][0][j])
+            a, b = rows[j], rows[i]
+            rows[j] = (
+                [jnp.where(swap, y, x) for x, y in zip(a[0], b[0], strict=True)],
+                jnp.where(swap, b[1], a[1]),
+            )
+            rows[i] = (
+                [jnp.where(swap, x, y) for x, y in zip(a[0], b[0], strict=True)],
+                jnp.where(swap, a[1], b[1]),
+            )
+        piv = rows[j][0][j]
+        for i in range(j + 1, m):
+            f = rows[i][0][j] / piv
+            rows[i] = (
+                [rows[i][0][c] - f * rows[j][0][c] for c in range(m)],
+                rows[i][1] - f * rows[j][1],
+            )
+    x = [None] * m
+    for i in reversed(range(m)):
+        acc = rows[i][1]
+        for c in range(i + 1, m):
+            acc = acc - rows[i][0][c] * x[c]
+        x[i] = acc / rows[i][0][i]
+    return jnp.stack(x)
+
+
 def solve_special_riccati(
     hm: HorizonMatrices,
     x_tk,
@@ -312,7 +348,7 @@ def solve_special_riccati(
         if symmetric:
             sol = -_spd_solve(H, rhs)
         else:
-            sol = -jnp.linalg.solve(H, rhs)  # [K, k]: v = K z + k
+            sol = -_lu_solve(H, rhs)  # [K, k]: v = K z + k
         Pp_new = S[:nc, : nz + 1] + _mm(S[:nc, nz + 1 :], sol)
         if symmetric:
             Pp_new = Pp_new.at[:, :nz].set(0.5 * (Pp_new[:, :nz] + Pp_new[:, :nz].T))
