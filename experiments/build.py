@@ -250,6 +250,16 @@ def _limits_for(ccfg, plant):
     )
 
 
+def _qp_options(qp) -> dict:
+    """``make_npgmv(qp_options=...)`` from the config's ``qp`` section ('auto' compact: the
+    library default)."""
+    opts = {"iters": qp.iters, "tol": qp.tol, "relax": qp.relax}
+    opts["warm_multipliers"] = qp.warm_multipliers
+    if qp.compact != "auto":
+        opts["compact"] = qp.compact
+    return opts
+
+
 def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
     from npgmv_jax.transforms import expose_through_term
     from tuning.pid import frozen_matrices, pid_gains, pid_row_scale, pid_start_weights
@@ -320,7 +330,7 @@ def _build_npgmv(key, ccfg, scn, plant, theta_nom) -> BuiltController:
         solver=ccfg.solver,
         newton_iters=ccfg.newton_iters,
         constraints=_limits_for(ccfg, plant),
-        qp_options={"iters": ccfg.qp.iters, "tol": ccfg.qp.tol},
+        qp_options=_qp_options(ccfg.qp),
     )
     dist = plant.disturbances
     q_std = ccfg.noise.process_std

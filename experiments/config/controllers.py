@@ -15,6 +15,7 @@ from pydantic import (
     Discriminator,
     Field,
     PlainValidator,
+    Strict,
     Tag,
     ValidationInfo,
     WithJsonSchema,
@@ -346,6 +347,29 @@ class QPConfig(Model):
 
     iters: PosInt = Field(100, description="maximum QP iterations (fixed, jit-friendly)")
     tol: PosFloat = Field(1e-8, description="QP convergence tolerance")
+    compact: (
+        Literal["auto"]
+        | Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)]
+        | PosInt
+        | None
+    ) = Field(
+        "auto",
+        description="batched runs: the QP only on the samples whose unconstrained plan breaks a "
+        "limit, gathered that many at a time: 'auto' (the library default, a quarter of the "
+        "batch), a fraction of the batch in (0, 1], a number of samples >= 1, or null (the QP "
+        "on every sample); the result is the same (more passes when more samples need it)",
+    )
+    relax: Bool = Field(
+        False,
+        description="infeasible hard limits (u(t-1) outside the amplitude box by more than one "
+        "rate step) relaxed amplitude first and solved (QP status 3, status bit qp_relaxed) "
+        "instead of failing (QP status 2, status bit qp_failed)",
+    )
+    warm_multipliers: Bool = Field(
+        False,
+        description="warm-start each QP with the previous step's multipliers (shifted) as well "
+        "as its moves",
+    )
 
 
 class Iterate(Model):
@@ -441,8 +465,14 @@ class NPGMVConfig(Model):
     noise: FilterNoise = Field(default_factory=FilterNoise, description="filter noise model")
     limits: Limits = Field(default_factory=Limits, description="constraints; all infinite = none")
     qp: QPConfig = Field(default_factory=QPConfig, description="QP solver settings")
-    solver: choice("auto", "special", "cholesky", "newton", "gpc") = Field(
-        "auto", description="unconstrained solve (auto: special form for W1 = I, else Newton)"
+    solver: choice("auto", "special", "cholesky", "riccati", "riccati_lu", "newton", "gpc") = Field(
+        "auto",
+        description="unconstrained solve: 'special' (dense LU), 'cholesky' (dense, static PSD "
+        "F0), 'riccati' (O(N) recursion, static PSD F0), 'riccati_lu' (O(N), any linear Fc), "
+        "'newton' (nonlinear W1), 'gpc' (Fc = 0); 'auto': Newton for a nonlinear W1, else "
+        "special with limits or below the measured crossover in N, riccati_lu past it "
+        "(npgmv_jax.control.solvers.auto_solver); with limits every W1 = I solver solves the "
+        "dense QP",
     )
     newton_iters: PosInt = Field(20, description="Newton iterations of the general solution")
 
