@@ -23,13 +23,17 @@ back to back for about 20 ms; median over repeats):
   where the rate limit binds. Under ``vmap`` the ``lax.cond`` that skips the QP when the
   special-form solution is feasible becomes a select of both branches, and the QP's
   ``lax.while_loop`` runs until the slowest lane has converged: every lane pays for the QP.
-- the constrained step with the QP only on the lanes that need it (``solve_constrained(...,
-  compact=COMPACT)``, ``qp.solve_qp_lanes``: the lanes whose special-form solution breaks a row
-  are gathered into a sub-batch of ``ceil(COMPACT * B)`` lanes, more passes if more need it),
-  for the plan's ``compact_batches`` (quick: 64 only), checked against the uncompacted
-  constrained step (``COMPACT_RTOL``). Until the
-  controller takes the option, the benchmark passes it by wrapping ``solve_constrained`` where
-  the controller module looks it up (:func:`compact_qp`) while that case is traced.
+- the constrained step with the QP only on the lanes that need it (``qp_options`` ``compact``,
+  the controller's default ``COMPACT`` = ``npgmv_jax.control.options.DEFAULT_COMPACT``;
+  ``qp.solve_qp_lanes``: the lanes whose special-form solution breaks a row are gathered into a
+  sub-batch of ``ceil(COMPACT * B)`` lanes, more passes if more need it), for the plan's
+  ``compact_batches`` (quick: 64 only), checked against the constrained step with the QP on
+  every lane (``compact=None``: the "constrained" column) to ``COMPACT_RTOL``. The share of
+  lanes that need the QP is reported per batch.
+- the multiplier warm start (``qp_options`` ``warm_multipliers``): the recorded closed loops
+  are driven again by the unbatched step with the shifted multipliers carried in the state;
+  the total QP iterations and the largest control difference against the moves-only warm start
+  are reported (``warm_multipliers``).
 - ``jax.jit(ctrl.step)`` without ``vmap`` on one state (latency): the constrained step on a
   state where the limit binds and on one where it does not (there the ``lax.cond`` skips the QP),
   and the unconstrained step.
@@ -51,8 +55,6 @@ Outputs in ``out`` (default ``bench_out/``): ``bench_constrained.json`` and
 from __future__ import annotations
 
 import argparse
-import contextlib
-import functools
 import json
 import os
 import platform
@@ -80,31 +82,19 @@ COMPACT_RTOL = 1e-3
 VIOL_TOL = 1e-8  # hard-row violation accepted at a QP solution [N m]
 
 
-@contextlib.contextmanager
-def compact_qp(capacity):
-    """While active, the controller modules call ``solve_constrained(..., compact=capacity)``.
+def with_qp(ctrl, **changes):
+    """``ctrl`` with its static QP options changed (``qp_compact``, ``qp_warm_multipliers``, ...):
+    the same controller bound to a copy of its spec (its params still fit)."""
+    import dataclasses
 
-    Patches the name ``solve_constrained`` in every loaded ``npgmv_jax.control*`` module that
-    imported it (trace-time only: compile inside the block). Yields the patched module names
-    (empty: nothing to patch, the case is skipped).
-    """
-    import sys
+    from npgmv_jax.control.factory import _bind
 
-    from npgmv_jax import constraints
-
-    orig = constraints.solve_constrained
-    mods = [
-        mod
-        for name, mod in list(sys.modules.items())
-        if name.startswith("npgmv_jax.control") and getattr(mod, "solve_constrained", None) is orig
-    ]
-    for mod in mods:
-        mod.solve_constrained = functools.partial(orig, compact=capacity)
-    try:
-        yield [mod.__name__ for mod in mods]
-    finally:
-        for mod in mods:
-            mod.solve_constrained = orig
+    spec = dataclasses.replace(ctrl.spec, **changes)
+    make_params, init, step, correct_applied = _bind(spec)
+    return dataclasses.replace(
+        ctrl, spec=spec, make_params=make_params, init=init, step=step,
+        correct_applied=correct_applied,
+    )  # fmt: skip
 
 
 def _compile(fn, *args):
@@ -303,6 +293,20 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
     pool, pool_its, rec_s = record_states(
         config, theta, c_con, p_con, ref, steps, unbatched["constrained"][0]
     )
+    # the same loops with the multiplier warm start (the moves-only loops above are the reference)
+    note("record states, warm multipliers")
+    c_wy = with_qp(c_con, qp_warm_multipliers=True)
+    step_wy, _ = _compile(c_wy.step, p_con, c_wy.init(p_con), *init_args[1:])
+    pool_wy, its_wy, _ = record_states(config, theta, c_wy, p_con, ref, steps, step_wy)
+    warm_y = {
+        "qp_iterations_total_moves_only": int(pool_its.sum()),
+        "qp_iterations_total_warm_multipliers": int(its_wy.sum()),
+        "qp_steps_moves_only": int((pool_its > 0).sum()),
+        "qp_steps_warm_multipliers": int((its_wy > 0).sum()),
+        "max_abs_u_prev_diff": float(
+            np.max(np.abs(np.asarray(pool_wy[0].u_prev) - np.asarray(pool[0].u_prev)))
+        ),
+    }
     P = int(pool_its.shape[0])
     active = pool_its > 0  # the QP was needed (recorded along the loops)
     if not active.any() or active.all():
@@ -321,8 +325,11 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         "qp_iterations_max": int(pool_its.max()),
     }
 
-    def vstep(ctrl):
-        return jax.vmap(ctrl.step, in_axes=(None, 0, 0, 0))
+    def vstep(step):
+        return jax.vmap(step, in_axes=(None, 0, 0, 0))
+
+    step_every_lane = with_qp(c_con, qp_compact=None).step
+    step_compact = with_qp(c_con, qp_compact=COMPACT).step
 
     rows, cases, meta = [], {}, {}
     for B in batches:
@@ -330,9 +337,12 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
             raise ValueError(f"batches: expected <= pool size {P}, got {B}")
         idx = [i_active] if B == 1 else perm[:B]
         args = _take(pool, idx)
-        for name, ctrl, params in (("constrained", c_con, p_con), ("unconstrained", c_unc, p_unc)):
+        for name, step, params in (
+            ("constrained", step_every_lane, p_con),
+            ("unconstrained", c_unc.step, p_unc),
+        ):
             note(f"compile B={B} {name}")
-            comp, t_c = _compile(vstep(ctrl), params, *args)
+            comp, t_c = _compile(vstep(step), params, *args)
             out = jax.block_until_ready(comp(params, *args))
             cases[(B, name)] = (comp, (params, *args))
             meta[(B, name)] = (t_c, out)
@@ -342,28 +352,25 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         names = ["constrained", "unconstrained"]
         compact_diff = res_diff = None
         if B in plan["compact_batches"]:
-            with compact_qp(COMPACT) as patched:
-                if patched:
-                    note(f"compile B={B} constrained_compact")
-                    comp, t_c = _compile(vstep(c_con), p_con, *args)
-            if patched:
-                out = jax.block_until_ready(comp(p_con, *args))
-                cases[(B, "constrained_compact")] = (comp, (p_con, *args))
-                meta[(B, "constrained_compact")] = (t_c, out)
-                names.append("constrained_compact")
-                compact_diff = float(np.max(np.abs(np.asarray(out[0]) - np.asarray(uc))))
-                r0, r1 = np.asarray(dc.residual), np.asarray(out[2].residual)
-                res_diff = float(np.max(np.abs(r1 - r0) / (1.0 + np.abs(r0))))
-                _check(
-                    _problem_stats(out[0], uu, out[2], args[0].u_prev, du_max),
-                    f"batch {B}, compacted",
-                    du_max,
+            note(f"compile B={B} constrained_compact")
+            comp, t_c = _compile(vstep(step_compact), p_con, *args)
+            out = jax.block_until_ready(comp(p_con, *args))
+            cases[(B, "constrained_compact")] = (comp, (p_con, *args))
+            meta[(B, "constrained_compact")] = (t_c, out)
+            names.append("constrained_compact")
+            compact_diff = float(np.max(np.abs(np.asarray(out[0]) - np.asarray(uc))))
+            r0, r1 = np.asarray(dc.residual), np.asarray(out[2].residual)
+            res_diff = float(np.max(np.abs(r1 - r0) / (1.0 + np.abs(r0))))
+            _check(
+                _problem_stats(out[0], uu, out[2], args[0].u_prev, du_max),
+                f"batch {B}, compacted",
+                du_max,
+            )
+            if not res_diff <= COMPACT_RTOL:
+                raise RuntimeError(
+                    f"bench_constrained (batch {B}): compacted QP != uncompacted: objective "
+                    f"residual {res_diff:.2e} relative > {COMPACT_RTOL}"
                 )
-                if not res_diff <= COMPACT_RTOL:
-                    raise RuntimeError(
-                        f"bench_constrained (batch {B}): compacted QP != uncompacted: objective "
-                        f"residual {res_diff:.2e} relative > {COMPACT_RTOL}"
-                    )
         rows.append(
             {
                 "batch": B,
@@ -439,6 +446,7 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         },
         "dtype": "float64",
         "compact": COMPACT,
+        "warm_multipliers": warm_y,
         "pool": {"seeds": SEEDS, "steps": steps, "size": P, "record_s": rec_s, **pool_stats},
         "batched": rows,
         "unbatched": latency,
@@ -518,6 +526,17 @@ def render_markdown(res: dict, level: int = 1) -> str:
         f"QP run wherever the unconstrained first move breaks the limit, max hard violation "
         f"{max(p['max_hard_violation'] for p in probs):.1e}, max constrained rate "
         f"{max(p['max_rate_constrained'] for p in probs):.6f} N m per sample.",
+        "",
+        (
+            "Multiplier warm start (`qp_options` `warm_multipliers`), the recorded loops again: "
+            f"{res['warm_multipliers']['qp_iterations_total_warm_multipliers']} QP iterations "
+            f"against {res['warm_multipliers']['qp_iterations_total_moves_only']} with the "
+            f"moves only ({res['warm_multipliers']['qp_steps_warm_multipliers']} / "
+            f"{res['warm_multipliers']['qp_steps_moves_only']} steps needing the QP), applied "
+            f"controls within {res['warm_multipliers']['max_abs_u_prev_diff']:.1e} N m."
+            if "warm_multipliers" in res
+            else ""
+        ),
         "",
         "| unbatched `jax.jit(ctrl.step)` | median µs | min µs | QP iterations | compile s |",
         "|---|---|---|---|---|",
