@@ -17,8 +17,9 @@ Layout (each piece usable alone):
 - :mod:`.options`: the static option checks, into a frozen ``Spec``;
 - :mod:`.params`: ``make_params`` and its validation (shapes, finiteness, signs, covariance, the
   solver's requirements on ``Fc``, the model's sizes);
-- :mod:`.solvers`: the solvers (special LU, Cholesky, GPC, Newton, the QP) with one signature,
-  chosen from the table ``SOLVERS`` (its docstring says how to add one);
+- :mod:`.solvers`: the solvers (special LU, Cholesky, Riccati O(N), GPC, Newton, the QP) with
+  one signature, chosen from the table ``SOLVERS`` (its docstring says how to add one) and the
+  ``"auto"`` rule ``auto_solver``;
 - :mod:`.step`: ``init``, ``step``, ``correct_applied``; :mod:`.health`: the status bits;
 - :mod:`.factory`: ``make_npgmv`` / ``make_gpc`` wiring the pieces to one ``Spec``.
 
@@ -67,7 +68,20 @@ bit    name                      condition -> what the step does (fallback polic
                                  and the hold otherwise)
 64     ``estimate_nonfinite``    the new estimate or covariance is non-finite (overflow) -> the
                                  previous estimate ``xhat(t|t-1), P(t|t-1)`` is kept
+128    ``qp_relaxed``            ``qp_options={"relax": True}`` and the hard rows were
+                                 infeasible (``u(t-1)`` outside the amplitude box by more than
+                                 one rate step): they were relaxed amplitude first
+                                 (``constraints.constraint_rows_relaxed``) and the QP solved;
+                                 ``qp_status`` 3 (a relaxed QP that spends its budget is
+                                 also bit 16, one that fails is ``qp_status`` 2 and bit 32)
 =====  ========================  ==========================================================
+
+QP options (``make_npgmv(qp_options=...)``): ``iters``, ``tol``; ``compact`` (under ``vmap``
+the QP runs only on the lanes whose special-form solution breaks a row, gathered ``compact``
+lanes (int) or that fraction of the batch (float) at a time, more passes when more lanes need
+it; None: on every lane; default ``options.DEFAULT_COMPACT``; the same per-lane result);
+``relax`` (default False: infeasible rows give ``qp_status`` 2); ``warm_multipliers`` (default
+False: the state's ``qp_y`` carries the QP multipliers, shifted one sample at the next step).
 
 "Hold the last control" means the applied sequence stays at ``u(t-1)`` (``v = Δu = 0`` for
 ``beta = 1``, ``v = u(t-1)`` for ``beta = 0``); the control returned is always finite when the

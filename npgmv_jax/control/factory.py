@@ -63,16 +63,21 @@ def make_npgmv(
       scheduling: ``"frozen"``, ``"previous"`` (default) or ``("iterate", n)``.
       estimator: ``"kalman"`` (reduced filter), ``"kalman_full"`` or ``"state"``.
       input_subsystem: nonlinear input subsystem ``W1`` (None: identity).
-      solver: ``"auto"`` (special form for ``W1 = I``, Newton otherwise) or a key of
+      solver: ``"auto"`` (:func:`npgmv_jax.control.solvers.auto_solver`: Newton for a
+        nonlinear ``W1``; else the special form, dense LU with limits or below the measured
+        crossover in N, the O(N) ``riccati_lu`` past it) or a key of
         :data:`npgmv_jax.control.solvers.SOLVERS`: ``"special"`` (LU), ``"cholesky"`` (the
         special form by Cholesky; requires a static symmetric positive semi-definite ``F0`` and no
-        ``F1`` dynamics, checked by ``make_params``), ``"newton"``, or ``"gpc"`` (Cholesky on the
-        symmetric GPC matrix; requires ``Fc = 0``).
+        ``F1`` dynamics, checked by ``make_params``), ``"riccati"`` (O(N) recursion, same
+        requirement), ``"riccati_lu"`` (O(N), any linear ``Fc``), ``"newton"``, or ``"gpc"``
+        (Cholesky on the symmetric GPC matrix; requires ``Fc = 0``).
       newton_iters: fixed Newton budget (general form).
       newton_backtracks: step halvings tried per Newton iteration (damped Newton: the first
         step length that decreases ``||Φ||`` is taken; none: the iterate is kept).
       constraints: optional limits (see :mod:`npgmv_jax.constraints`) making the step solve a QP.
-      qp_options: options for the QP solver (iterations, tolerance).
+      qp_options: options of the QP: ``iters``, ``tol``, ``compact`` (None, lanes or a
+        fraction of a ``vmap`` batch; default ``DEFAULT_COMPACT``), ``relax`` (bool),
+        ``warm_multipliers`` (bool); see :mod:`npgmv_jax.control`.
       diagnostics: ``"full"`` (default) or ``"minimal"``: skip the horizon predictions
         ``ep_pred``/``y_pred`` of :class:`Diagnostics` (``None``), for a leaner standalone step.
     """

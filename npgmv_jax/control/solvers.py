@@ -19,7 +19,17 @@ name           method                                                          Q
 ``cholesky``   the same by Cholesky; needs a static symmetric PSD ``F0``        ``"signal"``
 ``gpc``        GPC (53): Cholesky of ``T'Y'YT + Λ²``; needs ``Fc = 0``           ``"cost"``
 ``newton``     general form (81), nonlinear ``W1``: damped Newton on ``Φ(V)``   none
+``riccati``    special form by the O(N) Riccati recursion on the per-step      ``"signal"``
+               matrices (no ``Y_P``); static symmetric PSD ``F0``              (dense QP)
+``riccati_lu`` the same for any linear ``Fc`` (LU of each stage matrix)         ``"signal"``
+                                                                                (dense QP)
 =============  ==============================================================  ================
+
+The Riccati entries have ``predictor="matrices"``: the unconstrained step gives them the
+per-step :class:`~npgmv_jax.predictor.HorizonMatrices` instead of ``Y_P`` and takes ``ep_pred``,
+``y_pred`` and the residual from the solver (forward and adjoint passes, O(N)); move blocking is
+a blocked recursion (:func:`_solve_riccati`). With limits they run the dense QP like
+``special``. ``solver="auto"`` is :func:`auto_solver` (the measured crossover in N).
 
 With limits (``make_npgmv(constraints=...)``) the step calls :func:`solve_qp` instead, which builds
 the entry's normal equations (its ``normal`` function) and solves the QP with the entry's
