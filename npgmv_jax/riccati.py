@@ -41,26 +41,12 @@ Diagnostics without ``Y_P``: the predicted weighted error and output at the opti
 forward pass, and the residual ``||M V + b||`` from an independent adjoint pass on the original
 per-step data (it does not reuse the sweep's gains, so it measures the solve's error).
 
-How the solver registry calls it (``npgmv_jax.control.solvers``: every solver is
-``solve(spec, params, state, prob) -> Solution``; ``prob.pred`` is the step's prediction). Two
-entries, both with ``needs_identity_w1=True`` and no constrained form (``qp_objective=None``):
-``"riccati"`` (``symmetric=True``, ``check_params=check_static_psd_fc``: the ``cholesky`` solver's
-case) and ``"riccati_lu"`` (``symmetric=False``: any linear ``Fc``, the ``special`` solver's case).
-The step must give them per-step matrices instead of ``Y_P`` (an entry flag, e.g.
-``predictor="matrices"``: the step calls :func:`npgmv_jax.predictor.predict_matrices` with the
-arguments it passes to ``predict_horizon``) and take the diagnostics from the forward pass
-(:func:`npgmv_jax.predictor.horizon_outputs` at the applied plan, or the solution's ``ep``/``y``)::
-
-    def solve_riccati(spec, params, state, prob, symmetric=True):
-        plan = move_plan(spec.T_u, spec.m)   # static (NumPy); None: refuse at construction
-        sol = solve_special_riccati(prob.pred, prob.x_tk, params.lam, params.Fc, state.xf,
-                                    plan, symmetric=symmetric)
-        zero, fzero = jnp.zeros((), jnp.int32), jnp.zeros((), sol.V.dtype)
-        return Solution(sol.V, sol.dU, sol.dU, sol.residual, zero, zero, zero, fzero, fzero)
-
-The factory should refuse ``"riccati*"`` when ``move_plan(T_u, m)`` is None (a ``T_u`` that is not a
-profile's), or fall back to the dense solver; ``"auto"`` may choose it when ``N`` is past the
-crossover measured by ``benchmarks/bench_riccati.py``.
+How the controller uses it: ``make_npgmv(..., solver="riccati")`` (``symmetric=True``, a static
+symmetric PSD ``F0``) or ``"riccati_lu"`` (``symmetric=False``, any linear ``Fc``), and
+``solver="auto"`` past the crossover in N (``npgmv_jax.control.solvers.auto_solver``). The
+unconstrained step then calls :func:`npgmv_jax.predictor.predict_matrices` instead of
+``predict_horizon`` and takes the diagnostics (``ep_pred``, ``y_pred``, residual) from this
+solution (``npgmv_jax.control.solvers._solve_riccati``).
 
 Unconstrained only: the constrained step needs the dense QP data (``M``, ``b``, ``Gy``).
 """
