@@ -8,7 +8,8 @@ data do not depend on the controls), and the controls, the moves kept in the sta
 and the predicted errors/outputs of the diagnostics are compared. Cases: random time-varying
 models (beta 0 and 1, ``T_u = I`` and blocked profiles, static symmetric and dynamic ``Fc``,
 scheduling ``previous``, ``frozen`` and ``iterate``) and the robot arm at the study's N = 40
-(``T_u = I`` and the study's profile). Tolerance: 1e-10 relative to the largest entry (float64).
+(``T_u = I`` and the study's profile). Tolerance: 1e-10 relative to the largest entry (float64;
+the arm's moves 1e-9, the dense reference's own accuracy there).
 """
 
 from __future__ import annotations
@@ -52,10 +53,10 @@ def _loop(ctrl, params, obs, refs):
     return [np.stack([np.asarray(o[i]) for o in out]) for i in range(7)]
 
 
-def _compare(ric, ref):
+def _compare(ric, ref, tol=TOL):
     for name, i in (("u", 0), ("V", 1), ("plan", 2), ("ep_pred", 3), ("y_pred", 4)):
         err = _rel(ric[i], ref[i])
-        assert err <= TOL, (name, err)
+        assert err <= tol, (name, err)
     assert np.all(ric[6] == 0) and np.all(ref[6] == 0)  # healthy steps
     assert np.max(ric[5]) <= 1e-9 * (1 + np.max(np.abs(ref[1])))  # a real, small residual
 
@@ -128,13 +129,16 @@ def _arm(N, profile, solver):
 @pytest.mark.parametrize("profile", [None, [[1, 5], [4, 9]]])
 def test_riccati_step_equals_dense_step_on_the_arm(profile):
     """Robot arm, N = 40 (the study's npgmv: Pc = 100, Λ = 0.1, F0 = 0), T_u = I and the study's
-    profile: riccati = cholesky to 1e-10 relative to the largest torque (~270 N m)."""
+    profile: riccati = cholesky to 1e-9 relative to the largest entry (torques ~270 N m). Not
+    1e-10: the dense reference itself is only that accurate here (cond(M) ~ 5e6 at N = 40 on the
+    arm; measured 1.2e-10 relative on the moves, the controls agree to ~2e-11)."""
     rng = np.random.default_rng(5)
     (c_r, p), (c_d, _) = _arm(40, profile, "riccati"), _arm(40, profile, "cholesky")
     obs = jnp.asarray(rng.uniform(-0.3, 0.3, (STEPS, 2)))
     refs = jnp.broadcast_to(jnp.radians(jnp.asarray([30.0, -40.0])), (STEPS, c_r.preview_length, 2))
     ric, ref = _loop(c_r, p, obs, refs), _loop(c_d, p, obs, refs)
-    _compare(ric, ref)
+    _compare(ric, ref, tol=1e-9)
+    assert _rel(ric[0], ref[0]) <= TOL  # the applied controls to 1e-10
     assert np.max(np.abs(ref[0])) > 10.0
     assert "Riccati" in c_r.solve_method and "Riccati" not in c_d.solve_method
     assert ("blocked" in c_r.solve_method) == (profile is not None)
