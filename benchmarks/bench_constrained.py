@@ -282,6 +282,9 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
 
     limit_blas_threads(1)  # as in ``npgmv bench`` (jaxlib's CPU LAPACK kernels use SciPy's)
     (c_con, p_con), (c_unc, p_unc) = built["npgmv_constrained"], built["npgmv"]
+    # the same dense solver in both (solver "auto" gives the unconstrained N = 40 step the O(N)
+    # Riccati recursion, bench_riccati measures that): the ratio is the cost of the QP alone
+    c_unc = with_qp(c_unc, solver=c_con.solver)
     du_max = float(np.max(np.asarray(c_con.constraints.du_max)))
     # the unbatched steps first: the constrained one also drives the recorded closed loops
     unbatched = {}

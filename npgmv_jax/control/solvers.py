@@ -469,7 +469,21 @@ def auto_solver(
     controller does not know how it will be batched, and Monte-Carlo runs are batched, so
     ``make_npgmv`` uses the batched one. Measured (``benchmarks/bench_riccati.py``, the wired
     step, robot arm, float64, dense ``special`` against ``riccati_lu`` side by side in one
-    process on the 2-core CPU machine): see the numbers below.
+    process on the 2-core CPU machine, heavily loaded: ±30 % noise; speedup of the whole step
+    over ``special``, pinned / unpinned):
+
+    ========  =================  =================  =========================
+    N         batch 64           batch 1            batch 64, study profile
+    ========  =================  =================  =========================
+    10        1.20 / 0.91        1.20 / 0.77
+    20        1.41 / 1.50        1.20 / 1.57
+    40        3.62 / 3.55        1.50 / 2.32        1.69 / 1.99 (14 moves)
+    60        6.18 / 6.40        1.85 / 1.49
+    ========  =================  =================  =========================
+
+    (the symmetric ``riccati``: 0.98 / 0.76, 1.24 / 1.21, 3.73 / 2.67, 4.88 / 4.78 at batch 64).
+    The batch-1 figures were the noisiest (N = 60 timed faster than N = 40); the earlier quiet
+    measurement put the batch-1 crossover at N ≈ 60, kept as ``"single"``.
     """
     if not w1_identity:
         return "newton"
