@@ -161,21 +161,23 @@ def check_options(
         raise ValueError(f"input_subsystem: expected an InputSubsystem, got {type(W1).__name__}")
     m = model.m
     T_np = connection_matrix(prof, m, incremental=bool(beta))
+    if solver == "auto" and not W1.is_identity:
+        solver = "newton"
+    if solver != "auto":
+        entry = SOLVERS[solver]
+        if entry.needs_identity_w1 and not W1.is_identity:
+            raise ValueError(f"solver: {solver!r} needs W1 = I; use 'newton' for a nonlinear W1")
+        if constraints is not None and entry.qp_objective is None:
+            raise ValueError(
+                f"constraints: the constrained QP needs W1 = I and a solver with a QP form "
+                f"(solver 'special', 'cholesky', 'riccati', 'riccati_lu' or 'gpc'), got solver "
+                f"{solver!r}"
+            )
     limits, blocks, soft = (None, (), False)
     if constraints is not None:
         limits, blocks, soft = _check_limits(constraints, model)
-    if solver == "auto":
-        solver = auto_solver(
-            N, w1_identity=W1.is_identity, constrained=limits is not None, T_u=T_np, m=m
-        )
-    entry = SOLVERS[solver]
-    if entry.needs_identity_w1 and not W1.is_identity:
-        raise ValueError(f"solver: {solver!r} needs W1 = I; use 'newton' for a nonlinear W1")
-    if constraints is not None and entry.qp_objective is None:
-        raise ValueError(
-            f"constraints: the constrained QP needs W1 = I and a solver with a QP form "
-            f"(solver 'special', 'cholesky' or 'gpc'), got solver {solver!r}"
-        )
+    if solver == "auto":  # W1 = I here; every solver auto picks has a QP form
+        solver = auto_solver(N, constrained=limits is not None, T_u=T_np, m=m)
     S_np = first_sample_selector(prof, m)
     T_identity = T_np.shape[0] == T_np.shape[1] and bool(np.all(T_np == np.eye(T_np.shape[0])))
     qp_options, compact, relax, warm_y = _check_qp_options(qp_options)
