@@ -41,26 +41,12 @@ Diagnostics without ``Y_P``: the predicted weighted error and output at the opti
 forward pass, and the residual ``||M V + b||`` from an independent adjoint pass on the original
 per-step data (it does not reuse the sweep's gains, so it measures the solve's error).
 
-How the solver registry calls it (``npgmv_jax.control.solvers``: every solver is
-``solve(spec, params, state, prob) -> Solution``; ``prob.pred`` is the step's prediction). Two
-entries, both with ``needs_identity_w1=True`` and no constrained form (``qp_objective=None``):
-``"riccati"`` (``symmetric=True``, ``check_params=check_static_psd_fc``: the ``cholesky`` solver's
-case) and ``"riccati_lu"`` (``symmetric=False``: any linear ``Fc``, the ``special`` solver's case).
-The step must give them per-step matrices instead of ``Y_P`` (an entry flag, e.g.
-``predictor="matrices"``: the step calls :func:`npgmv_jax.predictor.predict_matrices` with the
-arguments it passes to ``predict_horizon``) and take the diagnostics from the forward pass
-(:func:`npgmv_jax.predictor.horizon_outputs` at the applied plan, or the solution's ``ep``/``y``)::
-
-    def solve_riccati(spec, params, state, prob, symmetric=True):
-        plan = move_plan(spec.T_u, spec.m)   # static (NumPy); None: refuse at construction
-        sol = solve_special_riccati(prob.pred, prob.x_tk, params.lam, params.Fc, state.xf,
-                                    plan, symmetric=symmetric)
-        zero, fzero = jnp.zeros((), jnp.int32), jnp.zeros((), sol.V.dtype)
-        return Solution(sol.V, sol.dU, sol.dU, sol.residual, zero, zero, zero, fzero, fzero)
-
-The factory should refuse ``"riccati*"`` when ``move_plan(T_u, m)`` is None (a ``T_u`` that is not a
-profile's), or fall back to the dense solver; ``"auto"`` may choose it when ``N`` is past the
-crossover measured by ``benchmarks/bench_riccati.py``.
+How the controller uses it: ``make_npgmv(..., solver="riccati")`` (``symmetric=True``, a static
+symmetric PSD ``F0``) or ``"riccati_lu"`` (``symmetric=False``, any linear ``Fc``), and
+``solver="auto"`` past the crossover in N (``npgmv_jax.control.solvers.auto_solver``). The
+unconstrained step then calls :func:`npgmv_jax.predictor.predict_matrices` instead of
+``predict_horizon`` and takes the diagnostics (``ep_pred``, ``y_pred``, residual) from this
+solution (``npgmv_jax.control.solvers._solve_riccati``).
 
 Unconstrained only: the constrained step needs the dense QP data (``M``, ``b``, ``Gy``).
 """
@@ -256,6 +242,42 @@ def _spd_solve(H, rhs):
     return jnp.stack(x)
 
 
+def _lu_solve(H, rhs):
+    """``H^-1 rhs`` for a general (m, m) ``H``: Gaussian elimination with partial pivoting,
+    unrolled into elementwise operations for ``m <= SMALL_M`` (row swaps are selects: the
+    largest remaining pivot by a compare-and-swap pass), ``jnp.linalg.solve`` above."""
+    m = H.shape[0]
+    if m > SMALL_M:
+        return jnp.linalg.solve(H, rhs)
+    rows = [([H[i, j] for j in range(m)], rhs[i]) for i in range(m)]
+    for j in range(m):
+        for i in range(j + 1, m):  # bring the largest |pivot| of column j to row j
+            swap = jnp.abs(rows[i][0][j]) > jnp.abs(rows[j][0][j])
+            a, b = rows[j], rows[i]
+            rows[j] = (
+                [jnp.where(swap, y, x) for x, y in zip(a[0], b[0], strict=True)],
+                jnp.where(swap, b[1], a[1]),
+            )
+            rows[i] = (
+                [jnp.where(swap, x, y) for x, y in zip(a[0], b[0], strict=True)],
+                jnp.where(swap, a[1], b[1]),
+            )
+        piv = rows[j][0][j]
+        for i in range(j + 1, m):
+            f = rows[i][0][j] / piv
+            rows[i] = (
+                [rows[i][0][c] - f * rows[j][0][c] for c in range(m)],
+                rows[i][1] - f * rows[j][1],
+            )
+    x = [None] * m
+    for i in reversed(range(m)):
+        acc = rows[i][1]
+        for c in range(i + 1, m):
+            acc = acc - rows[i][0][c] * x[c]
+        x[i] = acc / rows[i][0][i]
+    return jnp.stack(x)
+
+
 def solve_special_riccati(
     hm: HorizonMatrices,
     x_tk,
@@ -312,7 +334,7 @@ def solve_special_riccati(
         if symmetric:
             sol = -_spd_solve(H, rhs)
         else:
-            sol = -jnp.linalg.solve(H, rhs)  # [K, k]: v = K z + k
+            sol = -_lu_solve(H, rhs)  # [K, k]: v = K z + k
         Pp_new = S[:nc, : nz + 1] + _mm(S[:nc, nz + 1 :], sol)
         if symmetric:
             Pp_new = Pp_new.at[:, :nz].set(0.5 * (Pp_new[:, :nz] + Pp_new[:, :nz].T))
