@@ -2,9 +2,10 @@
 
 ::
 
-    npgmv run   CONFIG [--out DIR] [--resume | --force] [--samples S] [--seed N] [--set P=V ...]
+    npgmv run   CONFIG [--out DIR] [--resume | --force] [--samples S] [--seed N]
+                [--processes auto|N] [--set P=V ...]
     npgmv tune  CONFIG [--out DIR] [--resume | --force] [--set PATH=VALUE ...]
-    npgmv sweep CONFIG [--out DIR] [--resume | --force] [--set PATH=VALUE ...]
+    npgmv sweep CONFIG [--out DIR] [--resume | --force] [--processes auto|N] [--set P=V ...]
     npgmv bench [--out DIR] [--resume | --force] [--quick]
     npgmv check CONFIG [--kind auto|run|tune|sweep] [--set PATH=VALUE ...]
 
@@ -31,6 +32,11 @@ is dispatched by a lazy import to ``experiments.run.run_study``, ``experiments.t
 ``experiments.sweep.run_sweep`` or ``benchmarks.run.main``; a missing module exits with status 1.
 ``run`` first estimates the memory the samples need (:func:`experiments.execution.estimate_run`)
 and refuses what cannot fit; a long run says its measured time left once chunks are running.
+
+Local processes (``run`` and ``sweep``; ``execution.processes``, ``--processes auto|N``): with
+``P > 1`` this process becomes process 0 of ``P`` joined by ``jax.distributed`` on localhost, each
+pinned to its own core, the samples split between them (:mod:`experiments.launch`); a resume may
+use another process count (``execution`` is left out of the ``--resume`` comparison).
 
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue
@@ -191,7 +197,13 @@ def _check_resume(path: Path, config: StudyConfig | None, command: str) -> None:
         old, _ = load_yaml(saved.read_text(encoding="utf-8"), saved)
     except (OSError, UnicodeDecodeError, ConfigError) as e:
         raise CLIError(f"--resume: cannot read {saved}: {e}") from None
-    diff = _diff(to_jsonable(old, "string"), to_jsonable(resolve(config), "string"))
+    # `execution` (processes, devices, hosts) never changes results: a run may resume with
+    # another process count
+    diff = [
+        d
+        for d in _diff(to_jsonable(old, "string"), to_jsonable(resolve(config), "string"))
+        if d != "execution" and not d.startswith("execution.")
+    ]
     if diff:
         shown = ", ".join(diff[:10]) + (f" (and {len(diff) - 10} more)" if len(diff) > 10 else "")
         raise CLIError(
@@ -318,6 +330,93 @@ def _precision(config: StudyConfig) -> None:
     use_precision(config.precision)
 
 
+def _processes_override(text: str | None) -> dict[str, Any]:
+    """``--processes auto|N`` as a config override (validated with the config)."""
+    if text is None:
+        return {}
+    t = text.strip()
+    return {"execution.processes": int(t) if t.lstrip("-").isdigit() else t}
+
+
+class _ScaleOut:
+    """The local processes of a command (:mod:`experiments.launch`): pins this process, starts
+    the workers and gives the config of process 0; ``close(ok)`` ends them."""
+
+    def __init__(self, command: str, config: StudyConfig, out: Path, resume: bool, work: int):
+        from experiments import launch
+
+        exe = config.execution
+        P = launch.resolve_processes(exe, work)
+        if P > 1 and _jax_started():
+            if exe.processes != "auto":
+                raise CLIError(
+                    f"execution.processes: expected 1 when JAX already runs in this process "
+                    f"(workers join through jax.distributed before JAX starts), got {P}"
+                )
+            P = 1
+        self.config, self.workers, self.P = config, None, P
+        self.affinity = None
+        want_pin = (P > 1) if exe.pin == "auto" else bool(exe.pin)
+        if want_pin and not _jax_started():
+            try:
+                self.affinity = os.sched_getaffinity(0)
+            except (AttributeError, OSError):
+                self.affinity = None
+            launch.pin(0)
+        if P > 1:
+            self.workers = launch.Workers(command, config, out, P, resume)
+            self.config = launch.distributed_execution(config, self.workers.coordinator, P, 0)
+            print(
+                f"{PROG}: {P} processes, each pinned to its own core (execution.processes)",
+                file=sys.stderr,
+            )
+
+    def close(self, ok: bool) -> None:
+        if self.workers is not None:
+            if ok:
+                import jax
+
+                jax.distributed.shutdown()
+                self.workers.finish()
+            else:
+                self.workers.stop()
+            self.workers = None
+        if self.affinity is not None:
+            try:
+                os.sched_setaffinity(0, self.affinity)
+            except OSError:
+                pass
+            self.affinity = None
+
+
+def _jax_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import xla_bridge
+
+    return xla_bridge.backends_are_initialized()
+
+
+def _run_work(config) -> int:
+    """Monte-Carlo sample-steps of ``npgmv run`` (samples x controller runs x steps; 0 without
+    Monte-Carlo), counted without JAX (which must not start before the processes are set)."""
+    scn = config.scenario
+    if scn.samples <= 1:
+        return 0
+    jobs = (len(config.controllers) + len(scn.actuator.limited_copies)) * max(
+        1, len(config.variants)
+    )
+    return scn.samples * jobs * scn.steps
+
+
+def _sweep_work(config) -> int:
+    """Monte-Carlo sample-steps of a sweep (points x controllers x samples x steps)."""
+    from experiments.sweep import evaluated_controllers, grid_points
+
+    S = config.scenario.samples
+    return len(grid_points(config)) * len(evaluated_controllers(config)) * S * config.scenario.steps
+
+
 def _rc(value: Any) -> int:
     return value if isinstance(value, int) and not isinstance(value, bool) else 0
 
@@ -374,6 +473,7 @@ def _cmd_run(args) -> int:
         overrides["execution.shard"] = True
     if args.devices is not None:
         overrides["execution.host_devices"] = args.devices
+    overrides.update(_processes_override(args.processes))
     overrides.update(_parse_sets(args.set))
     config = _load(args.config, "run", overrides)
     run_study = _entry("experiments.run", "run_study", "run")
@@ -388,16 +488,28 @@ def _cmd_run(args) -> int:
         name=config.name,
     )
     _started("run", out)
-    _precision(config)
-    _check_size(config, out, created=not existed and not args.resume)
-    _write_config(out, config)
-    print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
-    extra = {"resume": True} if args.resume else {}
-    return _rc(run_study(config, out, samples=config.scenario.samples, seed=config.seed, **extra))
+    scale = _ScaleOut("run", config, out, args.resume, _run_work(config))
+    ok = False
+    try:
+        _precision(scale.config)
+        _check_size(config, out, created=not existed and not args.resume)
+        _write_config(out, config)
+        print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
+        extra = {"resume": True} if args.resume else {}
+        rc = _rc(
+            run_study(
+                scale.config, out, samples=config.scenario.samples, seed=config.seed, **extra
+            )
+        )
+        ok = True
+        return rc
+    finally:
+        scale.close(ok)
 
 
 def _cmd_study(args, command: str, module: str, attr: str) -> int:
-    config = _load(args.config, command, _parse_sets(args.set))
+    overrides = _processes_override(getattr(args, "processes", None))
+    config = _load(args.config, command, {**overrides, **_parse_sets(args.set)})
     fn = _entry(module, attr, command)
     out = _out_dir(
         args.out,
@@ -409,10 +521,22 @@ def _cmd_study(args, command: str, module: str, attr: str) -> int:
         name=config.name,
     )
     _started(command, out)
-    _precision(config)
-    _write_config(out, config)
-    print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
-    return _rc(fn(config, out, args.resume))
+    if command != "sweep":  # npgmv tune runs in one process (execution.processes is not used)
+        _precision(config)
+        _write_config(out, config)
+        print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
+        return _rc(fn(config, out, args.resume))
+    scale = _ScaleOut(command, config, out, args.resume, _sweep_work(config))
+    ok = False
+    try:
+        _precision(scale.config)
+        _write_config(out, config)
+        print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
+        rc = _rc(fn(scale.config, out, args.resume))
+        ok = True
+        return rc
+    finally:
+        scale.close(ok)
 
 
 def _cmd_tune(args) -> int:
@@ -464,6 +588,14 @@ def build_parser() -> argparse.ArgumentParser:
             "--force", action="store_true", help="delete the results in --out DIR, start over"
         )
 
+    def processes_option(p):
+        p.add_argument(
+            "--processes",
+            metavar="auto|N",
+            help="local processes, one pinned core each, the samples split between them "
+            "(execution.processes; default auto)",
+        )
+
     def common(p):
         p.add_argument("config", metavar="CONFIG", help="YAML study file")
         out_options(p, "runs/<name>-<timestamp>")
@@ -491,6 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="CPU: split the host into N XLA devices (execution.host_devices)",
     )
+    processes_option(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("tune", help="robust weight search and gradient refinement")
@@ -499,6 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sweep", help="re-run a study over a grid of field values")
     common(p)
+    processes_option(p)
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("bench", help="timing benchmarks")

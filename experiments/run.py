@@ -15,6 +15,12 @@ written atomically under ``DIR/chunks/`` with a fingerprint of everything it dep
 interrupted run resumes (``resume=True``) from the chunks already done, and a resume with a changed
 config recomputes instead of mixing results.
 
+Several processes (``execution.processes``, launched by ``npgmv run``; see
+:mod:`experiments.launch`) run this same function: each chunk's batch is sharded over their
+devices and gathered to all; every process reads the same chunk files when resuming (a chunk's
+fingerprint leaves ``execution`` out, so the process count may change between runs); only process
+0 writes chunks and the report.
+
 Entry point: :func:`run_study`.
 """
 
@@ -173,7 +179,7 @@ class _Chunks:
 
     def save(self, name: str, i: int, fp: str, arrays: dict) -> None:
         p = self.path(name, i)
-        if p is None:
+        if p is None or jax.process_index() != 0:  # several processes: process 0 writes
             return
         import io as _pyio
 
@@ -314,7 +320,7 @@ def run_study(
             analysis[v or "nominal"] = study.plant.analysis(Ts=study.config.scenario.Ts)
     if analysis:
         report["plant_analysis"] = analysis
-    if config.output.stability != "none":
+    if config.output.stability != "none" and exe["process_id"] == 0:
         t0 = time.perf_counter()
         report["stability"] = stability_diagnostics(studies, full=config.output.stability == "full")
         report["stability_s"] = time.perf_counter() - t0

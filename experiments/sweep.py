@@ -254,6 +254,7 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
     terms = ocfg.terms
     _log(f"{len(points)} points x {len(controllers)} controller(s) in {len(groups)} group(s)")
 
+    multi = jax.process_count() > 1
     per_row: dict[tuple[int, str], dict] = {}
     group_info = []
     for g in groups:
@@ -272,7 +273,9 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
             samples,
             chunk_size=min(config.chunk_size, C),
             out_dir=out / "groups" / f"g{g.id:03d}_{g.controller}",
-            resume=resume,
+            # several processes (experiments/launch.py) share the checkpoints: each may find the
+            # others' manifest, so they all continue it (the CLI has checked the folder)
+            resume=resume or multi,
             progress=progress,
             tag=f"{_VERSION}|{g.key}",
         )
@@ -318,6 +321,8 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
                     row[f"mean_{k}[{j}]"] = v
             row["mean_cost"] = s["mean_cost"]
             rows.append(row)
+    if jax.process_index() != 0:  # a worker process of a local launch: process 0 reports
+        return {"points": rows}
     io.write_csv(out / "results.csv", rows)
 
     best = {}

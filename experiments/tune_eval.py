@@ -176,7 +176,9 @@ def make_evaluate(
 ):
     """``evaluate(traced_batch, samples) -> {metric: (C, S, ...)}``: one jitted
     ``vmap(candidates) o vmap(samples)`` of ``loop.rollout`` with ``merge(traced) -> ctrl params``
-    (used by ``npgmv sweep``; the tune uses :class:`RolloutEvaluator`).
+    (used by ``npgmv sweep``; the tune uses :class:`RolloutEvaluator`). Across several processes
+    (``execution.processes``, ``jax.distributed``) the samples are sharded over them and every
+    process gets the gathered NumPy results (:func:`npgmv_jax.sharding.sharded_grid`).
 
     Returns ``(evaluate, counter)``; ``counter["traces"]`` counts how often the rollout was traced
     (once per distinct batch shape). With ``cache_key`` the compiled function is reused across
@@ -193,7 +195,14 @@ def make_evaluate(
             met = loop.rollout(sim._replace(theta=theta), params, ref_j, key).metrics
             return _metrics_dict(met, scale)
 
-        f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, None, None)))
+        grid = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, None, None))
+        if jax.process_count() > 1:  # several processes (execution.processes): shard samples
+            from experiments.execution import study_devices
+            from npgmv_jax.sharding import sample_mesh, sharded_grid
+
+            f = sharded_grid(grid, sample_mesh(study_devices()))
+        else:
+            f = jax.jit(grid)
         return lambda batch, samples: f(batch, samples.theta, samples.noise_key)
 
     if cache_key is None:

@@ -248,6 +248,46 @@ def sharded_batched(
     return f
 
 
+def sharded_grid(fn: Callable, mesh: Mesh | None = None, axis_name: str = SAMPLE_AXIS):
+    """A candidates x samples grid ``fn(batch, *per_sample)`` with the sample axis sharded.
+
+    ``fn`` maps ``batch`` (a pytree, replicated on every device: e.g. C candidates' weights) and
+    ``per_sample`` pytrees (every leaf with leading axis S) to a pytree of ``(C, S, ...)``
+    results, like ``vmap(vmap(one, (None, 0, ...)), (0, None, ...))``. The samples are padded to
+    a multiple of the device count (repeating the last one) and laid over ``mesh``; every process
+    receives the gathered NumPy results with exactly S samples on axis 1.
+
+    Returns ``g(batch, *per_sample)``; its compiled function is cached per input structure.
+    """
+    mesh = sample_mesh(axis_name=axis_name) if mesh is None else mesh
+    replicated = NamedSharding(mesh, P())
+    batched = NamedSharding(mesh, P(axis_name))
+    out_sharding = NamedSharding(mesh, P(None, axis_name))
+    cache: dict = {}
+
+    def g(batch, *per_sample):
+        S = _batch_size(tuple(jax.tree_util.tree_map(lambda _: 0, a) for a in per_sample),
+                        per_sample)
+        n_pad = padded_size(S, mesh.devices.size)
+        placed_b = jax.tree_util.tree_map(lambda x: _place(np.asarray(x), replicated), batch)
+        placed_s = tuple(
+            jax.tree_util.tree_map(lambda x: _place(pad_samples(x, n_pad), batched), a)
+            for a in per_sample
+        )
+        key = (jax.tree_util.tree_structure(batch), len(per_sample))
+        f = cache.get(key)
+        if f is None:
+            shardings = (
+                jax.tree_util.tree_map(lambda _: replicated, batch),
+                *(jax.tree_util.tree_map(lambda _: batched, a) for a in per_sample),
+            )
+            f = cache[key] = jax.jit(fn, in_shardings=shardings, out_shardings=out_sharding)
+        out = gather_samples(f(placed_b, *placed_s))
+        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :S], out)
+
+    return g
+
+
 def device_count_summary(mesh: Mesh) -> dict:
     """``{"devices": ..., "processes": ..., "local_devices": ...}`` of a mesh (for reports)."""
     devs = list(mesh.devices.flat)
@@ -268,4 +308,5 @@ __all__ = [
     "sample_mesh",
     "shard_samples",
     "sharded_batched",
+    "sharded_grid",
 ]

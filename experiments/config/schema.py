@@ -38,7 +38,7 @@ from .controllers import (
     TFWeight,
     Weights,
 )
-from .errors import cross, expected, num, problems_from, show
+from .errors import Desc, cross, expected, num, problems_from, show
 from .plant import PlantLookupError, build_plant, resolve_spec
 from .types import (
     Bool,
@@ -417,6 +417,20 @@ class DistributedConfig(Model):
         return self
 
 
+def _processes(v):
+    if v == "auto" or (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+        return v
+    raise expected("'auto' or an int >= 1", value=v)
+
+
+Processes = Annotated[
+    Any,
+    PlainValidator(_processes),
+    WithJsonSchema({"anyOf": [{"const": "auto"}, {"type": "integer", "minimum": 1}]}),
+    Desc("'auto' or an int >= 1"),
+]
+
+
 class ExecutionConfig(Model):
     """Where the batched Monte-Carlo rollouts run (results do not depend on it)."""
 
@@ -427,6 +441,33 @@ class ExecutionConfig(Model):
     distributed: DistributedConfig | None = Field(
         None, description="multi-host run: this process's place (jax.distributed.initialize)"
     )
+    processes: Processes = Field(
+        "auto",
+        description="local worker processes of `npgmv run/sweep/tune`, each pinned to its own "
+        "core, the samples split between them (jax.distributed on localhost); 'auto': one per "
+        "core when the run is large enough to repay their start, else 1 (docs/performance.md)",
+    )
+    pin: choice("auto", True, False) = Field(
+        "auto",
+        description="pin each process to one core (os.sched_setaffinity); 'auto': when "
+        "processes > 1",
+    )
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.processes != "auto" and self.processes > 1:
+            for name in ("host_devices", "distributed"):
+                if getattr(self, name) is not None:
+                    raise cross(
+                        [
+                            (
+                                "processes",
+                                f"expected 1 or 'auto' with execution.{name} set, got "
+                                f"{self.processes} (local processes replace {name})",
+                            )
+                        ]
+                    )
+        return self
 
 
 # ---------------------------------------------------------------------------------------------

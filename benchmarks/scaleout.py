@@ -1,0 +1,218 @@
+"""Pinned vs unpinned, one vs P processes: the batched arm rollout measured in worker processes.
+
+Every configuration runs in fresh Python processes (the core a process may use and the number of
+processes are fixed when JAX starts), all at once when there are several, each timing its part of
+the batch after a barrier (files in a shared folder), so the figures of one call are side by side:
+
+- ``unpinned``: one process on every core (XLA:CPU's intra-op pool splits each kernel);
+- ``pinned``: one process pinned to one core (``os.sched_setaffinity`` before JAX starts);
+- ``P pinned``: P independent processes, each pinned to its own core and given ``batch / P``
+  samples (what ``execution.processes`` does for ``npgmv run``, less the final gather);
+- ``P pinned, jax.distributed``: the same P processes joined by ``jax.distributed`` on localhost,
+  the batch sharded over their devices and gathered to every process (the launch path of
+  ``npgmv run --processes P``; its cost over the independent processes is the all-gather).
+
+Throughput is ``batch x steps / wall`` with the wall of the slowest process (best of a few
+repeats, after the compile). Entry points: :func:`measure` (one configuration),
+:func:`scaleout_section` (the table of ``npgmv bench``). Run as
+``python -m benchmarks.scaleout JSON`` it is one worker.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _barrier(folder: Path, name: str, n: int, timeout: float = 600.0) -> None:
+    (folder / f"ready-{name}").write_text("1")
+    t0 = time.monotonic()
+    while len(list(folder.glob("ready-*"))) < n:
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError(f"barrier: {n} workers expected")
+        time.sleep(0.01)
+
+
+def _worker(spec: dict) -> dict:
+    """One process of :func:`measure`: pin, start JAX, compile, wait for the others, time."""
+    if spec.get("core") is not None:
+        os.sched_setaffinity(0, {int(spec["core"])})
+    t_start = time.perf_counter()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    dist = spec.get("distributed")
+    if dist:
+        from npgmv_jax.sharding import initialize_distributed
+
+        initialize_distributed(dist["coordinator"], dist["num_processes"], dist["process_id"])
+    import dataclasses
+
+    import numpy as np
+
+    from benchmarks.scenario import Scenario, jax_setup, perturbed_thetas
+
+    dt = {"float64": jax.numpy.float64, "float32": jax.numpy.float32}[spec["dtype"]]
+    sc = Scenario(N=spec["N"], steps=spec["steps"])
+    loop, _, cparams, sim, ref = jax_setup(sc, dt)
+    lm = dataclasses.replace(loop, record="metrics")
+    axes = (jax.tree_util.tree_map(lambda _: None, sim)._replace(theta=0), None, None, None)
+    B, lo, hi = spec["batch"], spec["lo"], spec["hi"]
+    thetas = perturbed_thetas(B, seed=B, dtype=dt)
+    key = jax.random.PRNGKey(0)
+    if dist:  # every process passes the whole batch; each places only its shards
+        from npgmv_jax.sharding import sharded_batched
+
+        f = sharded_batched(lm.rollout, axes)
+        args = (sim._replace(theta=thetas), cparams, ref, key)
+        run = lambda: f(*args).metrics.rms_error  # noqa: E731 - gathered NumPy
+    else:
+        part = jax.tree_util.tree_map(lambda a: a[lo:hi], thetas)
+        f = jax.jit(jax.vmap(lm.rollout, in_axes=axes))
+        args = (sim._replace(theta=part), cparams, ref, key)
+        run = lambda: np.asarray(f(*args).metrics.rms_error)  # noqa: E731
+    t0 = time.perf_counter()
+    out = run()
+    compile_s = time.perf_counter() - t0
+    _barrier(Path(spec["folder"]), str(spec["rank"]), spec["n"])
+    walls = []
+    t_all = time.perf_counter()
+    while len(walls) < spec["repeats"] or (time.perf_counter() - t_all < 1.0 and len(walls) < 5):
+        t = time.perf_counter()
+        out = run()
+        walls.append(time.perf_counter() - t)
+    return {
+        "wall_s": min(walls),
+        "compile_s": compile_s,
+        "startup_s": t0 - t_start,
+        "samples": int(np.shape(out)[0]),
+        "finite": bool(np.all(np.isfinite(out))),
+        "cores": sorted(os.sched_getaffinity(0)),
+    }
+
+
+def measure(
+    N: int,
+    dtype: str,
+    batch: int,
+    steps: int,
+    processes: int = 1,
+    pinned: bool = True,
+    distributed: bool = False,
+    repeats: int = 2,
+    timeout: float = 600.0,
+) -> dict:
+    """Throughput of ``batch`` samples x ``steps`` over ``processes`` fresh worker processes.
+
+    Returns ``{"processes", "pinned", "distributed", "batch", "sps", "wall_s", "compile_s",
+    "startup_s", "workers": [...]}`` (``sps`` = batch x steps / the slowest worker's wall).
+    """
+    from experiments.execution import cpu_count
+
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if processes > max(1, cpu_count()):
+        raise ValueError(f"processes: expected <= {cpu_count()} (the cores here), got {processes}")
+    cuts = [batch * i // processes for i in range(processes + 1)]
+    coord = f"127.0.0.1:{_free_port()}" if distributed else None
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    with tempfile.TemporaryDirectory(prefix="npgmv-scaleout-") as folder:
+        procs = []
+        for r in range(processes):
+            spec = {
+                "N": N,
+                "dtype": dtype,
+                "batch": batch,
+                "steps": steps,
+                "lo": cuts[r],
+                "hi": cuts[r + 1],
+                "core": cores[r % len(cores)] if (pinned and cores) else None,
+                "rank": r,
+                "n": processes,
+                "folder": folder,
+                "repeats": repeats,
+                "distributed": (
+                    {"coordinator": coord, "num_processes": processes, "process_id": r}
+                    if distributed
+                    else None
+                ),
+            }
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "benchmarks.scaleout", json.dumps(spec)],
+                    cwd=ROOT,
+                    env=env,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+        workers = []
+        try:
+            for p in procs:
+                out, err = p.communicate(timeout=timeout)
+                lines = [ln for ln in out.splitlines() if ln.startswith("SCALEOUT ")]
+                if p.returncode != 0 or not lines:
+                    raise RuntimeError(f"scale-out worker failed ({p.returncode}): {err[-2000:]}")
+                workers.append(json.loads(lines[-1][len("SCALEOUT ") :]))
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+    wall = max(w["wall_s"] for w in workers)
+    return {
+        "N": N,
+        "dtype": dtype,
+        "processes": processes,
+        "pinned": pinned,
+        "distributed": distributed,
+        "batch": batch,
+        "steps": steps,
+        "sps": batch * steps / wall,
+        "wall_s": wall,
+        "compile_s": max(w["compile_s"] for w in workers),
+        "startup_s": max(w["startup_s"] for w in workers),
+        "workers": workers,
+    }
+
+
+def scaleout_section(plan: dict, bar=None) -> list[dict]:
+    """The rows of ``npgmv bench``'s scale-out table: for each ``(N, dtype, batch)`` of
+    ``plan["scaleout_cases"]``, one unpinned process, one pinned, and ``P = cpu_count`` pinned
+    processes, independent and (``plan["scaleout_distributed"]``) through ``jax.distributed``."""
+    from experiments.execution import cpu_count
+
+    P = cpu_count()
+    rows = []
+    for N, dtype, batch in plan["scaleout_cases"]:
+        kinds = [(1, False, False), (1, True, False)]
+        if P > 1:
+            kinds.append((P, True, False))
+            if plan.get("scaleout_distributed"):
+                kinds.append((P, True, True))
+        for procs, pinned, dist in kinds:
+            rows.append(
+                measure(N, dtype, batch, plan["scaleout_steps"], procs, pinned, dist)
+            )
+            if bar is not None:
+                bar.update(1)
+    return rows
+
+
+if __name__ == "__main__":
+    print("SCALEOUT " + json.dumps(_worker(json.loads(sys.argv[1]))), flush=True)

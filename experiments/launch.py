@@ -1,0 +1,227 @@
+"""Local worker processes, one per core, pinned: ``execution.processes`` (``--processes``).
+
+``npgmv run`` and ``npgmv sweep`` with ``processes = P > 1`` start ``P - 1`` worker processes
+beside the command's own (process 0) and join them with ``jax.distributed`` on localhost
+(coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo`` collectives): the
+same code path as a multi-host run (``execution.distributed``), so a cluster is a launch option.
+Every process builds the same study from the same resolved config and seed and draws the same
+samples (the same keys per sample); each batched rollout is sharded over the processes' devices
+(:mod:`npgmv_jax.sharding`), every process receives the gathered results, and only process 0
+writes the report. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
+starts its thread pools), because XLA:CPU splits this project's small kernels over all cores
+and loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned
+processes with half the batch each reached 3.1x one unpinned process; see docs/performance.md).
+
+Why ``jax.distributed`` rather than a pool of independent workers: it worked here on CPU with
+jax 0.10.2 (the all-gather of the results costs little beside the rollouts, measured in
+``npgmv bench``'s scale-out table), it needs no second protocol for results, and it is what a
+multi-host run uses.
+
+Resumable chunks: a chunk's file is keyed by its samples only (its fingerprint leaves
+``execution`` out), so a run interrupted with P processes resumes with any other count. Every
+process decides from the same files which chunks to load; process 0 (``npgmv run``) or every
+process (``npgmv sweep``'s checkpoints; identical bytes, written atomically) writes a chunk only
+after the all-gather of that chunk, i.e. after every process has made its decision for it.
+
+``auto`` picks one process per core when the Monte-Carlo work is at least
+:data:`AUTO_MIN_SAMPLE_STEPS` sample-steps (each extra process costs its start: importing JAX
+and compiling its programs, ~3-10 s here), else 1. A failed worker ends the whole command
+(exit status 1) with the tail of its log.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Below this many Monte-Carlo sample-steps (samples x controller runs x steps; at ~60k
+# sample-steps/s, about 8 s of rollouts on one process) `auto` runs one process: a worker's start
+# (~3-10 s: JAX import, distributed start, its own compiles) would eat the gain.
+AUTO_MIN_SAMPLE_STEPS = 500_000
+
+__all__ = ["AUTO_MIN_SAMPLE_STEPS", "Workers", "cores", "pin", "resolve_processes"]
+
+
+def cores() -> list[int]:
+    """The cores this process may run on (sorted; ``[0 .. cpu_count)`` without affinity)."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return list(range(os.cpu_count() or 1))
+
+
+def pin(rank: int) -> int | None:
+    """Pin the calling thread (and the threads it starts) to core ``rank`` of :func:`cores`
+    (modulo their count); returns the core, None where affinity is not supported."""
+    cs = cores()
+    core = cs[rank % len(cs)]
+    try:
+        os.sched_setaffinity(0, {core})
+    except (AttributeError, OSError):
+        return None
+    return core
+
+
+def resolve_processes(execution, sample_steps: int) -> int:
+    """The local process count for ``execution.processes`` and a run of ``sample_steps``
+    Monte-Carlo sample-steps (0 when there is no Monte-Carlo batch)."""
+    p = execution.processes
+    if p != "auto":
+        return int(p)
+    if execution.host_devices is not None or execution.distributed is not None:
+        return 1
+    n = len(cores())
+    return n if n > 1 and sample_steps >= AUTO_MIN_SAMPLE_STEPS else 1
+
+
+def distributed_execution(config, coordinator: str, num_processes: int, process_id: int):
+    """``config`` with the ``execution`` of process ``process_id`` of a local launch."""
+    from experiments.config.schema import DistributedConfig, ExecutionConfig
+
+    exe = ExecutionConfig(
+        shard=True,
+        distributed=DistributedConfig(
+            coordinator=coordinator, num_processes=num_processes, process_id=process_id
+        ),
+        processes=1,
+        pin=False,
+    )
+    return config.model_copy(update={"execution": exe})
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Workers:
+    """Processes ``1 .. P-1`` of a local launch (this process is 0), watched by a thread.
+
+    ``Workers(command, config, out, P, resume)`` starts them (each ``python -m
+    experiments.launch SPEC``, its output to a log file) and sets :attr:`coordinator`;
+    :meth:`finish` waits for them after the work (call ``jax.distributed.shutdown`` first);
+    :meth:`stop` ends them (idempotent). A worker that fails ends this process (status 1).
+    """
+
+    def __init__(self, command: str, config, out: Path, processes: int, resume: bool):
+        from experiments.config import resolve
+        from experiments.io import to_jsonable
+
+        self.coordinator = f"127.0.0.1:{_free_port()}"
+        self.logs = Path(tempfile.mkdtemp(prefix="npgmv-workers-"))
+        self.procs: list[subprocess.Popen] = []
+        self._done = threading.Event()
+        data = to_jsonable(resolve(config), "keep")
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        for r in range(1, processes):
+            spec = {
+                "command": command,
+                "config": data,
+                "out": str(out),
+                "resume": bool(resume),
+                "coordinator": self.coordinator,
+                "num_processes": processes,
+                "process_id": r,
+            }
+            log = open(self.logs / f"worker-{r}.log", "w", encoding="utf-8")  # noqa: SIM115
+            self.procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "experiments.launch", json.dumps(spec)],
+                    cwd=ROOT,
+                    env=env,
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                )
+            )
+            log.close()
+        threading.Thread(target=self._watch, daemon=True).start()
+
+    def _tail(self, r: int) -> str:
+        try:
+            text = (self.logs / f"worker-{r}.log").read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.splitlines()[-15:])
+
+    def _watch(self) -> None:
+        while not self._done.is_set():
+            for r, p in enumerate(self.procs, start=1):
+                rc = p.poll()
+                if rc not in (None, 0) and not self._done.is_set():
+                    self.stop()
+                    print(
+                        f"npgmv: error: worker process {r} failed (exit status {rc}); its log "
+                        f"{self.logs / f'worker-{r}.log'} ends:\n{self._tail(r)}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    sys.stdout.flush()
+                    os._exit(1)
+            time.sleep(0.2)
+
+    def finish(self, timeout: float = 120.0) -> None:
+        """Wait for the workers after the work is done; a worker still running is ended."""
+        t0 = time.monotonic()
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(1.0, timeout - (time.monotonic() - t0)))
+            except subprocess.TimeoutExpired:
+                pass
+        self.stop()
+
+    def stop(self) -> None:
+        self._done.set()
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def _worker(spec: dict[str, Any]) -> int:
+    """Process ``spec["process_id"]`` of a local launch: pin, join, run the command's work."""
+    rank = int(spec["process_id"])
+    pin(rank)
+    from experiments.config import validate_config
+    from experiments.execution import start, use_precision
+
+    kind = spec["command"]
+    config = validate_config(spec["config"], kind)
+    config = distributed_execution(config, spec["coordinator"], spec["num_processes"], rank)
+    start(config.execution)
+    use_precision(config.precision)
+    out = Path(spec["out"])
+    if kind == "run":
+        from experiments.run import run_study
+
+        run_study(config, out, progress=False, resume=spec["resume"])
+    elif kind == "sweep":
+        from experiments.sweep import run_sweep
+
+        run_sweep(config, out, resume=spec["resume"], progress=False)
+    else:
+        raise ValueError(f"command: expected 'run' or 'sweep', got {kind!r}")
+    import jax
+
+    jax.distributed.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_worker(json.loads(sys.argv[1])))

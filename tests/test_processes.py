@@ -1,0 +1,180 @@
+"""Local worker processes (``execution.processes``, ``--processes``; experiments/launch.py).
+
+The multi-process checks run the real ``npgmv`` in subprocesses (``jax.distributed`` must start
+before JAX does): a tiny arm study (PD + NPGMV, 0.3 s, 5 Monte-Carlo samples in chunks of 2) run
+with one process and with two gives the same per-sample statistics to 1e-12 (each process
+computes its shard of every chunk from the same samples and keys; only the batch size per device
+differs); a run interrupted after its first chunks with two processes resumes with one (and the
+reverse), reusing the chunks; a tiny sweep (4 points, 3 samples) under two processes equals one
+process. Validation of ``--processes`` / ``execution.processes`` exits 2 naming the field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from experiments import cli
+from experiments.config import ConfigError, validate_config
+from experiments.launch import AUTO_MIN_SAMPLE_STEPS, resolve_processes
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def _tiny_run(tmp_path: Path, samples: int = 5) -> Path:
+    d = yaml.safe_load((ROOT / "configs" / "robot_arm_smooth.yaml").read_text())
+    d["scenario"].update(duration=0.3, samples=samples, mc_chunk=2)
+    d["scenario"]["reference"]["waypoints"] = [[[0.0, 0.0], [0.1, 20.0]], [[0.0, 0.0], [0.2, -15]]]
+    keep = ("pd", "npgmv")
+    d["controllers"] = {k: v for k, v in d["controllers"].items() if k in keep}
+    for f in ("apply_to", "limited_copies"):
+        d["scenario"]["actuator"][f] = [x for x in d["scenario"]["actuator"][f] if x in keep]
+    d["output"].update(figures=False)
+    d["output"]["stability"] = "none"
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+def _npgmv(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = str(ROOT)
+    env["JAX_PLATFORMS"] = "cpu"
+    return subprocess.run(
+        [PY, "-m", "experiments.cli", *argv],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _chunks(out: Path) -> dict[str, dict[str, np.ndarray]]:
+    res = {}
+    for p in sorted((out / "chunks").glob("*.npz")):
+        with np.load(p) as z:
+            res[p.name] = {k: z[k] for k in z.files if k != "_fingerprint"}
+    return res
+
+
+def _max_diff(a: dict, b: dict) -> float:
+    assert a.keys() == b.keys()
+    worst = 0.0
+    for name in a:
+        assert a[name].keys() == b[name].keys(), name
+        for k in a[name]:
+            x, y = np.asarray(a[name][k], float), np.asarray(b[name][k], float)
+            assert x.shape == y.shape, (name, k)
+            worst = max(worst, float(np.max(np.abs(x - y), initial=0.0)))
+    return worst
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one_and_resume_across_counts(tmp_path):
+    cfg = _tiny_run(tmp_path)
+    one, two = tmp_path / "one", tmp_path / "two"
+    r1 = _npgmv("run", str(cfg), "--out", str(one), "--processes", "1")
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    r2 = _npgmv("run", str(cfg), "--out", str(two), "--processes", "2")
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert "2 processes" in r2.stderr
+    m1 = json.loads((one / "metrics.json").read_text())
+    m2 = json.loads((two / "metrics.json").read_text())
+    assert m1["execution"]["processes"] == 1 and m2["execution"]["processes"] == 2
+    c1, c2 = _chunks(one), _chunks(two)
+    assert len(c1) == 2 * 3  # 2 controllers x ceil(5 / 2) chunks
+    assert _max_diff(c1, c2) <= 1e-12
+    # the samples differ from one another (the comparison is not between constants)
+    rms = np.concatenate([c1[n]["rms_error"][:, 0] for n in sorted(c1) if n.startswith("npgmv")])
+    assert np.ptp(rms) > 0
+    # resume with the other process count: drop one chunk of each run, resume, compare
+    for out, procs in ((two, "1"), (one, "2")):
+        victim = sorted((out / "chunks").glob("npgmv-*.npz"))[-1]
+        kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz")}
+        victim.unlink()
+        r = _npgmv("run", str(cfg), "--out", str(out), "--resume", "--processes", procs)
+        assert r.returncode == 0, r.stderr[-3000:]
+        now = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz")}
+        assert set(now) == set(kept)  # the dropped chunk is back, nothing else is new
+        for name, t in kept.items():
+            if name != victim.name:
+                assert now[name] == t, f"{name} was recomputed"
+    assert _max_diff(_chunks(one), _chunks(two)) <= 1e-12
+    assert _max_diff(_chunks(one), c1) <= 1e-12
+
+
+@pytest.mark.slow
+def test_sweep_two_processes_equal_one(tmp_path):
+    from tests.test_sweep import tiny_data
+
+    d = tiny_data()
+    d["scenario"]["samples"] = 3  # not a multiple of 2: the shards are padded
+    d["output"].update(figures=False)
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(yaml.safe_dump(d, sort_keys=False))
+    outs = {}
+    for procs in ("1", "2"):
+        out = tmp_path / f"p{procs}"
+        r = _npgmv("sweep", str(cfg), "--out", str(out), "--processes", procs)
+        assert r.returncode == 0, r.stderr[-3000:]
+        outs[procs] = json.loads((out / "metrics.json").read_text())
+    a, b = outs["1"]["points"], outs["2"]["points"]
+    assert len(a) == len(b) == 4
+    for x, y in zip(a, b, strict=True):
+        assert (x["point"], x["controller"]) == (y["point"], y["controller"])
+        assert abs(x["objective"] - y["objective"]) <= 1e-12 * max(1.0, abs(x["objective"]))
+    assert len({round(x["objective"], 12) for x in a}) > 1
+
+
+def test_processes_validation_names_the_field(tmp_path, capsys):
+    cfg = _tiny_run(tmp_path)
+    for bad in ("0", "two", "-1"):
+        with pytest.raises(SystemExit) as e:
+            cli.main(["run", str(cfg), "--out", str(tmp_path / f"o{bad}"), "--processes", bad])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert "execution.processes" in err and "expected 'auto' or an int >= 1" in err, err
+        assert not (tmp_path / f"o{bad}").exists()
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run", str(cfg), "--out", str(tmp_path / "od"), "--processes", "2",
+                  "--devices", "2"])  # fmt: skip
+    assert e.value.code == 2
+    assert "execution.processes" in capsys.readouterr().err
+
+
+def test_processes_2_refused_once_jax_runs_in_this_process(tmp_path, capsys):
+    """In-process (JAX already started by the test session) the workers cannot join."""
+    import jax
+
+    jax.devices()
+    cfg = _tiny_run(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run", str(cfg), "--out", str(tmp_path / "o"), "--processes", "2"])
+    assert e.value.code == 2
+    assert "execution.processes: expected 1 when JAX already runs" in capsys.readouterr().err
+
+
+def test_auto_picks_one_process_for_small_runs(tmp_path):
+    d = yaml.safe_load(_tiny_run(tmp_path).read_text())
+    exe = validate_config(d, "run").execution
+    assert exe.processes == "auto"
+    assert resolve_processes(exe, 0) == 1
+    assert resolve_processes(exe, AUTO_MIN_SAMPLE_STEPS - 1) == 1
+    n = len(os.sched_getaffinity(0))
+    assert resolve_processes(exe, AUTO_MIN_SAMPLE_STEPS) == (n if n > 1 else 1)
+    d["execution"] = {"processes": 3}
+    assert resolve_processes(validate_config(d, "run").execution, 0) == 3
+    d["execution"] = {"processes": "auto", "host_devices": 2}
+    assert resolve_processes(validate_config(d, "run").execution, 10**9) == 1
+    d["execution"] = {"processes": 2, "distributed": None, "pin": "maybe"}
+    with pytest.raises(ConfigError, match="execution.pin"):
+        validate_config(d, "run")
