@@ -229,12 +229,12 @@ def estimate_run(config, samples: int | None = None) -> dict[str, Any]:
     Returns ``{"samples", "jobs", "steps", "parts": {name: bytes}, "total", "disk"}``.
     """
     from experiments.build import numeric_params
-    from experiments.config import plant_of
+    from experiments.config import plant_of, variant_configs
 
     scn = config.scenario
     S = scn.samples if samples is None else int(samples)
-    variants = list(config.plant.variants) or [None]
-    plant = plant_of(config, variants[0])
+    variants = list(config.variants) or [None]
+    plant = plant_of(next(iter(variant_configs(config).values())))
     p, m = len(plant.outputs), len(plant.inputs)
     params = numeric_params(dict(config.plant.params))
     n_par, n_theta = len(params), _theta_size(plant, params)

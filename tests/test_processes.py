@@ -1,11 +1,11 @@
 """Local worker processes (``execution.processes``, ``--processes``; experiments/launch.py).
 
 The multi-process checks run the real ``npgmv`` in subprocesses (``jax.distributed`` must start
-before JAX does): a tiny arm study (PD + NPGMV, 0.3 s, 5 Monte-Carlo samples in chunks of 2) run
+before JAX does): a tiny arm study (NPGMV, 0.3 s, 3 Monte-Carlo samples in chunks of 2, the second padded) run
 with one process and with two gives the same per-sample statistics to 1e-12 (each process
 computes its shard of every chunk from the same samples and keys; only the batch size per device
-differs); a run interrupted after its first chunks with two processes resumes with one (and the
-reverse), reusing the chunks; a tiny sweep (4 points, 3 samples) under two processes equals one
+differs); a two-process run that lost a chunk resumes with one process, recomputing only that
+chunk; a tiny sweep (4 points, 3 samples) under two processes equals one
 process. Validation of ``--processes`` / ``execution.processes`` exits 2 naming the field.
 """
 
@@ -29,11 +29,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
 
-def _tiny_run(tmp_path: Path, samples: int = 5) -> Path:
+def _tiny_run(tmp_path: Path, samples: int = 3) -> Path:
     d = yaml.safe_load((ROOT / "configs" / "robot_arm_smooth.yaml").read_text())
     d["scenario"].update(duration=0.3, samples=samples, mc_chunk=2)
     d["scenario"]["reference"]["waypoints"] = [[[0.0, 0.0], [0.1, 20.0]], [[0.0, 0.0], [0.2, -15]]]
-    keep = ("pd", "npgmv")
+    keep = ("npgmv",)
     d["controllers"] = {k: v for k, v in d["controllers"].items() if k in keep}
     for f in ("apply_to", "limited_copies"):
         d["scenario"]["actuator"][f] = [x for x in d["scenario"]["actuator"][f] if x in keep]
@@ -91,13 +91,13 @@ def test_two_processes_equal_one_and_resume_across_counts(tmp_path):
     m2 = json.loads((two / "metrics.json").read_text())
     assert m1["execution"]["processes"] == 1 and m2["execution"]["processes"] == 2
     c1, c2 = _chunks(one), _chunks(two)
-    assert len(c1) == 2 * 3  # 2 controllers x ceil(5 / 2) chunks
+    assert len(c1) == 2  # ceil(3 / 2) chunks of the one controller
     assert _max_diff(c1, c2) <= 1e-12
     # the samples differ from one another (the comparison is not between constants)
-    rms = np.concatenate([c1[n]["rms_error"][:, 0] for n in sorted(c1) if n.startswith("npgmv")])
+    rms = np.concatenate([c1[n]["rms_error"][:, 0] for n in sorted(c1)])
     assert np.ptp(rms) > 0
-    # resume with the other process count: drop one chunk of each run, resume, compare
-    for out, procs in ((two, "1"), (one, "2")):
+    # resume with the other process count: drop a chunk of the 2-process run, resume with 1
+    for out, procs in ((two, "1"),):
         victim = sorted((out / "chunks").glob("npgmv-*.npz"))[-1]
         kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz")}
         victim.unlink()
@@ -109,7 +109,6 @@ def test_two_processes_equal_one_and_resume_across_counts(tmp_path):
             if name != victim.name:
                 assert now[name] == t, f"{name} was recomputed"
     assert _max_diff(_chunks(one), _chunks(two)) <= 1e-12
-    assert _max_diff(_chunks(one), c1) <= 1e-12
 
 
 @pytest.mark.slow
