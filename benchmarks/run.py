@@ -18,7 +18,12 @@ Measured in one run, side by side (so ratios are meaningful on a shared, noisy m
 7. cost vs horizon N, vs state size (disturbance-model states) and vs batch (``scaling.png``);
 8. peak memory (``ru_maxrss``) of an 8192-sample metrics-only run, in a subprocess;
 9. the batched constrained control step (QP, torque rate limits) beside the unconstrained one on
-   the study's N = 40 robot-arm controllers (:mod:`benchmarks.bench_constrained`).
+   the study's N = 40 robot-arm controllers (:mod:`benchmarks.bench_constrained`);
+10. scale-out (:mod:`benchmarks.scaleout`): one unpinned process, one pinned, one pinned process
+    per core (half the batch each on 2 cores) and those joined by ``jax.distributed``, float64
+    and float32, with the fraction of the float64/float32 peak; ``summary`` in ``bench.json``:
+    ``best_sps_n10_float64`` (the best N = 10 float64 figure of any section), ``numpy_best_sps``
+    (the faster of the two NumPy implementations) and ``ratio_vs_numpy``.
 
 Outputs: ``bench.json``, ``bench.md`` (Markdown tables, printed), ``scaling.png`` and
 ``bench_constrained.json`` / ``.md`` in ``out`` (default ``bench_out/``). ``quick=True`` shrinks
@@ -52,6 +57,7 @@ from tqdm import tqdm
 
 from benchmarks import bench_constrained as bc
 from benchmarks import numpy_ref as nr
+from benchmarks.scaleout import _n_kinds, render_scaleout, scaleout_section, summary
 from benchmarks.scenario import X_INIT, Scenario, jax_setup, perturbed_thetas, theta_np
 from npgmv_jax.closed_loop import ClosedLoop
 from npgmv_jax.control import preview_window
@@ -84,6 +90,10 @@ FULL = dict(
     throughput_configs=((10, "float64"), (30, "float64"), (10, "float32"), (30, "float32")),
     latency_N=(10, 30),
     compare_N=(10, 30),
+    # (N, dtype, batch, configurations): "u" one unpinned process, "p" one pinned, "P" one pinned
+    # process per core, "D" the same joined by jax.distributed (benchmarks/scaleout.py)
+    scaleout_cases=((10, "float64", 1024, "upPD"), (10, "float32", 1024, "upP")),
+    scaleout_steps=200,
 )
 QUICK = dict(
     steps=50,
@@ -105,6 +115,8 @@ QUICK = dict(
     throughput_configs=((10, "float64"), (30, "float64"), (30, "float32")),
     latency_N=(30,),
     compare_N=(10,),  # quick: fewer compiles (room for the constrained step)
+    scaleout_cases=((10, "float64", 1024, "upP"), (10, "float32", 1024, "P")),
+    scaleout_steps=50,
 )
 QUICK_BATCHES_F32 = (64,)  # quick mode: float32 throughput at one batch only
 DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
@@ -1134,6 +1146,7 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
         + len(plan["scale_nd"])
         + 1
         + 1
+        + sum(_n_kinds(c[3]) for c in plan["scaleout_cases"])
     )
     with tqdm(total=total, desc="npgmv bench", file=sys.stderr, dynamic_ncols=True) as bar:
 
@@ -1164,14 +1177,16 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
         section("profile", lambda: profile_section(plan, bar))
         section("scaling", lambda: scaling_section(plan, bar))
         section("memory", counted(lambda: memory_section(plan)))
+        section("scaleout", lambda: scaleout_section(plan, bar))
     res["resumed_sections"] = sorted(done)
     res["flops"] = {
         str(N): flop_count(N)
         for N in sorted({r["N"] for r in res["throughput"]} | set(plan["scale_N"]))
     }
+    res["summary"] = summary(res)
     res["total_s"] = time.perf_counter() - t_start
     res["loadavg_end"] = list(os.getloadavg())
-    md = render_markdown(res)
+    md = render_markdown(res) + render_scaleout(res)
     atomic_write(out / "bench.json", json.dumps(res, indent=2, default=float))
     atomic_write(out / "bench.md", md)
     atomic_write(

@@ -191,27 +191,118 @@ def measure(
     }
 
 
+_KINDS = {  # letter -> (processes: 1 or P, pinned, distributed, label)
+    "u": (False, False, False, "1 process, unpinned"),
+    "p": (False, True, False, "1 process, pinned"),
+    "P": (True, True, False, "P processes, pinned"),
+    "D": (True, True, True, "P processes, pinned, jax.distributed"),
+}
+
+
+def _n_kinds(kinds: str) -> int:
+    """Configurations measured for a case's ``kinds`` on this machine (P = 1: no "P", "D")."""
+    from experiments.execution import cpu_count
+
+    return sum(1 for k in kinds if not (_KINDS[k][0] and cpu_count() < 2))
+
+
 def scaleout_section(plan: dict, bar=None) -> list[dict]:
-    """The rows of ``npgmv bench``'s scale-out table: for each ``(N, dtype, batch)`` of
-    ``plan["scaleout_cases"]``, one unpinned process, one pinned, and ``P = cpu_count`` pinned
-    processes, independent and (``plan["scaleout_distributed"]``) through ``jax.distributed``."""
+    """The rows of ``npgmv bench``'s scale-out table: for each ``(N, dtype, batch, kinds)`` of
+    ``plan["scaleout_cases"]`` the configurations named by ``kinds`` (letters of ``_KINDS``:
+    ``u`` one unpinned process, ``p`` one pinned, ``P`` one pinned process per core with
+    ``batch / P`` samples each, ``D`` the same joined by ``jax.distributed``)."""
     from experiments.execution import cpu_count
 
     P = cpu_count()
     rows = []
-    for N, dtype, batch in plan["scaleout_cases"]:
-        kinds = [(1, False, False), (1, True, False)]
-        if P > 1:
-            kinds.append((P, True, False))
-            if plan.get("scaleout_distributed"):
-                kinds.append((P, True, True))
-        for procs, pinned, dist in kinds:
-            rows.append(
-                measure(N, dtype, batch, plan["scaleout_steps"], procs, pinned, dist)
-            )
+    for N, dtype, batch, kinds in plan["scaleout_cases"]:
+        for k in kinds:
+            many, pinned, dist, label = _KINDS[k]
+            if many and P < 2:
+                continue
+            r = measure(N, dtype, batch, plan["scaleout_steps"], P if many else 1, pinned, dist)
+            r["label"] = label
+            rows.append(r)
             if bar is not None:
                 bar.update(1)
     return rows
+
+
+def summary(res: dict) -> dict:
+    """``bench.json``'s ``summary``: the best N = 10 float64 throughput of any section, the faster
+    NumPy implementation of the comparison, their ratio and the fraction of peak."""
+    cands = [
+        (r["sps"], f"throughput batch {r['batch']}")
+        for r in res.get("throughput", [])
+        if r["N"] == 10 and r["dtype"] == "float64"
+    ] + [
+        (r["sps"], f"scale-out {r.get('label', '')} batch {r['batch']}")
+        for r in res.get("scaleout", [])
+        if r["N"] == 10 and r["dtype"] == "float64"
+    ]
+    best, where = max(cands) if cands else (None, None)
+    np_best = max(
+        (
+            max(r["numpy_sps"], r.get("numpy_expm_lu_sps", 0.0))
+            for r in res.get("compare", [])
+            if r.get("N", 10) == 10 and "numpy_sps" in r
+        ),
+        default=None,
+    )
+    out = {
+        "best_sps_n10_float64": best,
+        "best_sps_n10_float64_from": where,
+        "numpy_best_sps": np_best,
+        "ratio_vs_numpy": best / np_best if best and np_best else None,
+    }
+    fl = res.get("flops", {}).get("10")
+    peak = res.get("peak", {}).get("float64", {}).get("gflops")
+    if best and fl and peak:
+        out["fraction_of_peak_float64"] = fl["total"] * best / 1e9 / peak
+    return out
+
+
+def render_scaleout(res: dict) -> str:
+    """Markdown: the scale-out table and the summary (appended to ``bench.md``)."""
+    rows = res.get("scaleout", [])
+    md = ["", "## Scale-out: pinned processes (fresh processes, timed at once)", ""]
+    if rows:
+        md += [
+            "| N | dtype | batch | configuration | processes | sample-steps/s | vs 1 unpinned "
+            "| fraction of peak | compile s | start s |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        base = {}
+        for r in rows:
+            if not r["pinned"] and r["processes"] == 1:
+                base[(r["N"], r["dtype"], r["batch"])] = r["sps"]
+        for r in rows:
+            b = base.get((r["N"], r["dtype"], r["batch"]))
+            fl = res.get("flops", {}).get(str(r["N"]))
+            pk = res.get("peak", {}).get(r["dtype"], {}).get("gflops")
+            frac = f"{fl['total'] * r['sps'] / 1e9 / pk:.1%}" if fl and pk else "-"
+            ratio = f"{r['sps'] / b:.2f}x" if b else "-"
+            md.append(
+                f"| {r['N']} | {r['dtype']} | {r['batch']} | {r.get('label', '')} | "
+                f"{r['processes']} | {r['sps']:,.0f} | "
+                f"{ratio} | {frac} | "
+                f"{r['compile_s']:.1f} | {r['startup_s']:.1f} |"
+            )
+    sm = res.get("summary", {})
+    if sm.get("best_sps_n10_float64"):
+        md += [
+            "",
+            f"Best N = 10 float64: {sm['best_sps_n10_float64']:,.0f} sample-steps/s "
+            f"({sm['best_sps_n10_float64_from']}); NumPy (faster of two): "
+            + (f"{sm['numpy_best_sps']:,.0f}" if sm.get("numpy_best_sps") else "-")
+            + (f"; ratio {sm['ratio_vs_numpy']:.0f}x" if sm.get("ratio_vs_numpy") else "")
+            + (
+                f"; {sm['fraction_of_peak_float64']:.1%} of the float64 peak"
+                if sm.get("fraction_of_peak_float64")
+                else ""
+            ),
+        ]
+    return "\n".join(md) + "\n"
 
 
 if __name__ == "__main__":

@@ -497,9 +497,7 @@ def _cmd_run(args) -> int:
         print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
         extra = {"resume": True} if args.resume else {}
         rc = _rc(
-            run_study(
-                scale.config, out, samples=config.scenario.samples, seed=config.seed, **extra
-            )
+            run_study(scale.config, out, samples=config.scenario.samples, seed=config.seed, **extra)
         )
         ok = True
         return rc

@@ -5,8 +5,12 @@ beside the command's own (process 0) and join them with ``jax.distributed`` on l
 (coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo`` collectives): the
 same code path as a multi-host run (``execution.distributed``), so a cluster is a launch option.
 Every process builds the same study from the same resolved config and seed and draws the same
-samples (the same keys per sample); each batched rollout is sharded over the processes' devices
-(:mod:`npgmv_jax.sharding`), every process receives the gathered results, and only process 0
+samples (the same keys per sample). ``npgmv run`` gives each process whole Monte-Carlo chunks
+(the r-th of every P missing ones, computed with the single process's batch shape, so results
+are bit-equal to a one-process run) and all-gathers the finished chunks; ``npgmv sweep`` shards
+each batch's samples over the processes' devices (:func:`npgmv_jax.sharding.sharded_grid`; the
+per-device batch is smaller than one process's, so results agree to rounding, ~1e-10
+relative, not bit for bit). Every process receives the gathered results; only process 0
 writes the report. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
 starts its thread pools), because XLA:CPU splits this project's small kernels over all cores
 and loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned
@@ -89,7 +93,7 @@ def distributed_execution(config, coordinator: str, num_processes: int, process_
     from experiments.config.schema import DistributedConfig, ExecutionConfig
 
     exe = ExecutionConfig(
-        shard=True,
+        shard=config.kind != "run",  # run: whole chunks per process (experiments/run.py)
         distributed=DistributedConfig(
             coordinator=coordinator, num_processes=num_processes, process_id=process_id
         ),

@@ -16,8 +16,9 @@ interrupted run resumes (``resume=True``) from the chunks already done, and a re
 config recomputes instead of mixing results.
 
 Several processes (``execution.processes``, launched by ``npgmv run``; see
-:mod:`experiments.launch`) run this same function: each chunk's batch is sharded over their
-devices and gathered to all; every process reads the same chunk files when resuming (a chunk's
+:mod:`experiments.launch`) run this same function: each computes whole chunks (process r the
+r-th of every P missing ones, with the single process's batch shape, hence bit-equal results)
+and the chunks are all-gathered; every process reads the same chunk files when resuming (a chunk's
 fingerprint leaves ``execution`` out, so the process count may change between runs); only process
 0 writes chunks and the report.
 
@@ -197,26 +198,47 @@ def _mc_stats(study, name, b, limited, thetas, keys, scn, exe, chunks, fp, bar, 
     axes = jax.tree_util.tree_map(lambda _: None, base)._replace(
         theta=jax.tree_util.tree_map(lambda _: 0, base.theta)
     )
+    # several processes without sharding (a local launch, experiments/launch.py): each process
+    # runs whole chunks on its own device, with the single process's batch shape (so the same
+    # compiled program and bit-equal results), and the finished chunks are all-gathered
+    P = jax.process_count() if not exe["shard"] else 1
     f = batched_rollout(loop.rollout, (axes, None, None, 0), exe["shard"])
     S, C = keys.shape[0], scn.mc_chunk
-    parts = []
     ref = jnp.asarray(study.reference)
-    for i, s0 in enumerate(range(0, S, C)):
-        got = chunks.load(name, i, fp)
+    starts = list(range(0, S, C))
+    parts: list = [None] * len(starts)
+    for i in range(len(starts)):  # decided by every process from the same files, up front
+        parts[i] = chunks.load(name, i, fp)
+        if parts[i] is not None:
+            bar.update(1)
+            if timer is not None:
+                timer.done(name, 0.0, computed=False)
+    todo = [i for i, p in enumerate(parts) if p is None]
+    rank = jax.process_index() if P > 1 else 0
+    for g in range(0, len(todo), P):
+        group = todo[g : g + P]
         t_chunk = time.perf_counter()
-        if got is None:
-            idx = np.arange(s0, s0 + C) % S  # pad the last chunk (one compiled shape)
-            sim_c = base._replace(theta=jax.tree_util.tree_map(lambda a, ix=idx: a[ix], thetas))
-            met = f(sim_c, b.params, ref, keys[idx]).metrics
-            n_real = min(C, S - s0)
-            got = {k: v[:n_real] for k, v in sample_stats(met, plant).items()}
-            chunks.save(name, i, fp, got)
-            if timer is not None:  # the measured time left (experiments.execution.ChunkTimer)
-                timer.done(name, time.perf_counter() - t_chunk)
-        elif timer is not None:
-            timer.done(name, 0.0, computed=False)
-        parts.append(got)
-        bar.update(1)
+        mine = group[rank] if rank < len(group) else group[0]  # spare processes repeat one
+        idx = np.arange(starts[mine], starts[mine] + C) % S  # pad the last chunk (one shape)
+        sim_c = base._replace(theta=jax.tree_util.tree_map(lambda a, ix=idx: a[ix], thetas))
+        met = f(sim_c, b.params, ref, keys[idx]).metrics
+        stats = sample_stats(met, plant)
+        if P > 1:
+            from jax.experimental import multihost_utils
+
+            every = multihost_utils.process_allgather(stats, tiled=False)
+            per = [{k: np.asarray(v[r]) for k, v in every.items()} for r in range(len(group))]
+        else:
+            per = [stats]
+        for i, st in zip(group, per, strict=True):
+            n_real = min(C, S - starts[i])
+            parts[i] = {k: v[:n_real] for k, v in st.items()}
+            chunks.save(name, i, fp, parts[i])
+            bar.update(1)
+        if timer is not None:  # the measured time left (experiments.execution.ChunkTimer)
+            dt = (time.perf_counter() - t_chunk) / len(group)
+            for _ in group:
+                timer.done(name, dt)
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 

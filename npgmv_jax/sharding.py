@@ -266,8 +266,9 @@ def sharded_grid(fn: Callable, mesh: Mesh | None = None, axis_name: str = SAMPLE
     cache: dict = {}
 
     def g(batch, *per_sample):
-        S = _batch_size(tuple(jax.tree_util.tree_map(lambda _: 0, a) for a in per_sample),
-                        per_sample)
+        S = _batch_size(
+            tuple(jax.tree_util.tree_map(lambda _: 0, a) for a in per_sample), per_sample
+        )
         n_pad = padded_size(S, mesh.devices.size)
         placed_b = jax.tree_util.tree_map(lambda x: _place(np.asarray(x), replicated), batch)
         placed_s = tuple(
