@@ -233,8 +233,8 @@ def estimate_run(config, samples: int | None = None) -> dict[str, Any]:
 
     scn = config.scenario
     S = scn.samples if samples is None else int(samples)
-    variants = list(config.variants) or [None]
-    plant = plant_of(next(iter(variant_configs(config).values())))
+    variants = list(variant_configs(config).values())
+    plant = plant_of(variants[0])
     p, m = len(plant.outputs), len(plant.inputs)
     params = numeric_params(dict(config.plant.params))
     n_par, n_theta = len(params), _theta_size(plant, params)
