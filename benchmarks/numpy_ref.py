@@ -4,7 +4,7 @@ Written the way a careful user would write it without JAX: every per-sample comp
 vectorised with NumPy/SciPy (matrix products, ``scipy.linalg.expm``, LAPACK solves), while the
 loops over time and over Monte-Carlo samples are plain Python. Nothing here imports the engine
 (``npgmv_jax``): the arm dynamics, the ZOH model, the augmented system, the reduced Kalman filter,
-the prediction and the special-form NPGMV solve are restated from the spec (§1-§6, §11).
+the prediction and the special-form NPGMV solve are restated from docs/algorithm.md (§2-§6, §12).
 
 The case covered is the benchmark's: ``beta = 1`` (incremental), ``W1 = I``, a static error
 weighting ``Pc = Ep`` (no filter state), a constant control weighting ``Fc = F0``, move weights
@@ -79,7 +79,7 @@ def limit_blas_threads(n: int = 1) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Arm dynamics (spec §11)
+# Arm dynamics (docs/algorithm.md §12)
 # ---------------------------------------------------------------------------------------------
 
 

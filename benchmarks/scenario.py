@@ -1,4 +1,4 @@
-"""The benchmark scenario: the robot-arm NPGMV closed loop (spec §11), built once for every backend.
+"""The benchmark scenario: the robot-arm NPGMV closed loop (docs/algorithm.md §12), built once for every backend.
 
 One :class:`Scenario` (static options) gives the JAX pieces (controller, loop, params) and the
 plain NumPy description consumed by :mod:`benchmarks.numpy_ref`, so the three implementations timed

@@ -1,4 +1,4 @@
-"""Limits on the NPGMV moves as QP rows, and the constrained NPGMV step (spec §7).
+"""Limits on the NPGMV moves as QP rows, and the constrained NPGMV step (docs/algorithm.md §7).
 
 The move vector ``V`` (nV = nv m, sample-major: ``V = [v_0; v_1; ...]``, each ``v_j`` (m,)) gives
 the full-horizon controller output sequence through the connection matrix, ``T_u V`` ((N+1) m):
@@ -15,7 +15,7 @@ predicted controlled outputs ``y(t+k+i|t) = y_free[i] + (Gy ΔU0)[i]``, i = 0..N
 ``lo_i - eps_i <= G_i V <= hi_i + eps_i``, penalised by ``slack_l2 ||eps||^2 + slack_l1 sum(eps)``,
 so infeasible output limits never fail the step.
 
-``solve_constrained`` minimises ``||M V + b||^2`` (the NPGMV signal of the special form, spec §6:
+``solve_constrained`` minimises ``||M V + b||^2`` (the NPGMV signal of the special form, docs/algorithm.md §6.2:
 ``M = T_u'(Y_P'Y_P + Toeplitz_F) T_u + Lambda^2``, ``b = T_u'(Y_P' Dt + f_free)``) subject to the
 rows. Its unconstrained minimiser is the special-form solution ``V = -M^-1 b``; when that is
 feasible it is returned exactly (no QP round-off), so with no active limit the constrained and
@@ -289,7 +289,7 @@ def constraint_rows(
     blocks: Sequence[str] = HARD_BLOCKS,
     dedupe: bool = True,
 ) -> tuple[Rows, SoftRows | None]:
-    """QP rows in the move vector ``V`` from the limits (spec §7).
+    """QP rows in the move vector ``V`` from the limits (docs/algorithm.md §7).
 
     Args:
       limits: ``Limits`` (from ``make_limits``); array leaves may be traced.
@@ -549,7 +549,7 @@ def solve_constrained(
       warm: optional ``(V_warm (nV,), y_warm (mc + 3 ms,) or None)``, e.g. the previous step's
         shifted moves and ``info.qp_y``; the slacks are warm-started at their optimum given V_warm.
       soft: optional ``SoftRows`` (output limits; each gets a slack).
-      objective: static; ``"signal"`` minimises ``||M V + b||^2`` (spec §7); ``"cost"`` minimises
+      objective: static; ``"signal"`` minimises ``||M V + b||^2`` (docs/algorithm.md §7); ``"cost"`` minimises
         ``1/2 V'MV + b'V`` for a symmetric positive definite ``M`` (the GPC cost itself, whose
         constrained minimiser differs from the signal's when limits are active).
       iters, tol: QP iteration budget and tolerance (``solve_qp``).

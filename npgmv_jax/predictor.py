@@ -1,4 +1,4 @@
-"""Prediction (spec §2, paper §3, eqs (22)-(45)).
+"""Prediction (docs/algorithm.md §3, paper §3, eqs (22)-(45)).
 
 - :func:`predict_k_steps`: ``xhat(t+k|t)`` from ``xhat(t|t)`` and the buffer of the ``k`` past
   augmented inputs ``Δu0(t-k) .. Δu0(t-1)`` (eqs (44),(45)); always along its own trajectory.

@@ -1,4 +1,4 @@
-"""Dense convex QP solver for the constrained NPGMV step (spec §7).
+"""Dense convex QP solver for the constrained NPGMV step (docs/algorithm.md §7).
 
 Problem, for one sample (batch with ``jax.vmap``)::
 
