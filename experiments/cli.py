@@ -62,12 +62,11 @@ import shlex
 import shutil
 import signal
 import sys
-import tempfile
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from experiments.outdir import PROG, CLIError, out_dir, result_markers, why, write_config
 from experiments.signals import Interrupted, SignalGuard, flush_std
 
 if TYPE_CHECKING:
@@ -76,22 +75,8 @@ if TYPE_CHECKING:
 # Nothing heavy is imported at module level, so that `python -m experiments.cli` installs its
 # signal handlers (in main) before pydantic, NumPy and JAX are imported (several seconds here).
 
-PROG = "npgmv"
 
 __all__ = ["CLIError", "Interrupted", "build_parser", "main"]
-
-_MARKERS = {"bench": ("bench_partial.json", "bench.json")}
-_DEFAULT_MARKERS = ("config.yaml",)
-
-
-class CLIError(Exception):
-    """An error reported as ``npgmv: error: <lines>`` with exit status ``code`` (no traceback)."""
-
-    def __init__(self, lines: str | Sequence[str], code: int = 2):
-        self.lines = [lines] if isinstance(lines, str) else list(lines)
-        self.code = code
-        super().__init__("\n".join(self.lines))
-
 
 # ---------------------------------------------------------------------------------------------
 # Helpers
@@ -155,174 +140,6 @@ def _load(path: str, kind: str, overrides: dict[str, Any]) -> StudyConfig:
     return config
 
 
-def _diff(a: Any, b: Any, loc: tuple = ()) -> list[str]:
-    """Dotted paths where two plain data trees differ."""
-    from experiments.config import format_path
-
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in list(dict.fromkeys([*a, *b])):
-            if k not in a or k not in b:
-                out.append(format_path(loc + (k,)))
-            else:
-                out.extend(_diff(a[k], b[k], loc + (k,)))
-        return out
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        return [
-            p for i, (x, y) in enumerate(zip(a, b, strict=True)) for p in _diff(x, y, loc + (i,))
-        ]
-    return [] if a == b else [format_path(loc) or "<top>"]
-
-
-def _why(e: OSError) -> str:
-    return e.strerror or str(e)
-
-
-# ---------------------------------------------------------------------------------------------
-# Output folders
-
-
-def _check_resume(path: Path, config: StudyConfig | None, command: str) -> None:
-    """``--resume`` into ``path``: something to continue, with the same configuration."""
-    from experiments.config import ConfigError, load_yaml, resolve
-    from experiments.io import to_jsonable
-
-    markers = _MARKERS.get(command, _DEFAULT_MARKERS)
-    if not any((path / m).is_file() for m in markers):
-        raise CLIError(f"--resume: nothing to continue in {path} (no {markers[0]})")
-    if config is None:
-        return
-    saved = path / "config.yaml"
-    try:
-        old, _ = load_yaml(saved.read_text(encoding="utf-8"), saved)
-    except (OSError, UnicodeDecodeError, ConfigError) as e:
-        raise CLIError(f"--resume: cannot read {saved}: {e}") from None
-    # `execution` (processes, devices, hosts) never changes results: a run may resume with
-    # another process count
-    diff = [
-        d
-        for d in _diff(to_jsonable(old, "string"), to_jsonable(resolve(config), "string"))
-        if d != "execution" and not d.startswith("execution.")
-    ]
-    if diff:
-        shown = ", ".join(diff[:10]) + (f" (and {len(diff) - 10} more)" if len(diff) > 10 else "")
-        raise CLIError(
-            f"--resume: the config differs from {saved} at: {shown} (continue with the same "
-            "config and options, or use --force to start over)"
-        )
-
-
-def _is_within(inner: Path, outer: Path) -> bool:
-    try:
-        inner.relative_to(outer)
-        return True
-    except ValueError:
-        return False
-
-
-def _clear(path: Path, command: str, config_file: str | None) -> None:
-    """``--force``: delete the previous results in ``path`` (an ``npgmv`` folder only)."""
-    if path.is_symlink():
-        raise CLIError(f"--force: {path} is a symbolic link; not clearing it")
-    real = path.resolve()
-    cwd = Path.cwd().resolve()
-    if real == Path(real.anchor) or real == Path.home().resolve() or _is_within(cwd, real):
-        raise CLIError(
-            f"--force: refusing to clear {path} (the current folder, one above it, or the home "
-            "folder)"
-        )
-    if config_file is not None and _is_within(Path(config_file).resolve(), real):
-        raise CLIError(
-            f"--force: {path} holds the config file {config_file} being run; not clearing it "
-            "(copy the config elsewhere first)"
-        )
-    markers = _MARKERS.get(command, _DEFAULT_MARKERS)
-    if not any((path / m).is_file() for m in markers):
-        raise CLIError(
-            f"--force: {path} does not look like an {PROG} {command} result (no {markers[0]}); "
-            "not clearing it: delete it yourself or choose another folder"
-        )
-    # Move it aside first (atomic), so that an interruption never leaves a half-cleared folder
-    # that could be mistaken for results; then delete the moved copy.
-    aside = real.with_name(f".{real.name}.cleared-{os.getpid()}-{time.time_ns()}")
-    try:
-        real.rename(aside)
-    except OSError as e:
-        raise CLIError(f"--force: cannot clear {path}: {_why(e)}") from None
-    shutil.rmtree(aside, ignore_errors=True)
-    if aside.exists():
-        print(f"{PROG}: warning: could not delete all of {aside}", file=sys.stderr)
-
-
-def _writable(path: Path, label: str) -> None:
-    """Create ``path`` (and parents) and prove a file can be written there."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path, prefix=".npgmv-write-test-")
-        try:
-            os.write(fd, b"ok")
-        finally:
-            os.close(fd)
-            os.unlink(probe)
-    except OSError as e:
-        raise CLIError(f"{label} {path}: cannot write there ({_why(e)})") from None
-
-
-def _out_dir(
-    out: str | None,
-    config: StudyConfig | None,
-    *,
-    command: str,
-    resume: bool = False,
-    force: bool = False,
-    config_file: str | None = None,
-    name: str = "run",
-) -> Path:
-    """The output folder, created, checked writable, and empty unless resumed (see module doc)."""
-    from experiments.io import make_run_dir
-
-    if resume and force:
-        raise CLIError("--resume and --force exclude each other")
-    if out is None:
-        if resume:
-            raise CLIError("--resume needs --out DIR, the folder of the run to continue")
-        try:
-            path = make_run_dir("runs", name)
-        except OSError as e:
-            raise CLIError(f"cannot create a run folder under runs/: {_why(e)}") from None
-        _writable(path, "run folder")
-        return path
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise CLIError(f"--out {out}: exists and is not a folder")
-    try:
-        entries = sorted(p.name for p in path.iterdir()) if path.is_dir() else []
-    except OSError as e:
-        raise CLIError(f"--out {out}: cannot read the folder ({_why(e)})") from None
-    if resume:
-        _check_resume(path, config, command)
-    elif entries and force:
-        _clear(path, command, config_file)
-    elif entries:
-        shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
-        raise CLIError(
-            f"--out {out} is not empty ({shown}): pass --resume to continue the run there, "
-            "--force to delete it and start over, or choose another folder"
-        )
-    _writable(path, "--out")
-    return path
-
-
-def _write_config(out: Path, config: StudyConfig) -> None:
-    from experiments.config import resolve
-    from experiments.io import write_yaml
-
-    try:
-        write_yaml(out / "config.yaml", resolve(config))
-    except OSError as e:
-        raise CLIError(f"cannot write {out / 'config.yaml'}: {_why(e)}") from None
-
-
 def _precision(config: StudyConfig) -> None:
     from experiments.execution import start, use_precision
 
@@ -336,85 +153,6 @@ def _processes_override(text: str | None) -> dict[str, Any]:
         return {}
     t = text.strip()
     return {"execution.processes": int(t) if t.lstrip("-").isdigit() else t}
-
-
-class _ScaleOut:
-    """The local processes of a command (:mod:`experiments.launch`): pins this process, starts
-    the workers and gives the config of process 0; ``close(ok)`` ends them."""
-
-    def __init__(self, command: str, config: StudyConfig, out: Path, resume: bool, work: int):
-        from experiments import launch
-
-        exe = config.execution
-        P = launch.resolve_processes(exe, work)
-        if P > 1 and _jax_started():
-            if exe.processes != "auto":
-                raise CLIError(
-                    f"execution.processes: expected 1 when JAX already runs in this process "
-                    f"(workers join through jax.distributed before JAX starts), got {P}"
-                )
-            P = 1
-        self.config, self.workers, self.P = config, None, P
-        self.affinity = None
-        want_pin = (P > 1) if exe.pin == "auto" else bool(exe.pin)
-        if want_pin and not _jax_started():
-            try:
-                self.affinity = os.sched_getaffinity(0)
-            except (AttributeError, OSError):
-                self.affinity = None
-            launch.pin(0)
-        if P > 1:
-            self.workers = launch.Workers(command, config, out, P, resume)
-            self.config = launch.distributed_execution(config, self.workers.coordinator, P, 0)
-            print(
-                f"{PROG}: {P} processes, each pinned to its own core (execution.processes)",
-                file=sys.stderr,
-            )
-
-    def close(self, ok: bool) -> None:
-        if self.workers is not None:
-            if ok:
-                import jax
-
-                jax.distributed.shutdown()
-                self.workers.finish()
-            else:
-                self.workers.stop()
-            self.workers = None
-        if self.affinity is not None:
-            try:
-                os.sched_setaffinity(0, self.affinity)
-            except OSError:
-                pass
-            self.affinity = None
-
-
-def _jax_started() -> bool:
-    if "jax" not in sys.modules:
-        return False
-    from jax._src import xla_bridge
-
-    return xla_bridge.backends_are_initialized()
-
-
-def _run_work(config) -> int:
-    """Monte-Carlo sample-steps of ``npgmv run`` (samples x controller runs x steps; 0 without
-    Monte-Carlo), counted without JAX (which must not start before the processes are set)."""
-    scn = config.scenario
-    if scn.samples <= 1:
-        return 0
-    jobs = (len(config.controllers) + len(scn.actuator.limited_copies)) * max(
-        1, len(config.variants)
-    )
-    return scn.samples * jobs * scn.steps
-
-
-def _sweep_work(config) -> int:
-    """Monte-Carlo sample-steps of a sweep (points x controllers x samples x steps)."""
-    from experiments.sweep import evaluated_controllers, grid_points
-
-    S = config.scenario.samples
-    return len(grid_points(config)) * len(evaluated_controllers(config)) * S * config.scenario.steps
 
 
 def _rc(value: Any) -> int:
@@ -478,7 +216,7 @@ def _cmd_run(args) -> int:
     config = _load(args.config, "run", overrides)
     run_study = _entry("experiments.run", "run_study", "run")
     existed = args.out is not None and Path(args.out).exists()
-    out = _out_dir(
+    out = out_dir(
         args.out,
         config,
         command="run",
@@ -488,12 +226,14 @@ def _cmd_run(args) -> int:
         name=config.name,
     )
     _started("run", out)
-    scale = _ScaleOut("run", config, out, args.resume, _run_work(config))
+    from experiments import launch
+
+    scale = launch.ScaleOut("run", config, out, args.resume, launch.run_work(config))
     ok = False
     try:
         _precision(scale.config)
         _check_size(config, out, created=not existed and not args.resume)
-        _write_config(out, config)
+        write_config(out, config)
         print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
         extra = {"resume": True} if args.resume else {}
         rc = _rc(
@@ -509,7 +249,7 @@ def _cmd_study(args, command: str, module: str, attr: str) -> int:
     overrides = _processes_override(getattr(args, "processes", None))
     config = _load(args.config, command, {**overrides, **_parse_sets(args.set)})
     fn = _entry(module, attr, command)
-    out = _out_dir(
+    out = out_dir(
         args.out,
         config,
         command=command,
@@ -521,14 +261,16 @@ def _cmd_study(args, command: str, module: str, attr: str) -> int:
     _started(command, out)
     if command != "sweep":  # npgmv tune runs in one process (execution.processes is not used)
         _precision(config)
-        _write_config(out, config)
+        write_config(out, config)
         print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
         return _rc(fn(config, out, args.resume))
-    scale = _ScaleOut(command, config, out, args.resume, _sweep_work(config))
+    from experiments import launch
+
+    scale = launch.ScaleOut(command, config, out, args.resume, launch.sweep_work(config))
     ok = False
     try:
         _precision(scale.config)
-        _write_config(out, config)
+        write_config(out, config)
         print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
         rc = _rc(fn(scale.config, out, args.resume))
         ok = True
@@ -547,7 +289,7 @@ def _cmd_sweep(args) -> int:
 
 def _cmd_bench(args) -> int:
     bench = _entry("benchmarks.run", "main", "bench")
-    out = _out_dir(
+    out = out_dir(
         args.out, None, command="bench", resume=args.resume, force=args.force, name="bench"
     )
     _started("bench", out)
@@ -580,7 +322,9 @@ def _cmd_plants(args) -> int:
             default = "required" if info.is_required() else f"default {info.default!r}"
             desc = f" - {info.description}" if info.description else ""
             print(f"    {field} ({default}){desc}")
-    print("\nany other plant: plant: {kind: python, factory: 'module:function' | 'file.py:function'}")
+    print(
+        "\nany other plant: plant: {kind: python, factory: 'module:function' | 'file.py:function'}"
+    )
     return 0
 
 
@@ -607,6 +351,27 @@ def _cmd_api(args) -> int:
     return _write_or_print(api_markdown(), args.out)
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose epilog may be computed when help is printed (``epilog_fn``), so
+    that ``npgmv run --help`` lists the registered plants without importing them otherwise."""
+
+    epilog_fn = None
+
+    def format_help(self) -> str:
+        if self.epilog_fn is not None:
+            self.epilog = self.epilog_fn()
+        return super().format_help()
+
+
+def _plants_epilog() -> str:
+    from npgmv_jax.plants import plant_names
+
+    return (
+        f"plants (plant.kind): {', '.join(plant_names())}, or python (your own factory); "
+        "`npgmv plants` lists their parameters"
+    )
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -619,11 +384,11 @@ def _version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``npgmv`` (subcommands run, tune, sweep, bench, check, plants,
     schema, api)."""
-    parser = argparse.ArgumentParser(
-        prog=PROG, description="NPGMV predictive control studies (JAX)."
-    )
+    parser = _Parser(prog=PROG, description="NPGMV predictive control studies (JAX).")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
 
     def out_options(p, default: str):
         p.add_argument("--out", metavar="DIR", help=f"output folder (default: {default})")
@@ -654,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     p = sub.add_parser("run", help="simulate the controllers on the scenario (Table 1, Figs 6-7)")
+    p.epilog_fn = _plants_epilog
     common(p)
     p.add_argument(
         "--samples", type=int, metavar="S", help="Monte-Carlo samples (scenario.samples)"
@@ -739,7 +505,7 @@ def _interrupted(signum: int, argv: Sequence[str]) -> list[str]:
         )
     except OSError:
         kept = 0
-    markers = _MARKERS.get(_RUN.command or "", _DEFAULT_MARKERS)
+    markers = result_markers(_RUN.command)
     if not any((_RUN.out / m).is_file() for m in markers):
         return [
             f"interrupted ({name}) before any result was written to {_RUN.out}",
@@ -777,7 +543,7 @@ def _dispatch(args) -> tuple[int | None, int]:
     except OSError as e:
         if e.filename is None:
             raise
-        _report([f"{e.filename}: {_why(e)}"])
+        _report([f"{e.filename}: {why(e)}"])
         return None, 1
 
 

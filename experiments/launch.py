@@ -44,7 +44,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from experiments.outdir import PROG, CLIError
+
+if TYPE_CHECKING:
+    from experiments.config import StudyConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,7 +58,17 @@ ROOT = Path(__file__).resolve().parents[1]
 # (~3-10 s: JAX import, distributed start, its own compiles) would eat the gain.
 AUTO_MIN_SAMPLE_STEPS = 500_000
 
-__all__ = ["AUTO_MIN_SAMPLE_STEPS", "Workers", "cores", "pin", "resolve_processes"]
+__all__ = [
+    "AUTO_MIN_SAMPLE_STEPS",
+    "ScaleOut",
+    "Workers",
+    "cores",
+    "jax_started",
+    "pin",
+    "resolve_processes",
+    "run_work",
+    "sweep_work",
+]
 
 
 def cores() -> list[int]:
@@ -229,3 +244,84 @@ def _worker(spec: dict[str, Any]) -> int:
 
 if __name__ == "__main__":
     sys.exit(_worker(json.loads(sys.argv[1])))
+
+
+# ---------------------------------------------------------------------------------------------
+# The CLI's side: how many processes a command gets, and their lifetime
+
+
+class ScaleOut:
+    """The local processes of a command (:mod:`experiments.launch`): pins this process, starts
+    the workers and gives the config of process 0; ``close(ok)`` ends them."""
+
+    def __init__(self, command: str, config: StudyConfig, out: Path, resume: bool, work: int):
+        exe = config.execution
+        P = resolve_processes(exe, work)
+        if P > 1 and jax_started():
+            if exe.processes != "auto":
+                raise CLIError(
+                    f"execution.processes: expected 1 when JAX already runs in this process "
+                    f"(workers join through jax.distributed before JAX starts), got {P}"
+                )
+            P = 1
+        self.config, self.workers, self.P = config, None, P
+        self.affinity = None
+        want_pin = (P > 1) if exe.pin == "auto" else bool(exe.pin)
+        if want_pin and not jax_started():
+            try:
+                self.affinity = os.sched_getaffinity(0)
+            except (AttributeError, OSError):
+                self.affinity = None
+            pin(0)
+        if P > 1:
+            self.workers = Workers(command, config, out, P, resume)
+            self.config = distributed_execution(config, self.workers.coordinator, P, 0)
+            print(
+                f"{PROG}: {P} processes, each pinned to its own core (execution.processes)",
+                file=sys.stderr,
+            )
+
+    def close(self, ok: bool) -> None:
+        if self.workers is not None:
+            if ok:
+                import jax
+
+                jax.distributed.shutdown()
+                self.workers.finish()
+            else:
+                self.workers.stop()
+            self.workers = None
+        if self.affinity is not None:
+            try:
+                os.sched_setaffinity(0, self.affinity)
+            except OSError:
+                pass
+            self.affinity = None
+
+
+def jax_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import xla_bridge
+
+    return xla_bridge.backends_are_initialized()
+
+
+def run_work(config) -> int:
+    """Monte-Carlo sample-steps of ``npgmv run`` (samples x controller runs x steps; 0 without
+    Monte-Carlo), counted without JAX (which must not start before the processes are set)."""
+    scn = config.scenario
+    if scn.samples <= 1:
+        return 0
+    jobs = (len(config.controllers) + len(scn.actuator.limited_copies)) * max(
+        1, len(config.variants)
+    )
+    return scn.samples * jobs * scn.steps
+
+
+def sweep_work(config) -> int:
+    """Monte-Carlo sample-steps of a sweep (points x controllers x samples x steps)."""
+    from experiments.sweep import evaluated_controllers, grid_points
+
+    S = config.scenario.samples
+    return len(grid_points(config)) * len(evaluated_controllers(config)) * S * config.scenario.steps

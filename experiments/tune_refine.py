@@ -29,6 +29,7 @@ divergences, or when its spectral radius exceeds ``rho_max`` (and the last accep
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -162,10 +163,18 @@ def refined_weights(problem, index: int, params: Mapping[str, Any]) -> Weights:
     return Weights(*pad_weights(w, *problem.sizes))
 
 
+def _forward_loop(problem):
+    """The problem's closed loop for forward-mode derivatives: without the safe-gradient wrapping
+    (``ClosedLoop.safe_gradients``), which forward mode does not need (the freezing selects
+    discard the tangents of diverging steps) and which, under ``vmap(jacfwd(...))`` of the
+    custom-JVP wrapper, failed to lower in jax 0.10 (an MLIR verifier error)."""
+    return dataclasses.replace(problem.loop, safe_gradients=False)
+
+
 def _objective_of(problem, index: int):
     ocfg = problem.config.search.objective
     kind, opts, penalty = objective_spec(ocfg)
-    loop, sim, ref = problem.loop, problem.sim, jnp.asarray(problem.ref)
+    loop, sim, ref = _forward_loop(problem), problem.sim, jnp.asarray(problem.ref)
     merge = problem.merge
 
     def objective(params, samples):
@@ -225,7 +234,8 @@ def make_tail_loss(problem, index: int) -> tuple[Callable, dict]:
     samples given (:func:`tail_weights`), differentiable in forward mode."""
     ocfg = problem.config.search.objective
     kind, opts, penalty = objective_spec(ocfg)
-    loop, sim, ref, merge = problem.loop, problem.sim, jnp.asarray(problem.ref), problem.merge
+    loop, sim, ref = _forward_loop(problem), problem.sim, jnp.asarray(problem.ref)
+    merge = problem.merge
 
     def loss(params, data):
         theta, keys, w = data

@@ -37,6 +37,8 @@ def fake_sections(monkeypatch):
     monkeypatch.setattr(br, "profile_section", make("profile", []))
     monkeypatch.setattr(br, "scaling_section", make("scaling", {"vs_N": [], "vs_state": []}))
     monkeypatch.setattr(br, "memory_section", make("memory", {"peak_rss_mib": 1.0}))
+    monkeypatch.setattr(br, "scaleout_section", make("scaleout", []))
+    monkeypatch.setattr(br, "render_scaleout", lambda res: "")
     monkeypatch.setattr(br, "render_markdown", lambda res: "# bench\n")
     monkeypatch.setattr(br.bc, "render_markdown", lambda res, **k: "# constrained\n")
     monkeypatch.setattr(br, "plot_scaling", lambda res, path: None)
@@ -54,11 +56,11 @@ def test_interrupted_bench_resumes_from_finished_sections(fake_sections, tmp_pat
     calls.clear()
     state["fail"] = None
     res = br.main(tmp_path, quick=True, resume=True)
-    assert calls == ["throughput", "constrained", "profile", "scaling", "memory"]
+    assert calls == ["throughput", "constrained", "profile", "scaling", "memory", "scaleout"]
     assert res["resumed_sections"] == ["compare", "latency", "peak"]
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["peak"] == {"float64": {"gflops": 1.0}} and saved["memory"]["peak_rss_mib"] == 1.0
     # a different plan (full instead of quick) does not reuse the quick sections
     calls.clear()
     br.main(tmp_path, quick=False, resume=True)
-    assert calls[0] == "peak" and len(calls) == 8
+    assert calls[0] == "peak" and len(calls) == 9

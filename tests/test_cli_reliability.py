@@ -192,6 +192,8 @@ def test_tune_and_sweep_take_force(tmp_path, capsys, monkeypatch):
     for mod, attr in (("experiments.tune", "run_tune"), ("experiments.sweep", "run_sweep")):
         fake = types.ModuleType(mod)
         setattr(fake, attr, lambda config, out, resume: seen.append(resume))
+        fake.grid_points = lambda config: [{}]  # what launch.sweep_work reads of a sweep
+        fake.evaluated_controllers = lambda config: ["npgmv"]
         monkeypatch.setitem(sys.modules, mod, fake)
     for command, name in (("tune", "tune_robot_arm.yaml"), ("sweep", "sweep_robot_arm.yaml")):
         out = tmp_path / command

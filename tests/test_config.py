@@ -719,3 +719,12 @@ def test_cli_version_plants_schema(capsys):
         assert kind in out
     assert main(["schema"]) == 0
     assert capsys.readouterr().out == (ROOT / "docs" / "config.md").read_text()
+
+
+def test_run_help_lists_the_plants(capsys):
+    from experiments.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "two_link_arm" in out and "quadruple_tank" in out
