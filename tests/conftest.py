@@ -1,5 +1,23 @@
-"""Test configuration: float64 everywhere (numerical tests state their tolerances)."""
+"""Test configuration: float64 everywhere (numerical tests state their tolerances), and JAX's
+persistent compilation cache shared by the whole test run.
 
-import jax
+Many tests compile the same programs (the arm's controllers in several studies, a CLI run and its
+resume in subprocesses, one and two local processes): with the cache, a program compiled once is
+loaded by every later test and subprocess (measured: a 21 s arm study run compiles in 5 s on a hit).
+The cache lives in ``.pytest_cache/jax-compilation-cache`` (set ``NPGMV_TEST_JAX_CACHE=0`` to run
+without it); it changes no result: a hit loads the executable XLA built for the same program.
+Subprocesses inherit it through the ``JAX_COMPILATION_CACHE_DIR`` environment variable.
+"""
+
+import os
+from pathlib import Path
+
+if os.environ.get("NPGMV_TEST_JAX_CACHE", "1") != "0":
+    _cache = Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation-cache"
+    _cache.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_cache))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

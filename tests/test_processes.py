@@ -36,6 +36,8 @@ def _tiny_run(tmp_path: Path, samples: int = 3) -> Path:
     d["scenario"]["reference"]["waypoints"] = [[[0.0, 0.0], [0.1, 20.0]], [[0.0, 0.0], [0.2, -15]]]
     keep = ("npgmv",)
     d["controllers"] = {k: v for k, v in d["controllers"].items() if k in keep}
+    # a short horizon: the test is about processes, not the controller (compiles in seconds)
+    d["controllers"]["npgmv"].update(horizon=4, profile=None, scheduling="frozen")
     for f in ("apply_to", "limited_copies"):
         d["scenario"]["actuator"][f] = [x for x in d["scenario"]["actuator"][f] if x in keep]
     d["output"].update(figures=False)

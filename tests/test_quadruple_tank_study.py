@@ -22,7 +22,7 @@ def tank_report():
     d["scenario"]["actuator"]["apply_to"] = list(keep)
     d["scenario"]["duration"] = 600.0
     d["scenario"]["reference"]["waypoints"] = [[[0.0, 0.0], [50.0, 1.0]], [[0.0, 0.0]]]
-    d["output"] = {"figures": False, "trajectories": False, "stability": "full"}
+    d["output"] = {"figures": False, "trajectories": False}  # stability: n0 (the default)
     return run_study(validate_config(d), None, progress=False)
 
 
@@ -43,8 +43,7 @@ def test_n0_stability_condition_predicts_the_runs(tank_report):
     mv, w = st["mv_n0@P+"]["inverse_condition"], st["npgmv_n0@P+"]["inverse_condition"]
     assert not mv["stable"] and mv["radius"] > 1.05  # the sampled NMP zero is a closed-loop root
     assert w["stable"] and w["radius"] < 1.0
-    # the design-time roots are the frozen loop's own (the loop linearised at rest)
-    np.testing.assert_allclose(st["mv_n0@P+"]["frozen_spectral_radius"], mv["radius"], rtol=1e-6)
+    # (that these roots are the frozen loop's own, linearised at rest: tests/test_stability.py)
     f = rep["findings"]
     assert f["n0_stability_condition_predicts"]["held"]
     assert f["weighted_n0_stable_at_p_plus"]["held"]

@@ -18,8 +18,14 @@ from experiments.run import run_study
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _short_config(tmp_path, samples=1, duration=1.2, drop=()):
+def _short_config(tmp_path, samples=1, duration=1.2, drop=(), horizon=None):
+    """robot_arm_smooth.yaml, shortened; ``horizon``: the NPGMV controllers' N (no move
+    blocking) for tests about the plumbing, where N = 40 would only cost compile time."""
     d = yaml.safe_load((ROOT / "configs" / "robot_arm_smooth.yaml").read_text())
+    if horizon is not None:
+        for c in d["controllers"].values():
+            if c["type"] == "npgmv":
+                c.update(horizon=horizon, profile=None)
     d["scenario"]["duration"] = duration
     d["scenario"]["samples"] = samples
     d["scenario"]["mc_chunk"] = 2
@@ -63,7 +69,7 @@ def test_cli_run_end_to_end(tmp_path):
 def test_monte_carlo_samples_are_saved_and_differ(tmp_path):
     """Every Monte-Carlo sample's drawn parameters are saved beside its metrics; the samples are
     really different plants (their RMS errors differ) and stay inside the uncertainty ranges."""
-    _, d = _short_config(tmp_path, samples=3, drop=("npgmv_constrained",))
+    _, d = _short_config(tmp_path, samples=3, drop=("npgmv_constrained",), horizon=5)
     d["plant"]["uncertainty"] = {
         "m1": {"kind": "uniform_frac", "frac": 0.2},
         "d1": {"kind": "uniform", "low": 0.0, "high": 2.0},
@@ -89,7 +95,9 @@ def test_run_resumes_finished_chunks(tmp_path, monkeypatch):
     recomputes them when the config changed (fingerprints)."""
     import experiments.run as run_mod
 
-    _, d = _short_config(tmp_path, samples=4, duration=0.5, drop=("npgmv_constrained", "pd"))
+    _, d = _short_config(
+        tmp_path, samples=4, duration=0.5, drop=("npgmv_constrained", "pd"), horizon=5
+    )
     d["plant"]["uncertainty"] = {"m1": {"kind": "uniform_frac", "frac": 0.2}}
     d["output"]["figures"] = False
     cfg = validate_config(d, "run")
@@ -199,7 +207,9 @@ def test_cli_run_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     import subprocess
     import sys
 
-    _, d = _short_config(tmp_path, samples=5, duration=0.4, drop=("npgmv_constrained",))
+    _, d = _short_config(
+        tmp_path, samples=5, duration=0.4, drop=("npgmv_constrained",), horizon=5
+    )
     d["plant"]["uncertainty"] = {"m1": {"kind": "uniform_frac", "frac": 0.2}}
     d["scenario"]["mc_chunk"] = 8
     d["output"]["figures"] = False
