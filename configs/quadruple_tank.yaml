@@ -142,4 +142,4 @@ output:
   formats: [png]
   dpi: 120
   trajectories: true
-  stability: full        # also the frozen-loop spectral radius of the N > 0 controllers
+  stability: n0          # the N = 0 condition (90); full: also every frozen-loop spectral radius (+2 min)

@@ -12,7 +12,8 @@
 # one compiled rollout (the gains are traced). The scenario, plant and controllers are copied from
 # configs/robot_arm.yaml (a test checks they stay equal); only the PD is simulated (evaluate).
 #
-# Result (this machine, float64, seed 0): see the comment at the end of this file.
+# Result (this machine, float64, seed 0): the best point is kp = [100, 50], kd = [20, 10], the
+# PD of configs/robot_arm.yaml (the sweep's metrics.json / sweep.png hold every point's objective).
 
 kind: sweep
 name: sweep_pd_robot_arm
