@@ -26,11 +26,11 @@ from experiments.config import (
     TFWeight,
     TuneConfig,
     apply_overrides,
+    broadcast,
     format_path,
     load_config,
     load_yaml,
     parse_path,
-    broadcast,
     resolve,
     validate_config,
 )
@@ -692,7 +692,9 @@ def test_generated_schema_reference_is_up_to_date():
     from experiments.config.docs import schema_markdown
 
     text = schema_markdown()
-    assert (ROOT / "docs" / "config.md").read_text() == text, "run: npgmv schema --out docs/config.md"
+    assert (ROOT / "docs" / "config.md").read_text() == text, (
+        "run: npgmv schema --out docs/config.md"
+    )
     for field in ("`measurement_noise`", "`limited_copies`", "`relative_degree`", "`dpi`"):
         assert field in text
 

@@ -203,7 +203,7 @@ def test_python_factory_from_a_file(tmp_path, capsys):
 
         def make():
             return PlantSpec("user_tiny", TinyParams, _build, "a user plant")
-        """
+        """  # noqa: UP031
         % str(Path(__file__).parent),
     )
     cfg = _python_config(tmp_path, "userplant.py:make")
@@ -216,10 +216,22 @@ def test_python_factory_from_a_file(tmp_path, capsys):
 @pytest.mark.parametrize(
     "factory, body, message",
     [
-        ("no_such_module_xyz:make", None, "plant.factory: cannot import module 'no_such_module_xyz'"),
+        (
+            "no_such_module_xyz:make",
+            None,
+            "plant.factory: cannot import module 'no_such_module_xyz'",
+        ),
         ("userplant.py:nothing", "def make():\n    return 1\n", "has no function 'nothing'"),
-        ("userplant.py:make", "def make():\n    return 1\n", "must return an npgmv_jax.plants.PlantSpec, got int"),
-        ("userplant.py:make", "def make():\n    raise RuntimeError('boom')\n", "raised RuntimeError: boom"),
+        (
+            "userplant.py:make",
+            "def make():\n    return 1\n",
+            "must return an npgmv_jax.plants.PlantSpec, got int",
+        ),
+        (
+            "userplant.py:make",
+            "def make():\n    raise RuntimeError('boom')\n",
+            "raised RuntimeError: boom",
+        ),
         ("userplant.py:make", "this is not python\n", "importing"),
         ("missing.py:make", None, "plant.factory: no such file 'missing.py'"),
         ("nocolon", None, "plant.factory: expected 'package.module:function'"),

@@ -29,7 +29,9 @@ def tank_report():
 @pytest.mark.slow
 def test_variants_keyed_and_analysed(tank_report):
     rep = tank_report
-    assert set(rep["controllers"]) == {f"{c}@{v}" for c in ("pi", "mv_n0", "npgmv_n0") for v in ("P-", "P+")}
+    assert set(rep["controllers"]) == {
+        f"{c}@{v}" for c in ("pi", "mv_n0", "npgmv_n0") for v in ("P-", "P+")
+    }
     pa = rep["plant_analysis"]
     assert pa["P-"]["minimum_phase_continuous"] and not pa["P+"]["minimum_phase_continuous"]
     zd = max(z if isinstance(z, float) else z[0] for z in pa["P+"]["zeros_discrete"])
@@ -76,4 +78,6 @@ def test_pd_sweep_uses_the_arm_study_blocks():
     a, b = dict(arm["scenario"]), dict(sw["scenario"])
     assert a.pop("samples") == 1 and b.pop("samples") == 16 and a == b
     pd = arm["controllers"]["pd"]
-    assert pd["kp"] in sw["grid"]["controllers.pd.kp"] and pd["kd"] in sw["grid"]["controllers.pd.kd"]
+    assert (
+        pd["kp"] in sw["grid"]["controllers.pd.kp"] and pd["kd"] in sw["grid"]["controllers.pd.kd"]
+    )

@@ -207,9 +207,7 @@ def test_cli_run_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     import subprocess
     import sys
 
-    _, d = _short_config(
-        tmp_path, samples=5, duration=0.4, drop=("npgmv_constrained",), horizon=5
-    )
+    _, d = _short_config(tmp_path, samples=5, duration=0.4, drop=("npgmv_constrained",), horizon=5)
     d["plant"]["uncertainty"] = {"m1": {"kind": "uniform_frac", "frac": 0.2}}
     d["scenario"]["mc_chunk"] = 8
     d["output"]["figures"] = False

@@ -18,9 +18,9 @@ import pytest
 import yaml
 
 import experiments.sweep as sweep_mod
+from experiments.build import build_study, closed_loop, sim_params_for
 from experiments.cli import main
 from experiments.config import ConfigError, apply_overrides, validate_config
-from experiments.build import build_study, closed_loop, sim_params_for
 from experiments.sweep import grid_points, run_sweep
 from experiments.tune import draw_samples, objective_spec, rollout_cost
 from tuning.objectives import robust_objective

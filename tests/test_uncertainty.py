@@ -10,10 +10,10 @@ import pytest
 
 from tuning.uncertainty import (
     MonteCarloSamples,
+    Support,
     make_samples,
     noise_keys,
     sample_params,
-    Support,
     split_samples,
     supports_of_model,
     validate_spec,

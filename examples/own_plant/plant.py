@@ -86,9 +86,7 @@ def build(p: TwoTankParams) -> Plant:
         disturbances=(Channel("w", "V"),),
         theta=theta_of,
         nominal=p.model_dump(),
-        true_plant=lambda Ts: ContinuousPlant(
-            2, 1, 1, true_rhs, lambda x, th: x[1:2], nw=1
-        ),
+        true_plant=lambda Ts: ContinuousPlant(2, 1, 1, true_rhs, lambda x, th: x[1:2], nw=1),
         controller_model=controller_model,
         discretisations=("zoh", "euler"),
         initial_state=lambda y0: np.zeros(2),
