@@ -6,7 +6,8 @@ resume in subprocesses, one and two local processes): with the cache, a program 
 loaded by every later test and subprocess (measured: a 21 s arm study run compiles in 5 s on a hit).
 The cache lives in ``.pytest_cache/jax-compilation-cache`` (set ``NPGMV_TEST_JAX_CACHE=0`` to run
 without it); it changes no result: a hit loads the executable XLA built for the same program.
-Subprocesses inherit it through the ``JAX_COMPILATION_CACHE_DIR`` environment variable.
+Subprocesses inherit it through the ``JAX_COMPILATION_CACHE_DIR`` environment variable; a size
+limit makes JAX lock the cache (``filelock``) so concurrent workers never read a partial entry.
 """
 
 import os
@@ -17,6 +18,9 @@ if os.environ.get("NPGMV_TEST_JAX_CACHE", "1") != "0":
     _cache.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_cache))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    # a size limit turns on JAX's file lock around every read and write of the cache, so the
+    # test workers and their subprocesses never read an entry another one is still writing
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 1024**3))
 
 import jax  # noqa: E402
 
