@@ -374,24 +374,15 @@ def test_sigterm_during_compile_exits_143(tmp_path):
 
 
 def _tiny_tune(tmp_path) -> Path:
-    data = yaml.safe_load((CONFIGS / "tune_robot_arm_scales.yaml").read_text())
-    data["name"] = "tiny_tune"
-    scn = data["scenario"]
-    scn.update(duration=0.2, substeps=1)
-    scn["reference"]["waypoints"] = [[[0.0, 0.0], [0.05, 20.0]], [[0.0, 0.0], [0.1, -20.0]]]
-    c = data["controllers"]["npgmv"]
-    c.update(horizon=2, scheduling="frozen", discretisation="euler")
-    del data["controllers"]["npgmv_constrained"]
-    scn["actuator"]["apply_to"] = ["npgmv"]
-    c["weights"]["error"] = {"kp": 100.0, "kd": 0.5}
+    """tests/test_tune.py's tiny tune, with 7 random candidates in chunks of 2 (a search long
+    enough to be interrupted between chunks)."""
+    from tests.test_tune import tiny_data
+
+    data = tiny_data()
+    axes = yaml.safe_load((CONFIGS / "tune_robot_arm_scales.yaml").read_text())["search"]
     data["search"].update(
-        candidates={"kind": "random", "n": 7, "axes": data["search"]["candidates"]["axes"]},
-        chunk_size=2,
-        n_train=3,
-        n_heldout=2,
-        stability=False,
+        candidates={"kind": "random", "n": 7, "axes": axes["candidates"]["axes"]}, n_heldout=2
     )
-    data["refine"].update(steps=2, top_k=1)
     data["output"].update(figures=False)
     path = tmp_path / "tune.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
