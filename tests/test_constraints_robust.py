@@ -18,11 +18,11 @@ from npgmv_jax.constraints import (
     constraint_rows,
     constraint_rows_relaxed,
     make_limits,
-    multiplier_shift,
     solve_constrained,
 )
 from npgmv_jax.profiles import connection_matrix
 from npgmv_jax.qp import INFEASIBLE, SOLVED
+from npgmv_jax.warm_start import multiplier_shift
 
 solve_c = jax.jit(solve_constrained)
 

@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 
 from .. import estimator as est_mod
-from ..constraints import multiplier_shift
 from ..model import aug_offsets
 from ..predictor import (
     Signals,
@@ -27,6 +26,7 @@ from ..predictor import (
     predict_matrices,
     sizes_of,
 )
+from ..warm_start import multiplier_shift
 from . import health as H
 from .options import Spec
 from .params import check_model_shapes, check_param_shapes, evaluate_model
@@ -40,7 +40,7 @@ _SHIFT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def multiplier_index(spec: Spec):
-    """Static index map of the QP multipliers one step later (``constraints.multiplier_shift``),
+    """Static index map of the QP multipliers one step later (``warm_start.multiplier_shift``),
     or None when the state carries none (no limits or ``warm_multipliers`` off)."""
     if spec.limits is None or not spec.qp_warm_multipliers:
         return None
