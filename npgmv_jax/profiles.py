@@ -18,6 +18,13 @@ import numpy as np
 Profile = Sequence[Sequence[int]]
 
 
+def _is_count(val) -> bool:
+    """``val`` is a whole number >= 1 (an int, or a float with an integer value; not a bool)."""
+    if isinstance(val, bool) or not isinstance(val, (int, float, np.integer, np.floating)):
+        return False
+    return float(val).is_integer() and val >= 1
+
+
 def validate_profile(profile: Profile | None, horizon: int | None = None, field: str = "profile"):
     """Check a profile and return it as a tuple of ``(length, repetitions)`` int pairs.
 
@@ -37,7 +44,7 @@ def validate_profile(profile: Profile | None, horizon: int | None = None, field:
                 f"{field}[{i}]: expected a pair [interval_length, repetitions], got {row!r}"
             ) from None
         for name, val in (("interval_length", length), ("repetitions", reps)):
-            if isinstance(val, bool) or not float(val).is_integer() or int(val) < 1:
+            if not _is_count(val):
                 raise ValueError(f"{field}[{i}].{name}: expected int >= 1, got {val!r}")
         rows.append((int(length), int(reps)))
     if not rows:

@@ -212,23 +212,12 @@ def _edited(tmp_path, edit) -> Path:
     return path
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="npgmv_jax.profiles.validate_profile calls float() on a non-number (TypeError); "
-    "found by this property test with 400 corruptions per config",
-)
 def test_profile_entry_of_another_type_exits_2(tmp_path, capsys):
     path = _edited(tmp_path, lambda d: d["controllers"]["npgmv"]["profile"][1].__setitem__(1, None))
     code, err = _check(path, capsys)
     assert code == 2 and "controllers.npgmv.profile[1]" in err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="an unknown plant.params key with a quote is reported at the path "
-    "'plant.params.[\"l'1\"]', which parse_path (experiments/config/errors.py) cannot read "
-    "back (ValueError); found by this property test with 400 corruptions per config",
-)
 def test_unknown_key_with_a_quote_exits_2(tmp_path, capsys):
     path = _edited(tmp_path, lambda d: d["plant"]["params"].__setitem__("l'1", 1.0))
     code, err = _check(path, capsys)

@@ -38,7 +38,7 @@ from .controllers import (
     TFWeight,
     Weights,
 )
-from .errors import Desc, cross, expected, num, problems_from, show
+from .errors import Desc, cross, expected, join, num, problems_from, show
 from .plant import PlantLookupError, build_plant, resolve_spec
 from .types import (
     Bool,
@@ -334,7 +334,7 @@ def _validated_params(spec, params, where, problems):
         return spec.params.model_validate(dict(params)).model_dump()
     except ValidationError as e:
         for p in problems_from(e, spec.params):
-            problems.append((f"{where}.{p.path}" if p.path else where, p.message))
+            problems.append((join(where, p.path), p.message))
     return None
 
 
