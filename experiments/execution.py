@@ -35,6 +35,14 @@ import numpy as np
 from experiments.config import ConfigError, Problem
 
 _COUNT_FLAG = "--xla_force_host_platform_device_count"
+
+
+def without_device_count(flags: str) -> str:
+    """``XLA_FLAGS`` without its forced host device count (kept: every other XLA flag), for a
+    process that must choose its own device count (a worker process, a test's subprocess)."""
+    return re.sub(rf"{_COUNT_FLAG}=\d+", "", flags).strip()
+
+
 _USED: dict[str, int] = {}  # {"per_process": N} when host devices were started with spares
 
 
@@ -81,7 +89,7 @@ def start(execution) -> dict[str, Any]:
                     ]
                 )
         else:
-            flags = re.sub(rf"{_COUNT_FLAG}=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
+            flags = without_device_count(os.environ.get("XLA_FLAGS", ""))
             os.environ["XLA_FLAGS"] = f"{flags} {_COUNT_FLAG}={forced_device_count(n)}".strip()
             _USED["per_process"] = n
     dist = execution.distributed

@@ -46,6 +46,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from experiments.execution import without_device_count
 from experiments.outdir import PROG, CLIError
 
 if TYPE_CHECKING:
@@ -142,7 +143,7 @@ class Workers:
         self.procs: list[subprocess.Popen] = []
         self._done = threading.Event()
         data = to_jsonable(resolve(config), "keep")
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         for r in range(1, processes):
             spec = {

@@ -8,6 +8,16 @@ The cache lives in ``.pytest_cache/jax-compilation-cache`` (set ``NPGMV_TEST_JAX
 without it); it changes no result: a hit loads the executable XLA built for the same program.
 Subprocesses inherit it through the ``JAX_COMPILATION_CACHE_DIR`` environment variable; a size
 limit makes JAX lock the cache (``filelock``) so concurrent workers never read a partial entry.
+
+XLA compiles the test programs with its cheap settings (``--xla_backend_optimization_level=0
+--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false``): most of a cold
+test run is compilation of programs that then run for milliseconds, and these settings compile
+the arm's rollout 2.6x faster (measured: 19.4 s -> 7.5 s for the six rollouts of
+``test_monte_carlo_samples_are_saved_and_differ``). They change how the program is compiled, not
+what it computes (no fast-math: IEEE results, up to the order of floating-point operations that
+any compiler change may alter; the tests' tolerances allow for that). Set
+``NPGMV_TEST_XLA_FAST_COMPILE=0`` to test with XLA's default optimisation, as users run it; the
+benchmarks (``npgmv bench``) always do.
 """
 
 import os
@@ -21,6 +31,17 @@ if os.environ.get("NPGMV_TEST_JAX_CACHE", "1") != "0":
     # a size limit turns on JAX's file lock around every read and write of the cache, so the
     # test workers and their subprocesses never read an entry another one is still writing
     os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 1024**3))
+
+_FAST_COMPILE = (
+    "--xla_backend_optimization_level=0",
+    "--xla_llvm_disable_expensive_passes=true",
+    "--xla_cpu_use_fusion_emitters=false",
+)
+if os.environ.get("NPGMV_TEST_XLA_FAST_COMPILE", "1") != "0":
+    _flags = os.environ.get("XLA_FLAGS", "").split()
+    _names = {f.split("=")[0] for f in _flags}
+    _flags += [f for f in _FAST_COMPILE if f.split("=")[0] not in _names]
+    os.environ["XLA_FLAGS"] = " ".join(_flags)  # before jax starts XLA; subprocesses inherit it
 
 import jax  # noqa: E402
 

@@ -6,17 +6,27 @@ from the plant equations of docs/algorithm.md §2 directly, so the tests compare
 
 from __future__ import annotations
 
+import os
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.execution import without_device_count
 from npgmv_jax.model import InputSubsystem, SDMatrices, StateDependentModel
 
 # ---------------------------------------------------------------------------------------------
 # Comparison
 # ---------------------------------------------------------------------------------------------
+
+
+def subprocess_env(**extra: str) -> dict[str, str]:
+    """This process's environment for a subprocess: the test run's XLA flags (tests/conftest.py)
+    without a forced host device count, plus ``extra``."""
+    env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
+    env.update(extra)
+    return env
 
 
 def tree_max_abs_diff(a, b) -> float:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from helpers import subprocess_env
 
 from experiments import cli, execution, io
 
@@ -309,7 +310,7 @@ def _start(argv, tmp_path) -> tuple[subprocess.Popen, Path]:
         stdout=log.open("w"),
         stderr=subprocess.STDOUT,
         cwd=ROOT,
-        env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"},
+        env=subprocess_env(),
     )
     return proc, log
 

@@ -8,12 +8,12 @@ Each check runs in a subprocess: the device count is fixed when JAX starts.
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers import subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +64,7 @@ print("max error", float(np.max(np.abs(x - ref))))
 
 
 def _python(code: str, *args: str, timeout: float):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = subprocess_env()
     return subprocess.run(
         [sys.executable, "-c", code, *args],
         capture_output=True,

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from helpers import subprocess_env
 
 from experiments import cli
 from experiments.config import ConfigError, validate_config
@@ -48,7 +49,7 @@ def _tiny_run(tmp_path: Path, samples: int = 3) -> Path:
 
 
 def _npgmv(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = subprocess_env()
     env["PYTHONPATH"] = str(ROOT)
     env["JAX_PLATFORMS"] = "cpu"
     return subprocess.run(

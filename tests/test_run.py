@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from helpers import subprocess_env
 
 from experiments import cli
 from experiments.build import build_study
@@ -203,7 +204,6 @@ def test_cli_run_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     """``npgmv run --shard --devices 4`` (5 Monte-Carlo samples: padded to 8 over 4 forced CPU
     devices) gives the same per-controller summary as the unsharded run (abs 1e-10), and records
     the devices used. Both runs are subprocesses (the device count is fixed when JAX starts)."""
-    import os
     import subprocess
     import sys
 
@@ -214,7 +214,7 @@ def test_cli_run_sharded_over_four_cpu_devices_equals_unsharded(tmp_path):
     d["output"]["trajectories"] = False
     path = tmp_path / "mc.yaml"
     path.write_text(yaml.safe_dump(d))
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = subprocess_env()
     runs = {}
     for name, extra in (("plain", []), ("sharded", ["--shard", "--devices", "4"])):
         out = tmp_path / name

@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers import subprocess_env
 
 from npgmv_jax.sharding import _leaf_axes, pad_samples, padded_size, sample_mesh, sharded_batched
 
@@ -110,8 +111,8 @@ MULTI_HOST = (
 
 
 def _env(n_devices: int) -> dict:
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
+    env = subprocess_env()
+    env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={n_devices}"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return env
