@@ -107,12 +107,15 @@ def plot_tracking(
     title: str | None = None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
+    diverged_at: Mapping[str, int] | None = None,
 ) -> list[Path]:
     """Outputs against the reference (top row) and inputs (bottom row), per channel (Fig. 6).
 
     ``output_labels`` / ``input_labels`` (e.g. ``"q1 [deg]"``) name the axes; by default the arm's
     ``q1 [deg]``, ``tau1 [N m]``. Every panel has a legend; controllers differ by colour and line
-    style.
+    style. A controller in ``diverged_at`` (controller -> first step of divergence, -1: none) is
+    drawn up to that step only (the frozen values after it are not a trajectory), ends in a cross,
+    and its legend entry says when it diverged.
 
     Args:
       t: (T,) times [s].
@@ -125,33 +128,28 @@ def plot_tracking(
     m = ref.shape[1]
     names = joint_names or [f"joint {j + 1}" for j in range(m)]
     colors = controller_colors(list(dict.fromkeys([*q_by_ctrl, *tau_by_ctrl])))
+    cut = {n: int(k) for n, k in (diverged_at or {}).items() if int(k) >= 0}
+
+    def line(ax, i, name, x, lw):
+        k = cut.get(name, len(t))
+        label = name if name not in cut else f"{name} (diverged at {t[min(k, len(t) - 1)]:.2f} s)"
+        ax.plot(t[:k], x[:k], color=colors[name], ls=_STYLES[i % len(_STYLES)], lw=lw, label=label)
+        if name in cut and k > 0:
+            ax.plot(t[k - 1], x[k - 1], "x", color=colors[name], ms=8, mew=2)
+
     fig, axes = _figure(2, m, 5.0 * m, 6.0, sharex=True)
     for j in range(m):
         ax = axes[0, j]
         ax.plot(t, ref[:, j], "k--", lw=1.2, label="reference", zorder=5)
         for i, (name, q) in enumerate(q_by_ctrl.items()):
-            ax.plot(
-                t,
-                _as2d(q, f"q_by_ctrl[{name!r}]")[:, j],
-                color=colors[name],
-                ls=_STYLES[i % len(_STYLES)],
-                lw=1.0,
-                label=name,
-            )
+            line(ax, i, name, _as2d(q, f"q_by_ctrl[{name!r}]")[:, j], 1.0)
         ax.set_ylabel(output_labels[j] if output_labels else f"q{j + 1} [{angle_unit}]")
         ax.set_title(names[j])
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize="x-small")
         ax = axes[1, j]
         for i, (name, tau) in enumerate(tau_by_ctrl.items()):
-            ax.plot(
-                t,
-                _as2d(tau, f"tau_by_ctrl[{name!r}]")[:, j],
-                color=colors[name],
-                ls=_STYLES[i % len(_STYLES)],
-                lw=0.8,
-                label=name,
-            )
+            line(ax, i, name, _as2d(tau, f"tau_by_ctrl[{name!r}]")[:, j], 0.8)
         ax.set_ylabel(input_labels[j] if input_labels else f"tau{j + 1} [{torque_unit}]")
         ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
@@ -557,6 +555,9 @@ def study_figures(out, config, report, results, trajectories, studies, mc) -> No
             title=f"{config.name}: outputs and inputs" + (f" ({v})" if v else ""),
             formats=fmt,
             dpi=dpi,
+            diverged_at={
+                n.partition("@")[0]: int(trajectories[n].get("diverged_at", -1)) for n in names
+            },
         )
         pred = {
             k: u for k, u in us.items() if getattr(study.controllers.get(k), "type", "") == "npgmv"

@@ -317,7 +317,12 @@ def run_study(
         compile_times[name] = time.perf_counter() - t0
         bar.update(1)
         tr = res.trajectory
-        trajectories[name] = {"y": np.asarray(tr.y), "u": np.asarray(tr.u), "r": np.asarray(tr.r)}
+        trajectories[name] = {
+            "y": np.asarray(tr.y),
+            "u": np.asarray(tr.u),
+            "r": np.asarray(tr.r),
+            "diverged_at": np.asarray(res.metrics.diverged_at, int),  # first bad step, -1: none
+        }
         nominal = sample_stats(jax.tree_util.tree_map(lambda a: a[None], res.metrics), plant)
         if not mc:
             results[name] = {"samples": nominal}

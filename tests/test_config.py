@@ -730,3 +730,21 @@ def test_run_help_lists_the_plants(capsys):
         main(["run", "--help"])
     out = capsys.readouterr().out
     assert e.value.code == 0 and "two_link_arm" in out and "quadruple_tank" in out
+
+
+def test_tracking_draws_a_diverged_run_up_to_its_divergence(tmp_path, monkeypatch):
+    """A diverged controller's line ends at its first bad step (the frozen values after it are not
+    drawn), ends in a cross, and its legend says when; the others are drawn whole."""
+    figs = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, *a, **k: figs.append(fig) or [])
+    t = np.arange(300) * 0.01
+    ref = np.zeros((300, 2))
+    q = {"pd": np.ones((300, 2)), "npgmv": np.zeros((300, 2))}
+    plots.plot_tracking(t, ref, q, q, tmp_path / "tr.png", diverged_at={"pd": 120, "npgmv": -1})
+    (fig,) = figs
+    for ax in fig.axes:
+        lines = {ln.get_label(): ln for ln in ax.get_lines()}
+        assert len(lines["pd (diverged at 1.20 s)"].get_xdata()) == 120
+        assert len(lines["npgmv"].get_xdata()) == 300
+        crosses = [ln for ln in ax.get_lines() if ln.get_marker() == "x"]
+        assert len(crosses) == 1 and float(crosses[0].get_xdata()[0]) == pytest.approx(1.19)
