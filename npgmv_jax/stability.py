@@ -89,6 +89,7 @@ from .model import SDMatrices
 from .simulate import ContinuousPlant, DiscretePlant, plant_step
 from .zeros import (  # noqa: F401 - re-exported: the condition (90) is a stability fact
     InverseCondition,
+    _reachable_basis,
     controller_inverse_condition,
     gmv_operator,
     inverse_condition,
@@ -398,32 +399,6 @@ def linearise_closed_loop(cl, ctrl_params, theta, **kw) -> FrozenLoop:
 # ----------------------------------------------------------------------------------------------
 # Modes
 # ----------------------------------------------------------------------------------------------
-
-
-def _reachable_basis(A: np.ndarray, B: np.ndarray, tol: float) -> np.ndarray:
-    """Orthonormal basis of the reachable subspace of ``(A, B)`` (orthogonalised Krylov)."""
-    n = A.shape[0]
-    if B.size == 0:
-        return np.zeros((n, 0))
-    norms = np.linalg.norm(B, axis=0)
-    B = B[:, norms > 0] / norms[norms > 0]
-    scale = max(1.0, np.linalg.norm(A, 2))
-
-    def orth(W, thr):
-        if W.shape[1] == 0:
-            return np.zeros((n, 0))
-        U, s, _ = np.linalg.svd(W, full_matrices=False)
-        return U[:, s > thr]
-
-    Q = orth(B, tol * max(1.0, np.sqrt(B.shape[1])))
-    new = Q
-    while new.shape[1] and Q.shape[1] < n:
-        W = A @ new
-        for _ in range(2):
-            W = W - Q @ (Q.T @ W)
-        new = orth(W, tol * scale)
-        Q = np.hstack([Q, new])
-    return Q
 
 
 def loop_eigenvalues(loop: FrozenLoop, modes: str = "reachable", tol: float = 1e-9):

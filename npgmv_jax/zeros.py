@@ -64,6 +64,32 @@ def transmission_zeros(A, B, C, D, tol: float = 1e-10) -> np.ndarray:
     return (alpha[finite] / beta[finite]).astype(complex)
 
 
+def _reachable_basis(A: np.ndarray, B: np.ndarray, tol: float) -> np.ndarray:
+    """Orthonormal basis of the reachable subspace of ``(A, B)`` (orthogonalised Krylov)."""
+    n = A.shape[0]
+    if B.size == 0:
+        return np.zeros((n, 0))
+    norms = np.linalg.norm(B, axis=0)
+    B = B[:, norms > 0] / norms[norms > 0]
+    scale = max(1.0, np.linalg.norm(A, 2))
+
+    def orth(W, thr):
+        if W.shape[1] == 0:
+            return np.zeros((n, 0))
+        U, s, _ = np.linalg.svd(W, full_matrices=False)
+        return U[:, s > thr]
+
+    Q = orth(B, tol * max(1.0, np.sqrt(B.shape[1])))
+    new = Q
+    while new.shape[1] and Q.shape[1] < n:
+        W = A @ new
+        for _ in range(2):
+            W = W - Q @ (Q.T @ W)
+        new = orth(W, tol * scale)
+        Q = np.hstack([Q, new])
+    return Q
+
+
 class InverseCondition(NamedTuple):
     """The paper's §6 stable-inverse condition at one frozen point (see the module docstring)."""
 
@@ -120,19 +146,40 @@ def gmv_operator(mats: SDMatrices, Pc: ErrorWeighting, Fc=None, beta: int = 0, l
 
 
 def inverse_condition(
-    mats: SDMatrices, Pc: ErrorWeighting, Fc=None, *, beta: int = 0, lam=None, tol: float = 1e-10
+    mats: SDMatrices,
+    Pc: ErrorWeighting,
+    Fc=None,
+    *,
+    beta: int = 0,
+    lam=None,
+    tol: float = 1e-10,
+    modes: str = "reachable",
 ) -> InverseCondition:
     """The §6 condition: zeros of ``Fck D_beta + (Ep E0)' Pc W'`` (:func:`gmv_operator`) and
-    whether they all lie strictly inside the unit circle (the N = 0 closed loop is stable)."""
-    z = transmission_zeros(*gmv_operator(mats, Pc, Fc, beta, lam), tol=tol)
+    whether they all lie strictly inside the unit circle (the N = 0 closed loop is stable).
+
+    ``modes="reachable"`` (default) takes the zeros of the realisation's part reachable from ``u``:
+    a mode no input reaches is a zero of the realisation but never excited in the loop (as
+    ``spectral_radius(loop, "reachable")``). The absolute PID form ``Fck = F0 / (1 - z^-1)``
+    with ``beta = 1`` has one per input at ``z = 1`` (its integrator duplicates ``u(t-1)``), which
+    ``modes="all"`` keeps and counts as unstable."""
+    if modes not in ("reachable", "all"):
+        raise ValueError(f"modes: expected 'reachable' or 'all', got {modes!r}")
+    A, B, C, D = gmv_operator(mats, Pc, Fc, beta, lam)
+    if modes == "reachable" and A.shape[0]:
+        Q = _reachable_basis(A, B, 1e-9)
+        A, B, C = Q.T @ A @ Q, Q.T @ B, C @ Q
+    z = transmission_zeros(A, B, C, D, tol=tol)
     radius = float(np.max(np.abs(z))) if z.size else 0.0
     return InverseCondition(z, radius, bool(radius < 1.0))
 
 
-def controller_inverse_condition(controller, params, x0=None, u0=None, p=None) -> InverseCondition:
+def controller_inverse_condition(
+    controller, params, x0=None, u0=None, p=None, modes: str = "reachable"
+) -> InverseCondition:
     """:func:`inverse_condition` for an ``N = 0`` NPGMV controller (``make_npgmv(horizon=0)``)
     with ``W1 = I``: its model's matrices at ``(x0, u0, p)`` (default zeros, ``params.theta``),
-    its ``Pc``, ``Fc``, ``beta`` and move weight ``lam``. ValueError for ``N > 0`` (use
+    its ``Pc``, ``Fc``, ``beta`` and move weight ``lam`` (``modes``: as there). ValueError for ``N > 0`` (use
     :func:`spectral_radius` of :func:`linearise_loop`) or a nonlinear ``W1``."""
     if int(getattr(controller, "horizon", -1)) != 0:
         raise ValueError(
@@ -146,7 +193,8 @@ def controller_inverse_condition(controller, params, x0=None, u0=None, p=None) -
     z = lambda v, k: jnp.zeros(k, dt) if v is None else jnp.asarray(v, dt)
     mats = model.matrices(z(x0, model.n0), z(u0, model.m), z(p, model.n_p), params.theta)
     lam = np.asarray(params.lam, float)[0]
-    return inverse_condition(mats, params.Pc, params.Fc, beta=int(controller.beta), lam=lam)
+    beta = int(controller.beta)
+    return inverse_condition(mats, params.Pc, params.Fc, beta=beta, lam=lam, modes=modes)
 
 
 # ----------------------------------------------------------------------------------------------

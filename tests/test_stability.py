@@ -104,6 +104,32 @@ def test_absolute_form_redundant_mode_is_unreachable():
     assert rho["velocity"][0] < 1.0
 
 
+def test_inverse_condition_of_the_absolute_form_drops_its_unreachable_mode():
+    """Absolute PID form (Fc = F0/(1 - z^-1), beta = 1, N = 0): the operator's realisation has an
+    unreachable zero at exactly 1 (kept by modes="all", which calls the loop unstable); the
+    default drops it, and the predicted roots are the reachable frozen loop's non-zero
+    eigenvalues (1e-8), inside the unit circle."""
+    from npgmv_jax.stability import controller_inverse_condition
+
+    model, theta = siso_through_term_model(), siso_through_term_nominal()
+    E0 = nominal_through_term(model, theta)
+    g = pid_gains(0.8, 0.5, 0.05, 0.02, m=1)
+    ctrl = make_npgmv(model, horizon=0, delay=1, beta=1, estimator="state")
+    params = apply_weights(
+        ctrl.make_params(theta), pid_weights(g, Ts=0.1, E0=E0, beta=1, form="absolute")
+    )
+    every = controller_inverse_condition(ctrl, params, modes="all")
+    assert np.min(np.abs(every.zeros - 1.0)) < 1e-9 and not every.stable
+    cond = controller_inverse_condition(ctrl, params)
+    assert np.min(np.abs(cond.zeros - 1.0)) > 1e-3 and cond.stable
+    loop = linearise_loop(ctrl, params, theta)
+    np.testing.assert_allclose(
+        _nonzero(cond.zeros), _nonzero(loop_eigenvalues(loop, "reachable")), atol=1e-8
+    )
+    with pytest.raises(ValueError, match="modes: expected"):
+        controller_inverse_condition(ctrl, params, modes="minimal")
+
+
 def _simulate(ctrl, params, mats, k, x_init, T):
     """Direct loop: plant x+ = A0 x + B0 u(t-k), zm = C0m x + E0m u(t-k) (no noise), r = 0."""
 
