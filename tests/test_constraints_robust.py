@@ -168,8 +168,9 @@ def test_multiplier_warm_start_same_loop_fewer_iterations():
 
 
 def test_zero_multiplier_warm_start_equals_moves_only_warm_start():
-    """A zero multiplier warm start (the previous step needed no QP) gives exactly the moves-only
-    warm start: same moves (bitwise) and iterations."""
+    """A zero multiplier warm start (the previous step needed no QP) gives the moves-only warm
+    start: the same moves (to rounding, 1e-12: two compiled programs, whose floating-point order
+    the compiler may choose differently) and the same iterations."""
     rng = np.random.default_rng(21)
     m, beta = 2, 1
     T = connection_matrix(PROFILE, m, incremental=True)
@@ -180,5 +181,5 @@ def test_zero_multiplier_warm_start_equals_moves_only_warm_start():
     Vx, ix = solve_c(M, b, *hard, (V_w, None))
     Vz, iz = solve_c(M, b, *hard, (V_w, np.zeros(hard.lo.shape[0])))
     assert int(ix.status) == SOLVED and int(ix.iterations) > 0
-    np.testing.assert_array_equal(np.asarray(Vz), np.asarray(Vx))
+    np.testing.assert_allclose(np.asarray(Vz), np.asarray(Vx), rtol=0, atol=1e-12)
     assert int(iz.iterations) == int(ix.iterations)
