@@ -70,7 +70,8 @@ NAMES = ("npgmv_constrained", "npgmv")  # constrained first
 BATCHES = (1, 64, 1024)
 SEEDS = 2  # noise seeds of the recorded closed loops (pool = SEEDS x steps states)
 FULL = dict(repeats=15, latency_calls=200, compact_batches=(64, 1024))
-QUICK = dict(repeats=5, latency_calls=50, compact_batches=(64,))  # one more compile only
+# quick: batches 1 and 64 only (the compaction and the cost ratio at 64: four compiles fewer)
+QUICK = dict(repeats=5, latency_calls=50, compact_batches=(64,), batches=(1, 64))
 EQ_TOL = 1e-10  # constrained == unconstrained where no limit is active [N m]
 COMPACT = 0.25  # QP capacity as a fraction of the batch (the compacted case)
 # compacted vs uncompacted constrained step: the QP objective ||M V + b|| to COMPACT_RTOL
@@ -275,6 +276,8 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
     """Measure; returns the results dictionary (see the module docstring)."""
     jax.config.update("jax_enable_x64", True)
     plan = QUICK if quick else FULL
+    if batches is BATCHES:
+        batches = plan.get("batches", BATCHES)
     note = progress or (lambda s: None)
     t_start = time.perf_counter()
     config, theta, built, ref, steps = setup(config_path)

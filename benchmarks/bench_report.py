@@ -28,6 +28,8 @@ N1 = N + 1, nV = N1 m), of the algorithm as the engine runs it:
 
 
 def _fmt(x, nd=0):
+    if x is None:
+        return "-"
     if isinstance(x, float):
         if x != 0 and (abs(x) < 1e-3 or abs(x) >= 1e7):
             return f"{x:.2e}"
@@ -39,6 +41,29 @@ def _table(headers, rows) -> str:
     out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(out)
+
+
+def _pair(r, a, b, digits=0):
+    return f"{_fmt(r.get(a), digits)} / {_fmt(r.get(b), digits)}"
+
+
+def _latency_cells(r) -> list:
+    """One row of the latency table (missing entries shown as -)."""
+    ratio = None
+    if r.get("pinned_median_us") and r.get("lean_pinned_median_us"):
+        ratio = r["pinned_median_us"] / r["lean_pinned_median_us"]
+    return [
+        r["N"],
+        r["dtype"],
+        _pair(r, "compile_s", "lean_compile_s", 2),
+        _pair(r, "latency_median_us", "pinned_median_us"),
+        _pair(r, "latency_p90_us", "pinned_p90_us"),
+        _pair(r, "lean_median_us", "lean_pinned_median_us"),
+        _pair(r, "lean_p90_us", "lean_pinned_p90_us"),
+        _pair(r, "dispatch_floor_median_us", "dispatch_floor_pinned_median_us"),
+        _pair(r, "dispatch_floor_lean_median_us", "dispatch_floor_lean_pinned_median_us"),
+        _fmt(ratio, 2),
+    ]
 
 
 def render_markdown(res: dict) -> str:
@@ -64,41 +89,33 @@ def render_markdown(res: dict) -> str:
             ],
         ),
     ]
+    md += ["", "## Single control step at batch 1 (`jax.jit(ctrl.step)` and the lean step)", ""]
+    md += [_table(
+        [
+            "N",
+            "dtype",
+            "compile s (full / lean)",
+            "full median µs (unpinned / pinned)",
+            "full p90 µs (unpinned / pinned)",
+            "lean median µs (unpinned / pinned)",
+            "lean p90 µs (unpinned / pinned)",
+            "dispatch floor µs full (unpinned / pinned)",
+            "dispatch floor µs lean (unpinned / pinned)",
+            "full / lean (pinned)",
+        ],
+        [_latency_cells(r) for r in res["latency"]],
+    )]  # fmt: skip
+    load = res["latency"][0].get("loadavg") if res["latency"] else None
     md += [
         "",
-        "## Single jitted control step (`jax.jit(ctrl.step)`)",
-        "",
-        _table(
-            [
-                "N",
-                "dtype",
-                "trace+lower s",
-                "compile s",
-                "latency median µs",
-                "p90 µs",
-                "min µs",
-                "dispatch floor µs",
-            ],
-            [
-                [
-                    r["N"],
-                    r["dtype"],
-                    _fmt(r["trace_lower_s"], 2),
-                    _fmt(r["compile_s"], 2),
-                    _fmt(r["latency_median_us"], 0),
-                    _fmt(r["latency_p90_us"], 0),
-                    _fmt(r["latency_min_us"], 0),
-                    _fmt(r["dispatch_floor_median_us"], 0),
-                ]
-                for r in res["latency"]
-            ],
-        ),
-    ]
-    md += [
-        "",
-        "Latency is timed inside a closed loop driven from Python (the compiled step, then "
-        "a jitted RK4 plant sample); the dispatch floor is a jitted no-op with the same "
-        "argument and result pytrees.",
+        "Timed inside a closed loop driven from Python (the compiled step, then a jitted RK4 "
+        "plant sample), both steps called in turn at every sample, first unpinned, then with "
+        "every thread of the process pinned to one core. `full`: "
+        "`jax.jit(ctrl.step).lower(...).compile()` with the full pytrees; `lean`: "
+        "`npgmv_jax.control.lean.compile_step` (packed params and state, only u, the state and "
+        "the health status out; same controls, checked). The dispatch floor is a compiled "
+        "no-op with the same argument and result buffers"
+        + (f"; load average {load[0]:.1f} at the last row." if load else "."),
     ]
     rows = []
     for r in res["compare"]:

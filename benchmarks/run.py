@@ -58,6 +58,7 @@ from tqdm import tqdm
 from benchmarks import bench_constrained as bc
 from benchmarks import numpy_ref as nr
 from benchmarks.bench_report import FLOP_NOTES, plot_scaling, render_markdown  # noqa: F401
+from benchmarks.latency import _STATES, latency_section  # noqa: F401 (monkeypatched in tests)
 from benchmarks.scaleout import _n_kinds, render_scaleout, scaleout_section, summary
 from benchmarks.scenario import X_INIT, Scenario, jax_setup, perturbed_thetas, theta_np
 from npgmv_jax.closed_loop import ClosedLoop
@@ -90,6 +91,7 @@ FULL = dict(
     repeats=1,  # batch 8192 x 1000 steps at N = 30 takes ~15 min; best-of-several is for quick
     throughput_configs=((10, "float64"), (30, "float64"), (10, "float32"), (30, "float32")),
     latency_N=(10, 30),
+    latency_lean_dtypes=("float64", "float32"),
     compare_N=(10, 30),
     # (N, dtype, batch, configurations): "u" one unpinned process, "p" one pinned, "P" one pinned
     # process per core, "D" the same joined by jax.distributed (benchmarks/scaleout.py)
@@ -99,6 +101,7 @@ FULL = dict(
 QUICK = dict(
     steps=50,
     batches=(1, 64, 256),
+    max_batch={30: 64},  # quick: N = 30 at batch 1 and 64 only (one compile less)
     latency_calls=200,
     eq_steps=50,
     impl_steps=50,
@@ -114,7 +117,8 @@ QUICK = dict(
     peak_n=1024,
     repeats=1,
     throughput_configs=((10, "float64"), (30, "float64"), (30, "float32")),
-    latency_N=(30,),
+    latency_N=(10, 30),
+    latency_lean_dtypes=("float64",),  # quick: the lean step in float64 only
     compare_N=(10,),  # quick: fewer compiles (room for the constrained step)
     scaleout_cases=((10, "float64", 1024, "upP"), (10, "float32", 1024, "P")),
     scaleout_steps=50,
@@ -146,7 +150,6 @@ def _compile(fn, *args):
 
 
 _ROLLOUTS: dict = {}
-_STATES: dict = {}
 
 
 def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0):
@@ -318,65 +321,6 @@ def _python_loop(loop, cparams, sim, ref, key, steps, step_c):
         us.append(u)
         ys.append(y)
     return np.asarray(jnp.stack(us)), np.asarray(jnp.stack(ys))
-
-
-def latency_section(plan, bar) -> list[dict]:
-    """Compile time and per-call latency of ``jax.jit(ctrl.step)``, timed inside a real-time
-    style closed loop (the compiled step, then a jitted RK4 plant sample, from Python)."""
-    rows = []
-    for N in plan["latency_N"]:
-        for dname, dt in DTYPES.items():
-            sc = Scenario(N=N, steps=plan["latency_calls"])
-            loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
-            ref_np = np.asarray(ref)
-            cs = ctrl.init(cparams)
-            x = sim.x_init
-            args0 = (cparams, cs, x[:2], ref[: sc.L])
-            comp, t_low, t_comp = _compile(ctrl.step, *args0)
-            jax.block_until_ready(comp(*args0))
-            zeros_w = jnp.zeros(loop.plant.nw, dt)
-            plant_c = jax.jit(
-                lambda th, x, u, lp=loop, w=zeros_w: plant_step(
-                    lp.plant, th, x, u, w, lp.Ts, lp.substeps
-                )
-            )
-            lat = []
-            for t in range(sc.steps):
-                rp = jnp.asarray(ref_np[np.minimum(t + np.arange(sc.L), len(ref_np) - 1)])
-                zm = jax.block_until_ready(x[:2])
-                t0 = time.perf_counter()
-                u, cs, _ = jax.block_until_ready(comp(cparams, cs, zm, rp))
-                lat.append(time.perf_counter() - t0)
-                x = plant_c(sim.theta, x, u)
-            lat = np.asarray(lat[1:]) * 1e6
-            _STATES[(N, dname)] = (cs, x)
-            # dispatch floor: a jitted function with the same arguments and outputs that does
-            # no work (Python-side argument handling + launch + synchronisation)
-            ident = jax.jit(lambda p, c, z, r: (z, c, z)).lower(cparams, cs, x[:2], rp).compile()
-            jax.block_until_ready(ident(cparams, cs, x[:2], rp))
-            floor = []
-            for _ in range(min(len(lat), 200)):
-                t0 = time.perf_counter()
-                jax.block_until_ready(ident(cparams, cs, zm, rp))
-                floor.append(time.perf_counter() - t0)
-            rows.append(
-                {
-                    "N": N,
-                    "dtype": dname,
-                    "trace_lower_s": t_low,
-                    "compile_s": t_comp,
-                    "latency_median_us": float(np.median(lat)),
-                    "latency_p90_us": float(np.percentile(lat, 90)),
-                    "latency_min_us": float(np.min(lat)),
-                    "calls": len(lat),
-                    "dispatch_floor_median_us": float(np.median(floor) * 1e6),
-                    "final_abs_error": float(
-                        np.max(np.abs(np.asarray(x[:2]) - ref_np[sc.steps - 1]))
-                    ),
-                }
-            )
-            bar.update(1)
-    return rows
 
 
 def compare_section(plan, bar) -> list[dict]:
@@ -751,6 +695,23 @@ def memory_section(plan) -> dict:
 PARTIAL = "bench_partial.json"
 
 
+def enable_compile_cache(out: Path) -> str:
+    """JAX's persistent compilation cache for this run and its worker processes (they inherit
+    the environment): ``$JAX_COMPILATION_CACHE_DIR`` if set, else ``out/jax_cache``. The quick
+    bench uses it: identical programs (the scale-out's unpinned and pinned workers) compile
+    once, and a second run reuses every compile (its ``compile s`` columns are then cache
+    loads)."""
+    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(out / "jax_cache")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
+    return folder
+
+
 def main(out=None, quick: bool = False, resume: bool = False) -> dict:
     """Run the benchmark; write ``bench.json``, ``bench.md``, ``scaling.png`` to ``out``.
 
@@ -766,6 +727,7 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
     out = Path(out or "bench_out")
     out.mkdir(parents=True, exist_ok=True)
     plan = QUICK if quick else FULL
+    cache_dir = enable_compile_cache(out) if quick else None
     t_start = time.perf_counter()
     nr.limit_blas_threads(1)
     plan_json = {k: list(v) if isinstance(v, tuple) else v for k, v in plan.items()}
@@ -776,6 +738,7 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
         if old.get("plan") == json.loads(json.dumps(plan_json)) and old.get("quick") == quick:
             done = old.get("sections", {})
     res = {"quick": bool(quick), "plan": plan_json, "machine": machine_info()}
+    res["compile_cache"] = cache_dir
     sections: dict = {}
     n_thr = sum(
         sum(

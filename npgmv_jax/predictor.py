@@ -20,6 +20,21 @@ import jax.numpy as jnp
 
 from .model import AugMatrices, StateDependentModel, aug_offsets, augment
 
+# Largest product (rows x inner x columns multiply-adds) written as one elementwise
+# multiply-and-sum (see _small_matmul).
+SMALL_MATMUL_MAX = 4096
+
+
+def _small_matmul(a, b):
+    """``a @ b`` for a 2-D ``a`` (p, q) and ``b`` (q, s); a small product as an elementwise
+    multiply-and-sum, which XLA fuses with its neighbours (one kernel per horizon step instead
+    of a separate dot kernel plus the slicing and updates around it); the sum runs over ``q`` in
+    order, as the dot does, so the result is the same to rounding."""
+    p, q = a.shape
+    if p * q * b.shape[1] > SMALL_MATMUL_MAX:
+        return a @ b
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
 
 class Signals(NamedTuple):
     """Known signals over the preview window, row 0 being time ``t`` (each (L, dim))."""
@@ -158,7 +173,7 @@ def predict_horizon(
         xb = Z[:, nV + 1]
         aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
         dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
-        W = jnp.concatenate([aug.A, aug.Cpa, aug.C], axis=0) @ Z
+        W = _small_matmul(jnp.concatenate([aug.A, aug.Cpa, aug.C], axis=0), Z)
         col = i * m
         zero = jnp.zeros((), i.dtype)
         yp_row = jax.lax.dynamic_update_slice(W[n : n + re, :nV], aug.Epa, (zero, col))
@@ -167,7 +182,7 @@ def predict_horizon(
         y_free = d_t + W[n + re :, nV]
         X_next = jax.lax.dynamic_update_slice(W[:n, :nV], aug.B, (zero, col))
         xf_next = W[:n, nV] + dx
-        xb_next = W[:n, nV + 1] + aug.B @ du0 + dx
+        xb_next = W[:n, nV + 1] + _small_matmul(aug.B, du0[:, None])[:, 0] + dx
         Z_next = jnp.concatenate([X_next, xf_next[:, None], xb_next[:, None]], axis=1)
         return Z_next, (ep_free, yp_row, y_free, gy_row, xb)
 

@@ -50,7 +50,7 @@ class Packer:
         self.groups = sorted({d.name for d in self.dtypes})
         self.slots = []  # (group index, offset, size) of each leaf
         ends = dict.fromkeys(self.groups, 0)
-        for shape, dt in zip(self.shapes, self.dtypes):
+        for shape, dt in zip(self.shapes, self.dtypes, strict=True):
             size = int(np.prod(shape, dtype=np.int64))
             self.slots.append((self.groups.index(dt.name), ends[dt.name], size))
             ends[dt.name] += size
@@ -60,7 +60,7 @@ class Packer:
         """``tree`` -> tuple of 1-D buffers (one per dtype, in ``self.groups`` order)."""
         leaves = self.treedef.flatten_up_to(tree)
         parts: list[list] = [[] for _ in self.groups]
-        for x, (g, _, _), dt in zip(leaves, self.slots, self.dtypes):
+        for x, (g, _, _), dt in zip(leaves, self.slots, self.dtypes, strict=True):
             parts[g].append(jnp.asarray(x, dt).reshape(-1))
         return tuple(
             jnp.concatenate(p) if p else jnp.zeros(0, self.groups[i]) for i, p in enumerate(parts)
@@ -70,7 +70,7 @@ class Packer:
         """Tuple of 1-D buffers -> the pytree (static slices; jittable)."""
         leaves = [
             jax.lax.slice(bufs[g], (off,), (off + size,)).reshape(shape)
-            for (g, off, size), shape in zip(self.slots, self.shapes)
+            for (g, off, size), shape in zip(self.slots, self.shapes, strict=True)
         ]
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
@@ -92,7 +92,9 @@ class LeanStep:
         step, pp, sp, full = ctrl.step, self.params_packer, self.state_packer, self.diagnostics
 
         def lean(p_bufs, s_bufs, observation, r_preview, signals=None):
-            u, new_state, diag = step(pp.unpack(p_bufs), sp.unpack(s_bufs), observation, r_preview, signals)
+            u, new_state, diag = step(
+                pp.unpack(p_bufs), sp.unpack(s_bufs), observation, r_preview, signals
+            )
             return u, sp.pack(new_state), diag if full else diag.status
 
         self.params = pp.pack(params)
