@@ -3,8 +3,9 @@
 Measured in one run, side by side (so ratios are meaningful on a shared, noisy machine):
 
 1. machine peak: a large jitted matmul (float64 and float32), the roofline reference;
-2. single jitted control step (``jax.jit(ctrl.step)``): compile time, latency median / p90, for
-   N = 10, 30 in float64 and float32 (the latency inputs are states of a real closed-loop run);
+2. single control step at batch 1 (:mod:`benchmarks.latency`): ``jax.jit(ctrl.step)`` and the
+   lean step (:func:`npgmv_jax.control.lean.compile_step`), unpinned and pinned to one core,
+   compile time, latency median / p90 and dispatch floors, N = 10, 30, float64 and float32;
 3. three implementations of the same closed loop, outputs checked equal (float64, 1e-8) before
    anything is timed: (a) plain NumPy (:mod:`benchmarks.numpy_ref`), (b) the jitted single-sample
    step (controller + RK4 plant) called from a Python loop, (c) the batched ``lax.scan`` rollout;
@@ -27,9 +28,11 @@ Measured in one run, side by side (so ratios are meaningful on a shared, noisy m
 
 Outputs: ``bench.json``, ``bench.md`` (Markdown tables, printed), ``scaling.png`` and
 ``bench_constrained.json`` / ``.md`` in ``out`` (default ``bench_out/``). ``quick=True`` shrinks
-steps, batches and repeats, and drops some compile-heavy cases (latency at N = 30 only, the
-three-implementation check at N = 10 only, scaling at N = 10, 30, 50 and nd = 0, 8): about
-3 minutes on two CPU cores, most of it XLA compilation (~30 compiles of 2-9 s). The full plan
+steps, batches and repeats, and drops some compile-heavy cases (the lean step in float64 only,
+the three-implementation check at N = 10 only, N = 30 throughput up to batch 64, scaling at
+N = 10, 30, 50 and nd = 0, 8, the constrained step at batch 1 and 64), and uses JAX's
+persistent compilation cache (:func:`enable_compile_cache`): most of its time is XLA
+compilation (~30 compiles of 2-9 s on a quiet machine, several times that on a loaded one). The full plan
 is long on a CPU: 8192 samples x 1000 steps at N = 30 is ~1 hour per dtype at the ~2.5k
 sample-steps/s measured on two cores; run it on an accelerator or trim ``FULL``.
 
