@@ -1,0 +1,89 @@
+"""configs/tune_robot_arm.yaml tunes the default arm study's controller (configs/robot_arm.yaml's
+``npgmv_constrained``) on that study's scenario: the two files cannot drift apart silently.
+
+Checks (no tune is run): the tune config validates; its tuned controller's config equals the
+study's constrained NPGMV field by field (horizon, profile, limits, QP settings, weights); its
+scenario keeps the study's reference kind and move time, disturbance, noise, actuator rate limits,
+io delay and divergence bounds (only the time line is compressed), its plant and uncertainty are
+the study's; the problem builds (with the candidate and sample counts cut to one) and the built
+controller has the horizon, move profile and rate limits of the study's built controller; the
+start (the config's PD-derived weights) passes the §6.2 screen, the rate-limit screen included.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from experiments.build import build_study
+from experiments.config import load_config, validate_config
+from experiments.tune_problem import build_problem
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TUNE = CONFIGS / "tune_robot_arm.yaml"
+STUDY = CONFIGS / "robot_arm.yaml"
+STUDY_KEY = "npgmv_constrained"
+
+
+def _configs():
+    return load_config(TUNE, kind="tune"), load_config(STUDY, kind="run")
+
+
+def test_tuned_controller_is_the_studys_constrained_npgmv():
+    tune, study = _configs()
+    assert tune.tune == STUDY_KEY
+    assert tune.controllers[tune.tune].model_dump() == study.controllers[STUDY_KEY].model_dump()
+    assert tune.controllers["pd"].model_dump() == study.controllers["pd"].model_dump()
+    lim = tune.controllers[tune.tune].limits
+    assert lim.active and list(lim.du_max) == [3.0, 3.0]  # the limits bind in the QP
+
+
+def test_scenario_and_plant_are_the_studys():
+    tune, study = _configs()
+    a, b = tune.scenario, study.scenario
+    for field in ("Ts", "substeps", "initial_output", "disturbance", "measurement_noise"):
+        assert getattr(a, field) == getattr(b, field), field
+    assert a.io_delay == b.io_delay and a.divergence == b.divergence
+    assert a.reference.kind == b.reference.kind == "point_to_point"
+    assert a.reference.move_time == b.reference.move_time
+    # the same targets in the same order; only the start times are compressed
+    targets = [[p[1] for p in joint] for joint in a.reference.points]
+    assert targets == [[p[1] for p in joint] for joint in b.reference.points]
+    assert a.duration < b.duration
+    assert a.actuator.rate_limit == b.actuator.rate_limit
+    assert a.actuator.inform_controller == b.actuator.inform_controller
+    assert STUDY_KEY in a.actuator.apply_to and STUDY_KEY in b.actuator.apply_to
+    assert tune.plant.model_dump() == study.plant.model_dump()
+    # the validation uncertainty is wider than the training one, never narrower
+    assert set(tune.validation.uncertainty) >= set(tune.plant.uncertainty)
+    cands = tune.search.candidates
+    assert cands.family == "pid" and cands.rate_limit_screen
+
+
+def test_problem_builds_with_the_studys_controller():
+    data = yaml.safe_load(TUNE.read_text())
+    data["search"]["candidates"]["n"] = 1
+    data["search"].update(n_train=1, n_heldout=1)
+    data["validation"]["n"] = 1
+    problem = build_problem(validate_config(data, "tune"))
+    study = build_study(load_config(STUDY, kind="run"), keys=[STUDY_KEY])
+    ref = study.controllers[STUDY_KEY].ctrl
+    ctrl = problem.ctrl
+    assert problem.key == STUDY_KEY and ctrl.horizon == ref.horizon == 40
+    assert ctrl.profile == ref.profile and ctrl.beta == ref.beta == 1
+    assert ctrl.delay == ref.delay
+    assert ctrl.constraints is not None
+    for name in ("du_min", "du_max", "u_min", "u_max"):
+        got, want = np.asarray(getattr(ctrl.constraints, name)), getattr(ref.constraints, name)
+        np.testing.assert_array_equal(got, np.asarray(want), err_msg=name)
+    np.testing.assert_allclose(np.asarray(ctrl.constraints.du_max), [3.0, 3.0])
+    # the start's weights are the study's (same PID-derived F0 at the same operating point)
+    np.testing.assert_allclose(
+        np.asarray(problem.base_params.Fc.F0),
+        np.asarray(study.controllers[STUDY_KEY].params.Fc.F0),
+        rtol=1e-12,
+    )
+    assert problem.family.name == "pid" and problem.family.start_record["reason"] == ""
+    assert problem.rankable[0]
