@@ -35,7 +35,7 @@
 # 2.6 s instead of 6 s. The search ranges are
 # 1/2x..4x of the PD's kp and 1/4x..2x of its kd.
 #
-MEASURED
+# Measured: PENDING
 #
 # Units: angles written as signals are degrees (reference, noise, initial output) and so is `de`;
 # torques N m; torque rates N m per sample; times s; gains act on rad (kp N m/rad, kd N m s/rad).
