@@ -35,7 +35,18 @@
 # 2.6 s instead of 6 s. The search ranges are
 # 1/2x..4x of the PD's kp and 1/4x..2x of its kd.
 #
-# Measured: PENDING
+# Measured (float64, 2 CPU cores shared, 1-min load average 10.4-14.5, median 12.5; the job got
+# 23 % of the core-pair): 8.9 min wall (8.7 min inside run_tune: build 21 s, search 84 s, nominal
+# runs 9 s, refinement 348 s, report 59 s). 12 PD candidates generated, 8 dropped by the
+# rate-limit screen, 4 kept + the start; the screen's hit rate on the nominal arm 0.36 (4 kept
+# bounded, 0 kept diverged, 7 dropped bounded, 0 dropped diverged, 1 dropped without weights):
+# with the limit in the QP the plant's rate limiter never clips, so its describing function
+# drops bounded candidates here. CVaR (train / held-out / validation): start 28.16 / 28.51 /
+# 29.62, search best (kp = [90, 52.4], kd = [14.2, 4.47]) 25.78 / 26.26 / 28.11, refined (3
+# steps, none vetoed; kp = [145, 95.3], kd = [7.92, 2.47], control scale 0.559) 20.17 / 20.26 /
+# 21.31: held-out -28.9 %, validation -28.1 %; no sample diverged at any stage on any set (mean
+# RMS error on the held-out arms: start 10.5 / 11.1 deg, refined 8.2 / 6.8 deg). The train CVaR
+# still fell ~7 % per step at the end: more steps would gain more, at ~40-50 s each here.
 #
 # Units: angles written as signals are degrees (reference, noise, initial output) and so is `de`;
 # torques N m; torque rates N m per sample; times s; gains act on rad (kp N m/rad, kd N m s/rad).
