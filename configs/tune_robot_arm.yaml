@@ -18,8 +18,11 @@
 # 2. every kept candidate on the train samples of the uncertain arm (the constrained QP in every
 #    step of every rollout); CVaR of the per-sample cost;
 # 3. Adam on the best candidate's log kp, log kd per joint and the control costing's scale,
-#    through the exact §9 map and the closed loop with its QP (forward mode: the QP's while_loop
-#    has a JVP, no reverse mode is needed); every step is evaluated on held-out and validation
+#    through the exact §9 map and the closed loop with its QP (forward mode; the QP's derivative
+#    is implicit, the KKT system at the active set it found: with this controller's qp.tol 1e-8
+#    that set is not always the exact one and the gradient is approximate, 1-54 % off central
+#    differences per component on a 0.6 s version of this loop, within 1.3e-3 with tol 1e-12;
+#    every step descended all the same); every step is evaluated on held-out and validation
 #    samples (a wider uncertainty: lighter and heavier payloads, more friction); a step that
 #    worsens the validation CVaR, adds validation divergences or pushes the frozen loop's
 #    spectral radius above rho_max at the margin points is vetoed;
