@@ -140,7 +140,7 @@ scenario:
 plant:
   kind: two_link_arm
   params: {m1: 1.0, l1: 1.0, me: 2.0, de: 30.0, I1: 0.12, lc1: 0.5, Ie: 0.25, lce: 0.6, d1: 0.0, d2: 0.0}
-  uncertainty:           # the TRUE arm per sample (the study's); the controller keeps the nominal model
+  uncertainty:           # the true arm per sample (the study's); the model stays nominal
     m1: {kind: uniform_frac, frac: 0.2}
     me: {kind: uniform_frac, frac: 0.2}
     I1: {kind: uniform_frac, frac: 0.2}
