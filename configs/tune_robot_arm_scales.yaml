@@ -35,7 +35,7 @@
 # scalar (same for both joints) or a list [joint1, joint2]. Infinite limits: .inf or null.
 
 kind: tune
-name: tune_robot_arm
+name: tune_robot_arm_scales
 description: >-
   Robust (CVaR over the uncertain arm) search and gradient refinement of the unconstrained NPGMV
   weights Pc and Lambda on the two-link arm; masses, inertias +-20 %, joint damping 0..2.
