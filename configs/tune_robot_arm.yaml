@@ -1,39 +1,55 @@
-# Robust tuning of the two-link arm's NPGMV by the paper's method (§6.2): stabilising PIDs
-# mapped to NPGMV weights, ranked by Monte-Carlo, refined by gradient, guarded by validation.
+# Robust tuning of the default arm study's controller (configs/robot_arm.yaml's npgmv_constrained:
+# N = 40, beta = 1, move profile [[1, 5], [4, 9]], PID-derived control costing, the torque rate
+# limits +-3 N m per sample in its QP) by the paper's method (§6.2): stabilising PIDs mapped to
+# NPGMV weights, ranked by Monte-Carlo, refined by gradient, guarded by validation.
 #
 #   npgmv tune configs/tune_robot_arm.yaml --out runs/tune            # see "Measured" below
 #   npgmv tune configs/tune_robot_arm.yaml --out runs/tune --resume   # continue an interrupted run
-#   npgmv run runs/tune/best.yaml                                     # the study with the tuned weights
+#   npgmv run runs/tune/best.yaml                                     # the tuned controller
 #
 # What it does:
-# 1. candidates (search.candidates, family pid): the config's PID (controllers.npgmv.weights.error,
-#    the PD baseline's gains) and random PD gains per joint; each is screened on the frozen
-#    linearisation of the NPGMV's model at rest (delay-free, paper §6.2, plus the describing
-#    function of the torque rate limit); the survivors become NPGMV weights by §9 (Pc = the PID,
-#    Fc = F0/(1 - z^-1), F0 = (Ep E0)' scaled for N = 40 by the first-move gain rule; see
-#    docs/algorithm.md). Screened-out candidates are listed in results.csv, not simulated, except
-#    one nominal rollout each to measure the screen's hit rate.
-# 2. every kept candidate on the train samples of the uncertain arm; CVaR of the per-sample cost;
-# 3. Adam on the best candidate's log kp, log kd per joint and the control-costing scale, through
-#    the exact §9 map (best.yaml writes the gains back with F0: auto); every step is evaluated on
-#    held-out and validation samples (a wider uncertainty: lighter payloads, more friction); a
-#    step that worsens the validation CVaR, adds validation divergences or pushes the frozen
-#    loop's spectral radius above rho_max at the margin points is vetoed;
+# 1. candidates (search.candidates, family pid): the config's PID (the study's PD gains, from
+#    which its NPGMV weights are derived) and random PD gains per joint; each is screened on the
+#    frozen linearisation of the NPGMV's model at rest (delay-free, paper §6.2, plus the
+#    describing function of the 3 N m per sample rate limit); the survivors become NPGMV weights
+#    by §9 (Pc = the PID, Fc = F0/(1 - z^-1), F0 = (Ep E0)' scaled for N = 40 by the first-move
+#    gain rule; see docs/algorithm.md). Screened-out candidates are listed in results.csv, not
+#    simulated, except one nominal rollout each to measure the screen's hit rate.
+# 2. every kept candidate on the train samples of the uncertain arm (the constrained QP in every
+#    step of every rollout); CVaR of the per-sample cost;
+# 3. Adam on the best candidate's log kp, log kd per joint and the control costing's scale,
+#    through the exact §9 map and the closed loop with its QP (forward mode; the QP's derivative
+#    is implicit, the KKT system at the active set it found: with this controller's qp.tol 1e-8
+#    that set is not always the exact one and the gradient is approximate, 1-54 % off central
+#    differences per component on a 0.6 s version of this loop, within 1.3e-3 with tol 1e-12;
+#    every step descended all the same); every step is evaluated on held-out and validation
+#    samples (a wider uncertainty: lighter and heavier payloads, more friction); a step that
+#    worsens the validation CVaR, adds validation divergences or pushes the frozen loop's
+#    spectral radius above rho_max at the margin points is vetoed;
 # 4. the final weights: fewest validation divergences, then the lowest held-out CVaR.
 #
-# Scenario: configs/robot_arm_smooth.yaml's (smoothed steps of 20-40 deg, torque disturbance,
-# measurement noise, 15 N m per sample rate limit at the plant input), its waypoints compressed
-# into 3 s (1 s apart) to keep rollouts short. To re-point this file at another arm study, copy
-# that study's scenario block and its npgmv controller (horizon, profile, weights) below; the
-# search ranges are about 1/4x..4x of the PD gains.
+# The controller block below is configs/robot_arm.yaml's npgmv_constrained verbatim, and so is
+# the PD (kept for `npgmv run best.yaml`); tests/test_tune_arm_config.py checks that the two
+# files agree. Scenario: robot_arm.yaml's (point-to-point moves of 30-80 deg, each 0.5 s,
+# minimum-jerk; coloured torque disturbance std 10 / 4 N m; measurement noise; the 3 N m per
+# sample rate limit at the plant input; io_delay 1; the same uncertain arm), with its time line
+# compressed to keep rollouts short: the same targets in the same order, each move start time t
+# mapped to 0.1 + 0.4 (t - 0.3) s (0.6 s apart instead of 1.5 s; joint 2's last 1.98 -> 2.0),
+# 2.6 s instead of 6 s. The search ranges are
+# 1/2x..4x of the PD's kp and 1/4x..2x of its kd.
 #
-# Measured (float64, 2 CPU cores shared, 1-min load average 4.3-6.4, median 5.2; the job got 68 %
-# of a core-pair): 6.9 min wall (build 33 s, search 92 s, nominal runs 4 s, refinement 239 s,
-# report 25 s). 23 PD candidates generated, 2 dropped (no positive first-move gain for the N = 40
-# costing), 21 kept + the start; the screen's hit rate on the nominal arm 0.90 (19 kept bounded,
-# 2 kept diverged). CVaR (train / held-out / validation): start 8.79 / 8.86 / 10.45, search best
-# (kp = [415, 327], kd = [53.3, 15.5]) 6.44 / 6.39 / 7.49, refined (6 steps, none vetoed)
-# 4.99 / 5.04 / 5.67: held-out -43 %, validation -46 %; no sample diverged at any stage.
+# Measured (float64, 2 CPU cores shared, 1-min load average 10.4-14.5, median 12.5; the job got
+# 23 % of the core-pair): 8.9 min wall (8.7 min inside run_tune: build 21 s, search 84 s, nominal
+# runs 9 s, refinement 348 s, report 59 s). 12 PD candidates generated, 8 dropped by the
+# rate-limit screen, 4 kept + the start; the screen's hit rate on the nominal arm 0.36 (4 kept
+# bounded, 0 kept diverged, 7 dropped bounded, 0 dropped diverged, 1 dropped without weights):
+# with the limit in the QP the plant's rate limiter never clips, so its describing function
+# drops bounded candidates here. CVaR (train / held-out / validation): start 28.16 / 28.51 /
+# 29.62, search best (kp = [90, 52.4], kd = [14.2, 4.47]) 25.78 / 26.26 / 28.11, refined (3
+# steps, none vetoed; kp = [145, 95.3], kd = [7.92, 2.47], control scale 0.559) 20.17 / 20.26 /
+# 21.31: held-out -28.9 %, validation -28.1 %; no sample diverged at any stage on any set (mean
+# RMS error on the held-out arms: start 10.5 / 11.1 deg, refined 8.2 / 6.8 deg). The train CVaR
+# still fell ~7 % per step at the end: more steps would gain more, at ~40-50 s each here.
 #
 # Units: angles written as signals are degrees (reference, noise, initial output) and so is `de`;
 # torques N m; torque rates N m per sample; times s; gains act on rad (kp N m/rad, kd N m s/rad).
@@ -41,21 +57,21 @@
 kind: tune
 name: tune_robot_arm
 description: >-
-  §6.2 tuning of the arm's NPGMV (N = 40, PID-derived control costing): screened PD candidates,
-  CVaR over the uncertain arm (masses, inertias +-20 %, joint damping 0..2), refinement guarded by
-  a wider validation uncertainty.
+  §6.2 tuning of the default arm study's rate-constrained NPGMV (N = 40, PID-derived control
+  costing, torque rate limits 3 N m per sample in its QP and at the plant): screened PD
+  candidates, CVaR over the uncertain arm, refinement guarded by a wider validation uncertainty.
 seed: 0
 precision: float64
 
-tune: npgmv
+tune: npgmv_constrained   # the controller whose weights are tuned (an npgmv entry below)
 
 search:
   candidates:
     family: pid          # pid (§6.2) | scales (kind: grid|random over axes) | gpc_weights
     kind: random         # random | grid (then kp, kd are lists of values)
-    n: 23                # random PD gains (plus the start: the config's own PD)
-    kp: {low: [50.0, 25.0], high: [800.0, 400.0]}   # [N m/rad], log-uniform per joint
-    kd: {low: [5.0, 2.5], high: [80.0, 40.0]}       # [N m s/rad]
+    n: 12                # random PD gains (plus the start: the config's own PD)
+    kp: {low: [50.0, 25.0], high: [400.0, 200.0]}   # [N m/rad], log-uniform per joint
+    kd: {low: [5.0, 2.5], high: [40.0, 20.0]}       # [N m s/rad]
     ki: 0.0
     td: 0.0
     screen: delay_free   # delay_free (§6.2) | strict (with the loop delay, damping floor) | none
@@ -76,8 +92,8 @@ search:
       violation: 0.0
 
 refine:
-  steps: 6               # Adam steps on log kp, log kd per joint and log of the costing's scale
-  learning_rate: 0.1
+  steps: 3               # Adam steps on log kp, log kd per joint and log of the costing's scale
+  learning_rate: 0.2
   schedule: constant
   top_k: 1
 
@@ -88,36 +104,35 @@ validation:
     me: {kind: uniform, low: 0.8, high: 2.8}
     I1: {kind: uniform_frac, frac: 0.4}
     Ie: {kind: uniform_frac, frac: 0.4}
-    d1: {kind: uniform, low: 0.0, high: 3.0}
-    d2: {kind: uniform, low: 0.0, high: 3.0}
+    d1: {kind: uniform, low: 0.0, high: 2.0}
+    d2: {kind: uniform, low: 0.0, high: 2.0}
   veto: true
   tolerance: 0.0         # a step may not raise the validation CVaR at all
   rho_max: 1.0           # nor make a margin point's frozen loop unstable
 
 scenario:
   Ts: 0.01
-  duration: 3.0          # 300 samples
+  duration: 2.6          # [s] (260 samples; the study: 6 s)
   substeps: 4
   initial_output: [0.0, 0.0]
   reference:
-    kind: waypoints
-    waypoints:
-      - [[0.0, 0.0], [0.3, 30.0], [1.3, -20.0], [2.3, 10.0]]    # joint 1
-      - [[0.0, 0.0], [0.5, -40.0], [1.5, 20.0], [2.5, 0.0]]     # joint 2
-    interpolation: step
-    smoothing: 0.2
+    kind: point_to_point
+    points:              # per joint [start time s, target deg]; 0.1 + 0.4 (the study's - 0.3)
+      - [[0.0, 0.0], [0.1, 60.0], [0.7, -20.0], [1.3, 40.0], [1.9, 0.0]]
+      - [[0.0, 0.0], [0.3, -60.0], [0.9, 30.0], [1.5, -30.0], [2.0, 0.0]]
+    move_time: 0.5       # [s], as in the study
   disturbance:
-    std: [5.0, 2.0]
+    std: [10.0, 4.0]
     pole: 0.9
   measurement_noise: [0.05, 0.05]
   samples: 32            # used by `npgmv run best.yaml`
   divergence:
-    x_bound: [6.283, 6.283, 10000.0, 10000.0]
+    x_bound: [6.283, 6.283, 100.0, 100.0]
     u_bound: 10000.0
   io_delay: 1
   actuator:
-    rate_limit: [15.0, 15.0]
-    apply_to: [npgmv]
+    rate_limit: [3.0, 3.0]       # |tau(t) - tau(t-1)| [N m per sample], as in the study
+    apply_to: [npgmv_constrained]
     limited_copies: [pd]
     inform_controller: true
   mc_chunk: 32
@@ -125,36 +140,34 @@ scenario:
 plant:
   kind: two_link_arm
   params: {m1: 1.0, l1: 1.0, me: 2.0, de: 30.0, I1: 0.12, lc1: 0.5, Ie: 0.25, lce: 0.6, d1: 0.0, d2: 0.0}
-  uncertainty:           # the TRUE arm per sample; the controller keeps the nominal model
+  uncertainty:           # the true arm per sample (the study's); the model stays nominal
     m1: {kind: uniform_frac, frac: 0.2}
     me: {kind: uniform_frac, frac: 0.2}
     I1: {kind: uniform_frac, frac: 0.2}
     Ie: {kind: uniform_frac, frac: 0.2}
-    d1: {kind: uniform, low: 0.0, high: 2.0}
-    d2: {kind: uniform, low: 0.0, high: 2.0}
+    d1: {kind: uniform, low: 0.0, high: 1.0}
+    d2: {kind: uniform, low: 0.0, high: 1.0}
 
 controllers:
-  pd:                    # configs/robot_arm_smooth.yaml's PD (not tuned; in best.yaml for comparison)
+  pd:                    # configs/robot_arm.yaml's PD (not tuned; in best.yaml for comparison)
     type: pd
-    kp: [200.0, 100.0]
+    kp: [100.0, 50.0]
     kd: [20.0, 10.0]
-    derivative: error
-    derivative_filter: 0.0
 
-  npgmv:                 # the study's NPGMV with the PID-derived control costing
+  npgmv_constrained:     # configs/robot_arm.yaml's constrained NPGMV, verbatim
     type: npgmv
     horizon: 40
-    delay: 1
     beta: 1
     profile: [[1, 5], [4, 9]]
-    scheduling: previous
-    estimator: kalman
-    discretisation: zoh
-    relative_degree: auto
     weights:
-      error: {kp: [200.0, 100.0], kd: [20.0, 10.0]}   # the PD's gains as Pc = K
-      control: {F0: auto, scale: 1.0}                 # F0 = (Ep E0)', horizon_scaling: gain
+      error: {kp: [100.0, 50.0], kd: [20.0, 10.0]}
+      pid_form: position
+      control: {F0: auto, horizon_scaling: gain}
       lambda: 0.0
+    limits:
+      du_min: [-3.0, -3.0]
+      du_max: [3.0, 3.0]
+    qp: {iters: 30, tol: 1.0e-8}
 
 output:
   figures: true
