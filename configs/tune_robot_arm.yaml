@@ -75,7 +75,7 @@ search:
     ki: 0.0
     td: 0.0
     screen: delay_free   # delay_free (§6.2) | strict (with the loop delay, damping floor) | none
-    rate_limit_screen: true   # with the scenario's actuator rate limit (describing function)
+    rate_limit_screen: false  # the QP keeps every move within the 3 N m limit: the limiter never acts
   chunk_size: 8          # candidates per resumable chunk
   rollout_batch: 16      # rollouts per compiled call
   n_train: 16            # Monte-Carlo samples that rank and refine

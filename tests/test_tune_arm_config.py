@@ -7,7 +7,8 @@ scenario keeps the study's reference kind and move time, disturbance, noise, act
 io delay and divergence bounds (only the time line is compressed), its plant and uncertainty are
 the study's; the problem builds (with the candidate and sample counts cut to one) and the built
 controller has the horizon, move profile and rate limits of the study's built controller; the
-start (the config's PD-derived weights) passes the §6.2 screen, the rate-limit screen included.
+start (the config's PD-derived weights) passes the §6.2 screen; the rate-limit screen is refused
+for this controller (its QP keeps the moves within the limit).
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def test_scenario_and_plant_are_the_studys():
     # the validation uncertainty is wider than the training one, never narrower
     assert set(tune.validation.uncertainty) >= set(tune.plant.uncertainty)
     cands = tune.search.candidates
-    assert cands.family == "pid" and cands.rate_limit_screen
+    assert cands.family == "pid" and cands.screen == "delay_free"
+    assert not cands.rate_limit_screen  # refused for this controller (the test below)
 
 
 def test_problem_builds_with_the_studys_controller():
@@ -87,3 +89,19 @@ def test_problem_builds_with_the_studys_controller():
     )
     assert problem.family.name == "pid" and problem.family.start_record["reason"] == ""
     assert problem.rankable[0]
+
+
+def test_rate_limit_screen_is_refused_when_the_qp_keeps_the_rate():
+    """The tuned controller's QP keeps every move within the actuator's rate limit, so the limiter
+    never acts: its describing-function test is refused (one error naming the field), and is
+    accepted again once the actuator's limit is tighter than the QP's."""
+    import pytest
+
+    from experiments.config import ConfigError
+
+    data = yaml.safe_load(TUNE.read_text())
+    data["search"]["candidates"]["rate_limit_screen"] = True
+    with pytest.raises(ConfigError, match=r"search\.candidates\.rate_limit_screen: .*never acts"):
+        validate_config(data, "tune")
+    data["scenario"]["actuator"]["rate_limit"] = [2.0, 2.0]  # now the limiter clips the QP's moves
+    assert validate_config(data, "tune").search.candidates.rate_limit_screen

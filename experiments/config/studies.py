@@ -442,6 +442,20 @@ def _gain_entries(v):
     return [(f"[{i}]", x) for i, x in enumerate(v)]
 
 
+def _qp_keeps_rate(ctrl, rate_limit) -> bool:
+    """The controller's own rate limits (its QP's ``du_min``/``du_max``) are within the
+    actuator's ``rate_limit`` on every channel (a one-entry list stands for every channel)."""
+    lim = getattr(ctrl, "limits", None)
+    if lim is None:
+        return False
+    lo, hi, rate = list(lim.du_min), list(lim.du_max), [abs(float(r)) for r in rate_limit]
+    n = max(len(lo), len(hi), len(rate))
+    pick = lambda v, i: v[0] if len(v) == 1 else v[i]
+    if any(len(v) not in (1, n) for v in (lo, hi, rate)):
+        return False
+    return all(pick(hi, i) <= pick(rate, i) and -pick(lo, i) <= pick(rate, i) for i in range(n))
+
+
 def _check_family(config, ctrl, cands, info, problems) -> None:
     """Families ``pid`` and ``gpc_weights``: what the tuned controller must have; channel counts."""
     where = "search.candidates"
@@ -461,6 +475,17 @@ def _check_family(config, ctrl, cands, info, problems) -> None:
                 (
                     f"{where}.rate_limit_screen",
                     f"needs scenario.actuator.rate_limit and {key!r} in scenario.actuator.apply_to",
+                )
+            )
+        elif cands.rate_limit_screen and _qp_keeps_rate(ctrl, act.rate_limit):
+            problems.append(
+                (
+                    f"{where}.rate_limit_screen",
+                    f"controllers.{key}.limits keep every move within scenario.actuator.rate_limit "
+                    f"{list(act.rate_limit)} (its QP's du_min/du_max), so the actuator's rate "
+                    "limit never acts and its describing-function test would drop stable "
+                    "candidates; expected rate_limit_screen: false (screen: delay_free or strict "
+                    "still applies)",
                 )
             )
     outs = channels_of(info, "outputs")
