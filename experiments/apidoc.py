@@ -19,6 +19,7 @@ MODULES: dict[str, tuple[str, ...] | None] = {
     "npgmv_jax": None,  # its __all__
     "npgmv_jax.closed_loop": ("ClosedLoop", "sim_params", "SimParams", "Metrics", "batched"),
     "npgmv_jax.baselines": ("make_pid",),
+    "npgmv_jax.control.lean": ("compile_step", "LeanStep", "Packer"),
     "npgmv_jax.constraints": ("make_limits", "Limits"),
     "npgmv_jax.stability": (
         "linearise_loop",
