@@ -46,3 +46,29 @@ if os.environ.get("NPGMV_TEST_XLA_FAST_COMPILE", "1") != "0":
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+# The test files that take longest (subprocess CLI runs, multi-process runs, tunes, gradients
+# through rollouts; measured with --durations) go first: pytest-xdist (--dist loadfile, with
+# --no-loadscope-reorder in pyproject.toml: by default it orders files by their number of tests)
+# hands out whole files in collection order, so a long file collected last would run alone at
+# the end.
+_LONG_FIRST = (
+    "test_processes.py",
+    "test_tune.py",
+    "test_cli_reliability.py",
+    "test_run.py",
+    "test_corruption.py",
+    "test_closed_loop_health.py",
+    "test_quadruple_tank_study.py",
+    "test_sharding.py",
+    "test_plant_registry.py",
+    "test_host_devices.py",
+    "test_sweep.py",
+    "test_qp_compact.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within
