@@ -163,12 +163,35 @@ def refined_weights(problem, index: int, params: Mapping[str, Any]) -> Weights:
     return Weights(*pad_weights(w, *problem.sizes))
 
 
+# QP tolerance of the gradient's rollouts (when the tuned controller has limits and a looser
+# qp.tol): the QP's derivative is the KKT system's at the active set the solver found, and at the
+# default 1e-8 that set is sometimes not the exact one. Measured on the arm's constrained NPGMV
+# (0.6 s loop, 2 samples, qp.iters 30): tol 1e-8 gives 1-54 % error per gradient component
+# against central differences, tol 1e-12 within 1.3e-3.
+GRADIENT_QP_TOL = 1e-12
+
+
 def _forward_loop(problem):
     """The problem's closed loop for forward-mode derivatives: without the safe-gradient wrapping
     (``ClosedLoop.safe_gradients``), which forward mode does not need (the freezing selects
     discard the tangents of diverging steps) and which, under ``vmap(jacfwd(...))`` of the
-    custom-JVP wrapper, failed to lower in jax 0.10 (an MLIR verifier error)."""
-    return dataclasses.replace(problem.loop, safe_gradients=False)
+    custom-JVP wrapper, failed to lower in jax 0.10 (an MLIR verifier error). A constrained
+    controller's QP runs to :data:`GRADIENT_QP_TOL` there (the values and the guard keep the
+    configured ``qp.tol``)."""
+    loop = dataclasses.replace(problem.loop, safe_gradients=False)
+    ccfg = problem.config.controllers[problem.key]
+    qp = getattr(ccfg, "qp", None)
+    if problem.ctrl.constraints is None or qp is None or qp.tol <= GRADIENT_QP_TOL:
+        return loop
+    if "gradient_ctrl" not in problem.cache:
+        from experiments.build import build_controller
+
+        tight = ccfg.model_copy(update={"qp": qp.model_copy(update={"tol": GRADIENT_QP_TOL})})
+        b = build_controller(
+            problem.key, tight, problem.config.scenario, problem.plant, problem.theta_true
+        )
+        problem.cache["gradient_ctrl"] = b.ctrl
+    return dataclasses.replace(loop, controller=problem.cache["gradient_ctrl"])
 
 
 def _objective_of(problem, index: int):

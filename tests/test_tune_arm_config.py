@@ -105,3 +105,23 @@ def test_rate_limit_screen_is_refused_when_the_qp_keeps_the_rate():
         validate_config(data, "tune")
     data["scenario"]["actuator"]["rate_limit"] = [2.0, 2.0]  # now the limiter clips the QP's moves
     assert validate_config(data, "tune").search.candidates.rate_limit_screen
+
+
+def test_gradient_rollouts_solve_the_qp_tighter():
+    """The refinement's forward-mode rollouts run the constrained controller's QP to
+    GRADIENT_QP_TOL (its derivative is the KKT system's at the active set found; qp.tol 1e-8
+    measured 1-54 % off central differences on this loop, 1e-12 within 1.3e-3); the values and
+    the guard keep the configured tolerance and every other option."""
+    from experiments.tune_refine import GRADIENT_QP_TOL, _forward_loop
+
+    data = yaml.safe_load(TUNE.read_text())
+    data["search"]["candidates"]["n"] = 1
+    data["search"].update(n_train=1, n_heldout=1)
+    data["validation"]["n"] = 1
+    problem = build_problem(validate_config(data, "tune"))
+    fwd = _forward_loop(problem)
+    base, tight = problem.loop.controller.spec, fwd.controller.spec
+    assert base.qp_options["tol"] == 1e-8 and tight.qp_options["tol"] == GRADIENT_QP_TOL
+    assert tight.qp_options["iters"] == base.qp_options["iters"] == 30
+    assert (tight.N, tight.profile, tight.qp_compact) == (base.N, base.profile, base.qp_compact)
+    assert not fwd.safe_gradients and _forward_loop(problem).controller is fwd.controller
