@@ -163,7 +163,7 @@ def _margins(problem: TuneProblem, names, weights) -> tuple[list | None, dict]:
 
 
 def _final(problem, summary, names, best, refined):
-    final, rule = final_choice(summary, names)
+    final, rule = final_choice(summary, names, problem.config.validation.tolerance)
     if final in ("start", "search_best"):
         idx = 0 if final == "start" else best
         return final, rule, problem.candidates[idx], None, problem.candidates[idx].label

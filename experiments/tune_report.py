@@ -6,8 +6,10 @@ Stages: ``start`` (the config's weights), ``search_best`` (the best ranked candi
 validation samples (objective and divergences per set).
 
 Final choice (:func:`final_choice`, never on the train samples alone): among the stages, the one
-with the fewest validation divergences, then the lowest held-out objective, then the lowest
-validation objective (then the earlier stage). A set that is absent (``n_heldout: 0``,
+with the fewest validation divergences, then one whose validation objective is no worse than the
+start's (within ``validation.tolerance``: the refinement's veto, applied to the search best too),
+then the lowest held-out objective, then the lowest validation objective (then the earlier
+stage). A set that is absent (``n_heldout: 0``,
 ``validation.n: 0``) drops out of the key; with neither, the train objective decides (and
 ``metrics.json`` says so).
 """
@@ -41,7 +43,8 @@ __all__ = [
 _TUNE_ONLY = ("tune", "search", "refine", "validation")
 SETS = ("train", "heldout", "validation")
 FINAL_RULE = (
-    "fewest validation divergences, then the lowest held-out objective, then the lowest "
+    "fewest validation divergences, then a validation objective no worse than the start's "
+    "(within validation.tolerance), then the lowest held-out objective, then the lowest "
     "validation objective (absent sets skipped; train objective only without held-out and "
     "validation samples)"
 )
@@ -201,14 +204,19 @@ def evaluate_stages(problem, names, weights, out: Path, resume: bool, known=None
     return summary
 
 
-def final_choice(summary: dict, names: list[str]) -> tuple[str, str]:
-    """``(stage, rule)``: the final stage by :data:`FINAL_RULE` (module docstring)."""
+def final_choice(summary: dict, names: list[str], tolerance: float = 0.0) -> tuple[str, str]:
+    """``(stage, rule)``: the final stage by :data:`FINAL_RULE` (module docstring); ``names[0]``
+    is the start, whose validation objective a stage may not exceed by more than ``tolerance``
+    (relative: ``validation.tolerance``, the refinement veto's)."""
+    v0 = (summary[names[0]].get("validation") or {}).get("objective")
 
     def key(n):
         s = summary[n]
         k = []
         if s.get("validation"):
             k.append(s["validation"]["n_diverged"])
+            if v0 is not None and math.isfinite(v0):
+                k.append(bool(s["validation"]["objective"] > v0 + tolerance * abs(v0)))
         if s.get("heldout"):
             k.append(s["heldout"]["objective"])
         if s.get("validation"):

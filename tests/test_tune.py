@@ -538,7 +538,8 @@ def test_cli_tune_pid_family_end_to_end(tmp_path):
 
 
 def test_final_choice_rule():
-    """Fewest validation divergences first, then the held-out objective; never train alone."""
+    """Fewest validation divergences first, then a validation objective no worse than the
+    start's (within the tolerance), then the held-out objective; never train alone."""
     s = lambda tr, ho, vo, vd: {  # noqa: E731
         "train": {"objective": tr},
         "heldout": {"objective": ho},
@@ -546,7 +547,12 @@ def test_final_choice_rule():
     }
     summary = {"start": s(9, 5, 5, 0), "search_best": s(1, 4, 6, 1), "refined_0": s(0.5, 4.5, 9, 0)}
     names = list(summary)
-    assert final_choice(summary, names)[0] == "refined_0"  # search_best diverged on validation
+    # search_best diverged on validation; refined_0 has the lower held-out objective but a
+    # validation objective 80 % above the start's
+    assert final_choice(summary, names)[0] == "start"
+    assert final_choice(summary, names, tolerance=0.8)[0] == "refined_0"
+    summary["refined_0"]["validation"]["objective"] = 5.0  # no worse than the start's
+    assert final_choice(summary, names)[0] == "refined_0"
     summary["refined_0"]["validation"]["n_diverged"] = 2
     assert final_choice(summary, names)[0] == "start"
     only_train = {
