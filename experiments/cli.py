@@ -4,7 +4,7 @@
 
     npgmv run   CONFIG [--out DIR] [--resume | --force] [--samples S] [--seed N]
                 [--processes auto|N] [--set P=V ...]
-    npgmv tune  CONFIG [--out DIR] [--resume | --force] [--set PATH=VALUE ...]
+    npgmv tune  CONFIG [--out DIR] [--resume | --force] [--processes auto|N] [--set P=V ...]
     npgmv sweep CONFIG [--out DIR] [--resume | --force] [--processes auto|N] [--set P=V ...]
     npgmv bench [--out DIR] [--resume | --force] [--quick]
     npgmv check CONFIG [--kind auto|run|tune|sweep] [--set PATH=VALUE ...]
@@ -33,10 +33,10 @@ is dispatched by a lazy import to ``experiments.run.run_study``, ``experiments.t
 ``run`` first estimates the memory the samples need (:func:`experiments.execution.estimate_run`)
 and refuses what cannot fit; a long run says its measured time left once chunks are running.
 
-Local processes (``run`` and ``sweep``; ``execution.processes``, ``--processes auto|N``): with
-``P > 1`` this process becomes process 0 of ``P`` joined by ``jax.distributed`` on localhost, each
-pinned to its own core, the samples split between them (:mod:`experiments.launch`); a resume may
-use another process count (``execution`` is left out of the ``--resume`` comparison).
+Local processes (``run``, ``tune`` and ``sweep``; ``execution.processes``, ``--processes
+auto|N``): with ``P > 1`` this process becomes process 0 of ``P`` joined by ``jax.distributed`` on
+localhost, each pinned to its own core, the samples split between them (:mod:`experiments.launch`);
+a resume may use another process count (``execution`` is left out of the ``--resume`` comparison).
 
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue
@@ -259,14 +259,10 @@ def _cmd_study(args, command: str, module: str, attr: str) -> int:
         name=config.name,
     )
     _started(command, out)
-    if command != "sweep":  # npgmv tune runs in one process (execution.processes is not used)
-        _precision(config)
-        write_config(out, config)
-        print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
-        return _rc(fn(config, out, args.resume))
     from experiments import launch
 
-    scale = launch.ScaleOut(command, config, out, args.resume, launch.sweep_work(config))
+    work = launch.sweep_work if command == "sweep" else launch.tune_work
+    scale = launch.ScaleOut(command, config, out, args.resume, work(config))
     ok = False
     try:
         _precision(scale.config)
@@ -441,6 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tune", help="robust weight search and gradient refinement")
     common(p)
+    processes_option(p)
     p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser("sweep", help="re-run a study over a grid of field values")

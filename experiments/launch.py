@@ -67,7 +67,9 @@ __all__ = [
     "pin",
     "resolve_processes",
     "run_work",
+    "share",
     "sweep_work",
+    "tune_work",
 ]
 
 
@@ -108,7 +110,7 @@ def distributed_execution(config, coordinator: str, num_processes: int, process_
     from experiments.config.schema import DistributedConfig, ExecutionConfig
 
     exe = ExecutionConfig(
-        shard=config.kind != "run",  # run: whole chunks per process (experiments/run.py)
+        shard=False,  # whole batches per process (run: experiments/run.py; tune, sweep: share)
         distributed=DistributedConfig(
             coordinator=coordinator, num_processes=num_processes, process_id=process_id
         ),
@@ -234,8 +236,12 @@ def _worker(spec: dict[str, Any]) -> int:
         from experiments.sweep import run_sweep
 
         run_sweep(config, out, resume=spec["resume"], progress=False)
+    elif kind == "tune":
+        from experiments.tune import run_tune
+
+        run_tune(config, out, resume=spec["resume"], progress=False)
     else:
-        raise ValueError(f"command: expected 'run' or 'sweep', got {kind!r}")
+        raise ValueError(f"command: expected 'run', 'sweep' or 'tune', got {kind!r}")
     import jax
 
     jax.distributed.shutdown()
@@ -325,3 +331,87 @@ def sweep_work(config) -> int:
 
     S = config.scenario.samples
     return len(grid_points(config)) * len(evaluated_controllers(config)) * S * config.scenario.steps
+
+
+def tune_work(config) -> int:
+    """Monte-Carlo sample-steps of ``npgmv tune``, counted without JAX: the search (candidates
+    generated plus the start, on the train samples) and each refinement step on the train,
+    held-out and validation samples, weighted by the horizon's cost (a step of horizon ``N > 10``
+    costs about ``N / 10`` times one of ``N = 10``, whose rate :data:`AUTO_MIN_SAMPLE_STEPS`
+    assumes)."""
+    s, r, v = config.search, config.refine, config.validation
+    steps = round(config.scenario.duration / config.scenario.Ts)
+    n = _n_candidates(s.candidates)
+    per_step = s.n_train + s.n_heldout + (v.n or 0)
+    samples = (n + 1) * s.n_train + r.steps * r.top_k * per_step
+    horizon = getattr(config.controllers[config.tune], "horizon", 10) or 10
+    return int(samples * steps * max(1.0, horizon / 10))
+
+
+def _n_candidates(cands) -> int:
+    """Candidates a family generates (an estimate for ``auto``: a grid's product of its axes)."""
+    if getattr(cands, "kind", "grid") == "random":
+        return int(cands.n)
+    axes = getattr(cands, "axes", None)
+    values = (
+        list(axes.values())
+        if axes is not None
+        else [getattr(cands, f) for f in ("kp", "ki", "kd") if getattr(cands, f, None) is not None]
+    )
+    n = 1
+    for v in values:
+        n *= max(1, len(v)) if isinstance(v, tuple | list) else 1
+    return n
+
+
+# ---------------------------------------------------------------------------------------------
+# The one rule for splitting work over the processes (npgmv tune's rollout batches, npgmv
+# sweep's search chunks)
+
+_SHARING = threading.local()
+
+
+def share(compute, n: int, done=None) -> list:
+    """``[compute(i) for i in range(n)]``, the items split over the processes of a
+    ``jax.distributed`` run; every process gets every result.
+
+    The items go in rounds of ``P`` (the process count): in the round starting at item ``g``
+    process ``r`` computes item ``g + r`` (in a short last round the spare processes repeat the
+    round's first item and their copy is dropped) and the round's results are all-gathered
+    (``multihost_utils.process_allgather``). ``compute(i)`` must return a pytree of arrays with the
+    same structure and shapes for every ``i`` (e.g. one batch of the single process's batch
+    shape: then the results are bit-equal to a one-process run, the same compiled program on the
+    same inputs). ``done(i, result)``, if given, is called on every process for every item in
+    order as its round finishes (to checkpoint it). Every process must call ``share`` with the
+    same ``n``, in the same order as its other collectives. A ``share`` inside another's
+    ``compute`` runs its items locally (no nested collectives). One process: a plain loop.
+    """
+    import jax
+
+    P = jax.process_count()
+    results: list = []
+    if P == 1 or getattr(_SHARING, "active", False):
+        for i in range(n):
+            results.append(compute(i))
+            if done is not None:
+                done(i, results[-1])
+        return results
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    rank = jax.process_index()
+    for g in range(0, n, P):
+        group = list(range(g, min(g + P, n)))
+        _SHARING.active = True
+        try:
+            mine = compute(group[rank] if rank < len(group) else group[0])
+        finally:
+            _SHARING.active = False
+        mine = jax.tree_util.tree_map(np.asarray, mine)
+        every = multihost_utils.process_allgather(mine, tiled=False)
+        for r, i in enumerate(group):
+            res = jax.tree_util.tree_map(lambda a, r=r: np.asarray(a[r]), every)
+            results.append(res)
+            if done is not None:
+                done(i, res)
+    return results

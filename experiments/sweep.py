@@ -255,6 +255,8 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
     _log(f"{len(points)} points x {len(controllers)} controller(s) in {len(groups)} group(s)")
 
     multi = jax.process_count() > 1
+    from experiments.launch import share
+
     per_row: dict[tuple[int, str], dict] = {}
     group_info = []
     for g in groups:
@@ -278,6 +280,7 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
             resume=resume or multi,
             progress=progress,
             tag=f"{_VERSION}|{g.key}",
+            share=share,  # several processes: whole chunks each (experiments/launch.py)
         )
         res["cost"] = rollout_cost(res, terms)
         wall = time.perf_counter() - t0

@@ -30,6 +30,13 @@ steps marked), and the resumable work under ``search/``, ``report/``, ``refine/`
 - ``objective``, ``validation`` (the config, the margin points), ``stability``, ``timings_s``,
   ``wall_time_s``, ``rollout_traces``.
 
+Several processes (``execution.processes``, ``--processes``; :mod:`experiments.launch`): every
+process builds the same problem and runs the same stages; every batch of rollouts (search,
+nominal runs, each refinement step's evaluation, the report) is computed by one of them and
+all-gathered (:class:`experiments.tune_eval.RolloutEvaluator`), so the results are those of one
+process, bit for bit; only process 0 writes files and reports. The refinement's gradient (a few
+tail samples in forward mode) and the frozen-loop checks are computed by every process.
+
 Resumption (``--resume``): the search, the report evaluations (chunk files of
 :func:`tuning.search.run_search`), the stability screen and each finished refinement are
 checkpointed atomically under ``DIR``; the rollout-relevant config is folded into every
@@ -146,7 +153,8 @@ def _stability(problem: TuneProblem, out: Path, resume: bool):
     if resume and path.is_file() and io.read_json(path).get("tag") == tag:
         return {k: np.asarray(v, float) for k, v in io.read_json(path)["values"].items()}
     stab = stability_screen(problem)
-    io.write_json(path, {"tag": tag, "values": stab})
+    if jax.process_index() == 0:  # several processes: process 0 writes
+        io.write_json(path, {"tag": tag, "values": stab})
     return stab
 
 
@@ -240,6 +248,8 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     names, weights = stage_weights(problem, best, refined)
     known = known_summaries(problem, res, best, refined)
     summary = evaluate_stages(problem, names, weights, out, resume, known)
+    if jax.process_index() != 0:  # a worker process of a local launch: process 0 reports
+        return {"summary": summary, "timings_s": timings}
     margin_labels, margins = _margins(problem, names, weights)
     lap("report_s", t0)
     final, rule, cand, extra, label = _final(problem, summary, names, best, refined)
@@ -257,6 +267,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
         "stability": stability, "timings": timings, "margin_labels": margin_labels,
     }  # fmt: skip
     metrics = metrics_dict(problem, ctx)
+    metrics["execution"] = {"processes": jax.process_count()}
     metrics["wall_time_s"] = time.perf_counter() - t_start
     io.write_json(out / "metrics.json", metrics)
     if config.output.figures:

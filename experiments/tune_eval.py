@@ -6,7 +6,9 @@ One compiled rollout serves every evaluation of a tune (:class:`RolloutEvaluator
 any set of rollouts (candidates x train samples in the search, stages x held-out samples in the
 report, one refinement step on held-out and validation samples, every PID candidate on the
 nominal plant) is cut into batches of that size (the last one padded), so the rollout compiles
-once whatever the shapes.
+once whatever the shapes. With several processes (``execution.processes``, ``jax.distributed``)
+the batches are split over them (:func:`experiments.launch.share`: whole batches of that size,
+all-gathered), so every evaluation gives the same bits as in one process.
 
 Per rollout cost (``search.objective.terms``, the plant's display units)::
 
@@ -176,9 +178,9 @@ def make_evaluate(
 ):
     """``evaluate(traced_batch, samples) -> {metric: (C, S, ...)}``: one jitted
     ``vmap(candidates) o vmap(samples)`` of ``loop.rollout`` with ``merge(traced) -> ctrl params``
-    (used by ``npgmv sweep``; the tune uses :class:`RolloutEvaluator`). Across several processes
-    (``execution.processes``, ``jax.distributed``) the samples are sharded over them and every
-    process gets the gathered NumPy results (:func:`npgmv_jax.sharding.sharded_grid`).
+    (used by ``npgmv sweep``; the tune uses :class:`RolloutEvaluator`). It runs on this process's
+    device; across several processes (``execution.processes``) the sweep gives each process whole
+    chunks (``run_search(share=experiments.launch.share)``).
 
     Returns ``(evaluate, counter)``; ``counter["traces"]`` counts how often the rollout was traced
     (once per distinct batch shape). With ``cache_key`` the compiled function is reused across
@@ -196,13 +198,7 @@ def make_evaluate(
             return _metrics_dict(met, scale)
 
         grid = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, None, None))
-        if jax.process_count() > 1:  # several processes (execution.processes): shard samples
-            from experiments.execution import study_devices
-            from npgmv_jax.sharding import sample_mesh, sharded_grid
-
-            f = sharded_grid(grid, sample_mesh(study_devices()))
-        else:
-            f = jax.jit(grid)
+        f = jax.jit(grid)
         return lambda batch, samples: f(batch, samples.theta, samples.noise_key)
 
     if cache_key is None:
@@ -244,15 +240,26 @@ class RolloutEvaluator:
         n = int(np.shape(keys)[0])
         if n == 0:
             raise ValueError("pairs: expected at least one rollout, got none")
+        from experiments.launch import share
+
         B = self.batch
-        out: dict[str, list] = {}
-        for a in range(0, n, B):
-            idx = jnp.asarray(np.minimum(np.arange(a, a + B), n - 1))
-            res = self._f(_take(weights, idx), _take(theta, idx), jnp.asarray(keys)[idx])
-            k = min(B, n - a)
-            for name, v in res.items():
-                out.setdefault(name, []).append(np.asarray(v)[:k])
-        return {name: np.concatenate(v) for name, v in out.items()}
+        starts = list(range(0, n, B))
+        keys = jnp.asarray(keys)
+
+        def batch(j: int) -> dict[str, np.ndarray]:
+            idx = jnp.asarray(np.minimum(np.arange(starts[j], starts[j] + B), n - 1))
+            res = self._f(_take(weights, idx), _take(theta, idx), keys[idx])
+            return {name: np.asarray(v) for name, v in res.items()}
+
+        # several processes (execution.processes): each computes whole batches of this shape,
+        # all-gathered (experiments.launch.share), so the results are bit-equal to one process's
+        parts = share(batch, len(starts))
+        return {
+            name: np.concatenate(
+                [p[name][: min(B, n - a)] for p, a in zip(parts, starts, strict=True)]
+            )
+            for name in parts[0]
+        }
 
     def grid(self, weights, samples) -> dict[str, np.ndarray]:
         C = int(jax.tree_util.tree_leaves(weights)[0].shape[0])

@@ -445,7 +445,7 @@ def refine_candidate(problem, index: int, path: Path | None, resume: bool) -> di
         "params": {k: np.asarray(v, float).tolist() for k, v in r.best_params.items()},
         "wall_time_s": time.perf_counter() - t0,
     }
-    if path is not None:
+    if path is not None and jax.process_index() == 0:  # several processes: process 0 writes
         io.write_json(path, out)
     return out
 

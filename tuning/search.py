@@ -229,6 +229,7 @@ def run_search(
     resume: bool = False,
     progress: bool = True,
     tag: str = "",
+    share: Callable | None = None,
 ) -> dict[str, np.ndarray]:
     """Evaluate every candidate on every sample, chunk by chunk, checkpointing to ``out_dir``.
 
@@ -248,6 +249,12 @@ def run_search(
       progress: show a tqdm bar over chunks.
       tag: extra string folded into the fingerprint; put there what the arrays do not show
         (e.g. a hash of the controller/rollout configuration that ``evaluate`` closes over).
+      share: ``share(compute, n, done)`` computes ``compute(j)`` for the ``n`` missing chunks,
+        calling ``done(j, result)`` on each in order (default: a loop); e.g.
+        :func:`experiments.launch.share` splits the chunks over the processes of a
+        ``jax.distributed`` run. Several processes (``jax.process_count() > 1``, with or without
+        ``share``): every process calls ``run_search`` with the same inputs and decides from the
+        same files which chunks to load (a shared folder), only process 0 writes them.
 
     Returns:
       dict name -> NumPy array (C, S, ...): the concatenated, unpadded results.
@@ -266,6 +273,7 @@ def run_search(
     n_chunks = math.ceil(C / chunk_size)
     bounds = [(i * chunk_size, min((i + 1) * chunk_size, C)) for i in range(n_chunks)]
 
+    writer = jax.process_index() == 0  # several processes: process 0 writes the files
     fp: dict[str, str] | None = None
     path: Path | None = None
     manifest: dict[str, Any] = {}
@@ -277,7 +285,8 @@ def run_search(
         path.mkdir(parents=True, exist_ok=True)
         fp = fingerprint(candidates, samples, chunk_size, tag)
         mpath = path / MANIFEST_NAME
-        if mpath.exists():
+        # (another process than 0 without resume may see process 0's fresh manifest: skip it)
+        if mpath.exists() and (resume or writer):
             if not resume:
                 raise ValueError(
                     f"run_search.out_dir: {str(path)!r} already holds a search ({MANIFEST_NAME}); "
@@ -320,19 +329,27 @@ def run_search(
     for i in done:
         if sorted(results[i]) != keys:  # type: ignore[arg-type]
             raise ValueError(f"run_search: chunk files in {str(path)!r} disagree on result names")
-    if path is not None:
+    if path is not None and writer:
         manifest["completed"] = done
         manifest["result_keys"] = keys
         _atomic_write_json(path / MANIFEST_NAME, manifest)
 
+    todo = [i for i, r in enumerate(results) if r is None]
+
+    def compute(j: int) -> dict[str, np.ndarray]:
+        i = todo[j]
+        a, b = bounds[i]
+        return _check_result(evaluate(_take_chunk(candidates, a, b, chunk_size), samples),
+                             chunk_size, S, i)  # fmt: skip
+
     with tqdm(
         total=n_chunks, initial=len(done), disable=not progress, unit="chunk", desc="search"
     ) as bar:
-        for i, (a, b) in enumerate(bounds):
-            if results[i] is not None:
-                continue
-            batch = _take_chunk(candidates, a, b, chunk_size)
-            out = _check_result(evaluate(batch, samples), chunk_size, S, i)
+
+        def finish(j: int, out: dict[str, np.ndarray]) -> None:
+            nonlocal keys
+            i = todo[j]
+            a, b = bounds[i]
             out = {k: v[: b - a] for k, v in out.items()}
             if keys is None:
                 keys = sorted(out)
@@ -341,7 +358,7 @@ def run_search(
                     f"run_search: evaluate returned results {sorted(out)} on chunk {i}, "
                     f"expected {keys}"
                 )
-            if path is not None:
+            if path is not None and writer:
                 assert fp is not None
                 _atomic_write_npz(
                     _chunk_path(path, i),
@@ -352,6 +369,12 @@ def run_search(
                 _atomic_write_json(path / MANIFEST_NAME, manifest)
             results[i] = out
             bar.update(1)
+
+        if share is None:
+            for j in range(len(todo)):
+                finish(j, compute(j))
+        else:
+            share(compute, len(todo), finish)
 
     assert keys is not None
     return {k: np.concatenate([r[k] for r in results], axis=0) for k in keys}  # type: ignore[index]
