@@ -1,35 +1,44 @@
 """Local worker processes, one per core, pinned: ``execution.processes`` (``--processes``).
 
-``npgmv run`` and ``npgmv sweep`` with ``processes = P > 1`` start ``P - 1`` worker processes
-beside the command's own (process 0) and join them with ``jax.distributed`` on localhost
-(coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo`` collectives): the
-same code path as a multi-host run (``execution.distributed``), so a cluster is a launch option.
-Every process builds the same study from the same resolved config and seed and draws the same
-samples (the same keys per sample). ``npgmv run`` gives each process whole Monte-Carlo chunks
-(the r-th of every P missing ones, computed with the single process's batch shape, so results
-are bit-equal to a one-process run) and all-gathers the finished chunks; ``npgmv sweep`` shards
-each batch's samples over the processes' devices (:func:`npgmv_jax.sharding.sharded_grid`; the
-per-device batch is smaller than one process's, so results agree to rounding, ~1e-10
-relative, not bit for bit). Every process receives the gathered results; only process 0
-writes the report. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
-starts its thread pools), because XLA:CPU splits this project's small kernels over all cores
-and loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned
-processes with half the batch each reached 3.1x one unpinned process; see docs/performance.md).
+``npgmv run``, ``npgmv tune`` and ``npgmv sweep`` with ``processes = P > 1`` start ``P - 1``
+worker processes beside the command's own (process 0) and join them with ``jax.distributed`` on
+localhost (coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo``
+collectives): the same code path as a multi-host run (``execution.distributed``), so a cluster is
+a launch option. Every process builds the same study from the same resolved config and seed and
+draws the same samples (the same keys per sample).
+
+The one rule for splitting work: whole items of the single process's shape per process,
+all-gathered. ``npgmv run`` gives each process whole Monte-Carlo chunks (the r-th of every P
+missing ones; experiments/run.py); ``npgmv tune`` every batch of ``search.rollout_batch``
+rollouts (search, nominal runs, each refinement step's evaluation, report;
+:class:`experiments.tune_eval.RolloutEvaluator`) and ``npgmv sweep`` every search chunk, both
+through :func:`share`. Each item is computed by the same compiled program on the same inputs as
+in one process, so results are bit-equal to a one-process run. (Sharding a batch's samples over
+the processes instead, as the sweep once did, compiles smaller per-device batches whose programs
+round differently: ~1e-10 relative.) Every process receives the gathered results; only process 0
+writes the report. What is not split is computed by every process: building the study, the
+compiles (each process compiles its own programs), the tune's refinement gradient and its
+frozen-loop checks. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
+starts its thread pools), because XLA:CPU splits this project's small kernels over all cores and
+loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned processes
+with half the batch each reached 3.1x one unpinned process; see docs/performance.md).
 
 Why ``jax.distributed`` rather than a pool of independent workers: it worked here on CPU with
 jax 0.10.2 (the all-gather of the results costs little beside the rollouts, measured in
 ``npgmv bench``'s scale-out table), it needs no second protocol for results, and it is what a
 multi-host run uses.
 
-Resumable chunks: a chunk's file is keyed by its samples only (its fingerprint leaves
+Resumable chunks: a chunk's file is keyed by its inputs only (its fingerprint leaves
 ``execution`` out), so a run interrupted with P processes resumes with any other count. Every
-process decides from the same files which chunks to load; process 0 (``npgmv run``) or every
-process (``npgmv sweep``'s checkpoints; identical bytes, written atomically) writes a chunk only
-after the all-gather of that chunk, i.e. after every process has made its decision for it.
+process decides from the same files which chunks (and the tune's stage checkpoints) to load;
+only process 0 writes them, atomically, and only after an all-gather that every process reaches
+after its decision (a file read before a collective is never written before it), so the
+decisions agree.
 
-``auto`` picks one process per core when the Monte-Carlo work is at least
-:data:`AUTO_MIN_SAMPLE_STEPS` sample-steps (each extra process costs its start: importing JAX
-and compiling its programs, ~3-10 s here), else 1. A failed worker ends the whole command
+``auto`` picks one process per core when the Monte-Carlo work (:func:`run_work`,
+:func:`tune_work`, :func:`sweep_work`) is at least :data:`AUTO_MIN_SAMPLE_STEPS` sample-steps
+(each extra process costs its start: importing JAX and compiling its programs, ~3-10 s here for
+a run, more for a tune), else 1. A failed worker ends the whole command
 (exit status 1) with the tail of its log.
 """
 

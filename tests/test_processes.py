@@ -5,9 +5,11 @@ before JAX does): a tiny arm study (NPGMV, 0.3 s, 3 Monte-Carlo samples in chunk
 with one process and with two gives the same per-sample statistics to 1e-12 (each process
 computes whole chunks from the same samples and keys with the single process's batch shape;
 sharding within a chunk instead differed by 4.6e-9 absolute in the N m statistics); a two-process run that lost a chunk resumes with one process, recomputing only that
-chunk; a tiny sweep (4 points, 3 samples) under two processes equals one
-process to 1e-9 relative (its samples are sharded within each batch: smaller per-device batches
-round differently; measured ~1e-10). Validation of ``--processes`` / ``execution.processes`` exits 2 naming the field.
+chunk; a tiny sweep (4 points in 2 groups, chunks of 1 point, 3 samples) under two processes
+equals one process to 1e-12 relative (each process computes whole chunks with the single
+process's shapes, :func:`experiments.launch.share`; it used to shard each chunk's samples over
+the processes, and the smaller per-device batches compiled to programs that rounded differently:
+~1e-10 relative). ``npgmv tune``'s check is tests/test_tune_processes.py. Validation of ``--processes`` / ``execution.processes`` exits 2 naming the field.
 """
 
 from __future__ import annotations
@@ -119,7 +121,8 @@ def test_sweep_two_processes_equal_one(tmp_path):
     from tests.test_sweep import tiny_data
 
     d = tiny_data()
-    d["scenario"]["samples"] = 3  # not a multiple of 2: the shards are padded
+    d["scenario"]["samples"] = 3
+    d["chunk_size"] = 1  # 2 chunks per group: one per process (experiments.launch.share)
     d["output"].update(figures=False)
     cfg = tmp_path / "sweep.yaml"
     cfg.write_text(yaml.safe_dump(d, sort_keys=False))
@@ -133,8 +136,8 @@ def test_sweep_two_processes_equal_one(tmp_path):
     assert len(a) == len(b) == 4
     for x, y in zip(a, b, strict=True):
         assert (x["point"], x["controller"]) == (y["point"], y["controller"])
-        # the sweep shards each batch's samples (smaller per-device batches): rounding only
-        assert abs(x["objective"] - y["objective"]) <= 1e-9 * max(1.0, abs(x["objective"]))
+        # whole chunks per process, the single process's shapes: the same bits
+        assert abs(x["objective"] - y["objective"]) <= 1e-12 * max(1.0, abs(x["objective"]))
     assert len({round(x["objective"], 12) for x in a}) > 1
 
 
