@@ -216,9 +216,13 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
+    cpu: dict[str, float] = {}  # this process's CPU seconds per stage
+    c0 = [time.process_time()]
 
     def lap(name, t0):
         timings[name] = time.perf_counter() - t0
+        now = time.process_time()
+        cpu[name[:-2] + "_cpu_s"], c0[0] = now - c0[0], now
 
     t0 = time.perf_counter()
     problem = build_problem(config)
@@ -267,7 +271,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
         "stability": stability, "timings": timings, "margin_labels": margin_labels,
     }  # fmt: skip
     metrics = metrics_dict(problem, ctx)
-    metrics["execution"] = {"processes": jax.process_count()}
+    metrics["execution"] = {"processes": jax.process_count(), "cpu_s": cpu}
     metrics["wall_time_s"] = time.perf_counter() - t_start
     io.write_json(out / "metrics.json", metrics)
     if config.output.figures:
