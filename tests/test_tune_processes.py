@@ -16,6 +16,7 @@ must reproduce the one-process run bit for bit: the recomputed chunk files, ever
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -93,3 +94,23 @@ def test_tune_two_processes_equal_one_and_resume_across_counts(tmp_path):
     # the comparison is not between constants: the refinement moved (its steps differ)
     steps = [s["train"]["objective"] for s in m1["refined"][0]["steps"]]
     assert len(set(steps)) == len(steps) == 3, steps
+
+
+def test_tune_work_sets_auto():
+    """``auto``: the tiny tune runs in one process, the arm tune (N = 40: 21 kept PD candidates
+    + the start on 16 train samples, 6 refinement steps on 48 samples, 300 steps each, weighted
+    N / 10 = 4) in one per core."""
+    from experiments.config import load_config, validate_config
+    from experiments.launch import AUTO_MIN_SAMPLE_STEPS, resolve_processes, tune_work
+    from tests.test_tune import tiny_data
+
+    tiny = validate_config(tiny_data(), "tune")
+    assert tune_work(tiny) < AUTO_MIN_SAMPLE_STEPS
+    assert resolve_processes(tiny.execution, tune_work(tiny)) == 1
+    arm = load_config(
+        Path(__file__).resolve().parents[1] / "configs" / "tune_robot_arm.yaml", kind="tune"
+    )
+    # (23 generated + 1) x 16 + 6 x (16 + 16 + 16) = 672 rollouts of 300 steps, x 4
+    assert tune_work(arm) == 672 * 300 * 4
+    n = len(os.sched_getaffinity(0))
+    assert resolve_processes(arm.execution, tune_work(arm)) == (n if n > 1 else 1)
