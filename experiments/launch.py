@@ -73,6 +73,7 @@ __all__ = [
     "Workers",
     "cores",
     "jax_started",
+    "launched_execution",
     "pin",
     "resolve_processes",
     "run_work",
@@ -127,6 +128,16 @@ def distributed_execution(config, coordinator: str, num_processes: int, process_
         pin=False,
     )
     return config.model_copy(update={"execution": exe})
+
+
+_LAUNCHED: dict[str, Any] = {}
+
+
+def launched_execution(execution):
+    """The ``execution`` the user gave, for the config of a process of a local launch (whose
+    ``execution`` :func:`distributed_execution` replaced: a coordinator that is gone after the
+    command); ``execution`` itself otherwise. For configs written as results (``best.yaml``)."""
+    return _LAUNCHED.get("execution", execution)
 
 
 def _free_port() -> int:
@@ -233,6 +244,7 @@ def _worker(spec: dict[str, Any]) -> int:
 
     kind = spec["command"]
     config = validate_config(spec["config"], kind)
+    _LAUNCHED["execution"] = config.execution
     config = distributed_execution(config, spec["coordinator"], spec["num_processes"], rank)
     start(config.execution)
     use_precision(config.precision)
@@ -289,6 +301,7 @@ class ScaleOut:
                 self.affinity = None
             pin(0)
         if P > 1:
+            _LAUNCHED["execution"] = exe
             self.workers = Workers(command, config, out, P, resume)
             self.config = distributed_execution(config, self.workers.coordinator, P, 0)
             print(
@@ -306,6 +319,7 @@ class ScaleOut:
             else:
                 self.workers.stop()
             self.workers = None
+            _LAUNCHED.pop("execution", None)
         if self.affinity is not None:
             try:
                 os.sched_setaffinity(0, self.affinity)

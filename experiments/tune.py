@@ -192,6 +192,9 @@ def _write_best(out: Path, problem, final, cand, extra, label) -> dict:
         description=f"{problem.config.name}: controllers.{problem.key}.weights hold {what}, "
         f"chosen by `npgmv tune` as stage {final!r}",
     )  # fmt: skip
+    from experiments.launch import launched_execution  # not a local launch's coordinator
+
+    best_cfg = best_cfg.model_copy(update={"execution": launched_execution(best_cfg.execution)})
     io.write_yaml(out / "best.yaml", resolve(best_cfg))
     load_config(out / "best.yaml", kind="run")  # what `npgmv run` will read
     return resolve(best_cfg)["controllers"][problem.key]["weights"]  # as validated (normalised)

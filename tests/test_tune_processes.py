@@ -46,6 +46,12 @@ def _floats(a, b, path="") -> float:
     return 0.0
 
 
+def _err(r) -> str:
+    """The stderr of a failed command from its first traceback (else its tail)."""
+    i = r.stderr.find("Traceback")
+    return r.stderr[i : i + 4000] if i >= 0 else r.stderr[-4000:]
+
+
 def _chunk(p: Path) -> dict[str, np.ndarray]:
     with np.load(p) as z:
         return {k: z[k] for k in z.files}
@@ -62,7 +68,7 @@ def test_tune_two_processes_equal_one_and_resume_across_counts(tmp_path):
     cfg.write_text(yaml.safe_dump(d, sort_keys=False))
     one, two = tmp_path / "one", tmp_path / "two"
     r1 = _npgmv("tune", str(cfg), "--out", str(one), "--processes", "1", timeout=900)
-    assert r1.returncode == 0, r1.stderr[-3000:]
+    assert r1.returncode == 0, _err(r1)
     m1 = json.loads((one / "metrics.json").read_text())
     assert m1["execution"]["processes"] == 1
     chunks = sorted((one / "search").glob("chunk_*.npz"))
@@ -77,7 +83,7 @@ def test_tune_two_processes_equal_one_and_resume_across_counts(tmp_path):
         (two / name).unlink()
     kept = (two / "search" / "chunk_00000.npz").stat().st_mtime_ns
     r2 = _npgmv("tune", str(cfg), "--out", str(two), "--resume", "--processes", "2", timeout=900)
-    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert r2.returncode == 0, _err(r2)
     assert "2 processes" in r2.stderr
     assert (two / "search" / "chunk_00000.npz").stat().st_mtime_ns == kept  # not recomputed
     m2 = json.loads((two / "metrics.json").read_text())
