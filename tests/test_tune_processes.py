@@ -9,7 +9,7 @@ of that folder loses search chunks 1 and 2, the refinement and the report and is
 two processes. Every batch of rollouts is computed whole by one process with the single
 process's batch shape and all-gathered (:func:`experiments.launch.share`), so the resumed run
 must reproduce the one-process run bit for bit: the recomputed chunk files, every objective in
-``metrics.json``, ``results.csv`` and ``best.yaml``; the kept chunk must not be recomputed
+``metrics.json``, ``results.csv`` and ``best.yaml`` (but its ``execution``, as given); the kept chunk must not be recomputed
 (resume after changing the process count).
 """
 
@@ -96,7 +96,9 @@ def test_tune_two_processes_equal_one_and_resume_across_counts(tmp_path):
     assert _floats(m1, m2) <= 1e-12
     assert m1["final"] == m2["final"] and m1["final_weights"] == m2["final_weights"]
     assert (one / "results.csv").read_text() == (two / "results.csv").read_text()
-    assert (one / "best.yaml").read_text() == (two / "best.yaml").read_text()
+    b1, b2 = (yaml.safe_load((d / "best.yaml").read_text()) for d in (one, two))
+    assert b1.pop("execution")["processes"] == 1 and b2.pop("execution")["processes"] == 2
+    assert b1 == b2  # and no coordinator of the launch in best.yaml (execution as given)
     # the comparison is not between constants: the refinement moved (its steps differ)
     steps = [s["train"]["objective"] for s in m1["refined"][0]["steps"]]
     assert len(set(steps)) == len(steps) == 3, steps
