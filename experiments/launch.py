@@ -1,35 +1,44 @@
 """Local worker processes, one per core, pinned: ``execution.processes`` (``--processes``).
 
-``npgmv run`` and ``npgmv sweep`` with ``processes = P > 1`` start ``P - 1`` worker processes
-beside the command's own (process 0) and join them with ``jax.distributed`` on localhost
-(coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo`` collectives): the
-same code path as a multi-host run (``execution.distributed``), so a cluster is a launch option.
-Every process builds the same study from the same resolved config and seed and draws the same
-samples (the same keys per sample). ``npgmv run`` gives each process whole Monte-Carlo chunks
-(the r-th of every P missing ones, computed with the single process's batch shape, so results
-are bit-equal to a one-process run) and all-gathers the finished chunks; ``npgmv sweep`` shards
-each batch's samples over the processes' devices (:func:`npgmv_jax.sharding.sharded_grid`; the
-per-device batch is smaller than one process's, so results agree to rounding, ~1e-10
-relative, not bit for bit). Every process receives the gathered results; only process 0
-writes the report. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
-starts its thread pools), because XLA:CPU splits this project's small kernels over all cores
-and loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned
-processes with half the batch each reached 3.1x one unpinned process; see docs/performance.md).
+``npgmv run``, ``npgmv tune`` and ``npgmv sweep`` with ``processes = P > 1`` start ``P - 1``
+worker processes beside the command's own (process 0) and join them with ``jax.distributed`` on
+localhost (coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo``
+collectives): the same code path as a multi-host run (``execution.distributed``), so a cluster is
+a launch option. Every process builds the same study from the same resolved config and seed and
+draws the same samples (the same keys per sample).
+
+The one rule for splitting work: whole items of the single process's shape per process,
+all-gathered. ``npgmv run`` gives each process whole Monte-Carlo chunks (the r-th of every P
+missing ones; experiments/run.py); ``npgmv tune`` every batch of ``search.rollout_batch``
+rollouts (search, nominal runs, each refinement step's evaluation, report;
+:class:`experiments.tune_eval.RolloutEvaluator`) and ``npgmv sweep`` every search chunk, both
+through :func:`share`. Each item is computed by the same compiled program on the same inputs as
+in one process, so results are bit-equal to a one-process run. (Sharding a batch's samples over
+the processes instead, as the sweep once did, compiles smaller per-device batches whose programs
+round differently: ~1e-10 relative.) Every process receives the gathered results; only process 0
+writes the report. What is not split is computed by every process: building the study, the
+compiles (each process compiles its own programs), the tune's refinement gradient and its
+frozen-loop checks. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
+starts its thread pools), because XLA:CPU splits this project's small kernels over all cores and
+loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned processes
+with half the batch each reached 3.1x one unpinned process; see docs/performance.md).
 
 Why ``jax.distributed`` rather than a pool of independent workers: it worked here on CPU with
 jax 0.10.2 (the all-gather of the results costs little beside the rollouts, measured in
 ``npgmv bench``'s scale-out table), it needs no second protocol for results, and it is what a
 multi-host run uses.
 
-Resumable chunks: a chunk's file is keyed by its samples only (its fingerprint leaves
+Resumable chunks: a chunk's file is keyed by its inputs only (its fingerprint leaves
 ``execution`` out), so a run interrupted with P processes resumes with any other count. Every
-process decides from the same files which chunks to load; process 0 (``npgmv run``) or every
-process (``npgmv sweep``'s checkpoints; identical bytes, written atomically) writes a chunk only
-after the all-gather of that chunk, i.e. after every process has made its decision for it.
+process decides from the same files which chunks (and the tune's stage checkpoints) to load;
+only process 0 writes them, atomically, and only after an all-gather that every process reaches
+after its decision (a file read before a collective is never written before it), so the
+decisions agree.
 
-``auto`` picks one process per core when the Monte-Carlo work is at least
-:data:`AUTO_MIN_SAMPLE_STEPS` sample-steps (each extra process costs its start: importing JAX
-and compiling its programs, ~3-10 s here), else 1. A failed worker ends the whole command
+``auto`` picks one process per core when the Monte-Carlo work (:func:`run_work`,
+:func:`tune_work`, :func:`sweep_work`) is at least :data:`AUTO_MIN_SAMPLE_STEPS` sample-steps
+(each extra process costs its start: importing JAX and compiling its programs, ~3-10 s here for
+a run, more for a tune), else 1. A failed worker ends the whole command
 (exit status 1) with the tail of its log.
 """
 
@@ -65,10 +74,13 @@ __all__ = [
     "Workers",
     "cores",
     "jax_started",
+    "launched_execution",
     "pin",
     "resolve_processes",
     "run_work",
+    "share",
     "sweep_work",
+    "tune_work",
 ]
 
 
@@ -109,7 +121,7 @@ def distributed_execution(config, coordinator: str, num_processes: int, process_
     from experiments.config.schema import DistributedConfig, ExecutionConfig
 
     exe = ExecutionConfig(
-        shard=config.kind != "run",  # run: whole chunks per process (experiments/run.py)
+        shard=False,  # whole batches per process (run: experiments/run.py; tune, sweep: share)
         distributed=DistributedConfig(
             coordinator=coordinator, num_processes=num_processes, process_id=process_id
         ),
@@ -117,6 +129,16 @@ def distributed_execution(config, coordinator: str, num_processes: int, process_
         pin=False,
     )
     return config.model_copy(update={"execution": exe})
+
+
+_LAUNCHED: dict[str, Any] = {}
+
+
+def launched_execution(execution):
+    """The ``execution`` the user gave, for the config of a process of a local launch (whose
+    ``execution`` :func:`distributed_execution` replaced: a coordinator that is gone after the
+    command); ``execution`` itself otherwise. For configs written as results (``best.yaml``)."""
+    return _LAUNCHED.get("execution", execution)
 
 
 def _free_port() -> int:
@@ -223,6 +245,7 @@ def _worker(spec: dict[str, Any]) -> int:
 
     kind = spec["command"]
     config = validate_config(spec["config"], kind)
+    _LAUNCHED["execution"] = config.execution
     config = distributed_execution(config, spec["coordinator"], spec["num_processes"], rank)
     start(config.execution)
     use_precision(config.precision)
@@ -235,8 +258,12 @@ def _worker(spec: dict[str, Any]) -> int:
         from experiments.sweep import run_sweep
 
         run_sweep(config, out, resume=spec["resume"], progress=False)
+    elif kind == "tune":
+        from experiments.tune import run_tune
+
+        run_tune(config, out, resume=spec["resume"], progress=False)
     else:
-        raise ValueError(f"command: expected 'run' or 'sweep', got {kind!r}")
+        raise ValueError(f"command: expected 'run', 'sweep' or 'tune', got {kind!r}")
     import jax
 
     jax.distributed.shutdown()
@@ -275,6 +302,7 @@ class ScaleOut:
                 self.affinity = None
             pin(0)
         if P > 1:
+            _LAUNCHED["execution"] = exe
             self.workers = Workers(command, config, out, P, resume)
             self.config = distributed_execution(config, self.workers.coordinator, P, 0)
             print(
@@ -292,6 +320,7 @@ class ScaleOut:
             else:
                 self.workers.stop()
             self.workers = None
+            _LAUNCHED.pop("execution", None)
         if self.affinity is not None:
             try:
                 os.sched_setaffinity(0, self.affinity)
@@ -326,3 +355,87 @@ def sweep_work(config) -> int:
 
     S = config.scenario.samples
     return len(grid_points(config)) * len(evaluated_controllers(config)) * S * config.scenario.steps
+
+
+def tune_work(config) -> int:
+    """Monte-Carlo sample-steps of ``npgmv tune``, counted without JAX: the search (candidates
+    generated plus the start, on the train samples) and each refinement step on the train,
+    held-out and validation samples, weighted by the horizon's cost (a step of horizon ``N > 10``
+    costs about ``N / 10`` times one of ``N = 10``, whose rate :data:`AUTO_MIN_SAMPLE_STEPS`
+    assumes)."""
+    s, r, v = config.search, config.refine, config.validation
+    steps = round(config.scenario.duration / config.scenario.Ts)
+    n = _n_candidates(s.candidates)
+    per_step = s.n_train + s.n_heldout + (v.n or 0)
+    samples = (n + 1) * s.n_train + r.steps * r.top_k * per_step
+    horizon = getattr(config.controllers[config.tune], "horizon", 10) or 10
+    return int(samples * steps * max(1.0, horizon / 10))
+
+
+def _n_candidates(cands) -> int:
+    """Candidates a family generates (an estimate for ``auto``: a grid's product of its axes)."""
+    if getattr(cands, "kind", "grid") == "random":
+        return int(cands.n)
+    axes = getattr(cands, "axes", None)
+    values = (
+        list(axes.values())
+        if axes is not None
+        else [getattr(cands, f) for f in ("kp", "ki", "kd") if getattr(cands, f, None) is not None]
+    )
+    n = 1
+    for v in values:
+        n *= max(1, len(v)) if isinstance(v, tuple | list) else 1
+    return n
+
+
+# ---------------------------------------------------------------------------------------------
+# The one rule for splitting work over the processes (npgmv tune's rollout batches, npgmv
+# sweep's search chunks)
+
+_SHARING = threading.local()
+
+
+def share(compute, n: int, done=None) -> list:
+    """``[compute(i) for i in range(n)]``, the items split over the processes of a
+    ``jax.distributed`` run; every process gets every result.
+
+    The items go in rounds of ``P`` (the process count): in the round starting at item ``g``
+    process ``r`` computes item ``g + r`` (in a short last round the spare processes repeat the
+    round's first item and their copy is dropped) and the round's results are all-gathered
+    (``multihost_utils.process_allgather``). ``compute(i)`` must return a pytree of arrays with the
+    same structure and shapes for every ``i`` (e.g. one batch of the single process's batch
+    shape: then the results are bit-equal to a one-process run, the same compiled program on the
+    same inputs). ``done(i, result)``, if given, is called on every process for every item in
+    order as its round finishes (to checkpoint it). Every process must call ``share`` with the
+    same ``n``, in the same order as its other collectives. A ``share`` inside another's
+    ``compute`` runs its items locally (no nested collectives). One process: a plain loop.
+    """
+    import jax
+
+    P = jax.process_count()
+    results: list = []
+    if P == 1 or getattr(_SHARING, "active", False):
+        for i in range(n):
+            results.append(compute(i))
+            if done is not None:
+                done(i, results[-1])
+        return results
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    rank = jax.process_index()
+    for g in range(0, n, P):
+        group = list(range(g, min(g + P, n)))
+        _SHARING.active = True
+        try:
+            mine = compute(group[rank] if rank < len(group) else group[0])
+        finally:
+            _SHARING.active = False
+        mine = jax.tree_util.tree_map(np.asarray, mine)
+        every = multihost_utils.process_allgather(mine, tiled=False)
+        for r, i in enumerate(group):
+            res = jax.tree_util.tree_map(lambda a, r=r: np.asarray(a[r]), every)
+            results.append(res)
+            if done is not None:
+                done(i, res)
+    return results
