@@ -357,12 +357,22 @@ def sweep_work(config) -> int:
     return len(grid_points(config)) * len(evaluated_controllers(config)) * S * config.scenario.steps
 
 
+# ``auto`` starts one process for a tune, whatever its size: measured on the arm's tune
+# (configs/tune_robot_arm.yaml, this 2-core machine shared with other work), 2 pinned processes
+# took 505 s against 363 s for one (identical results): the refinement's gradient, ~73 % of the
+# time, is not split, and every process compiles its own programs. ``--processes 2`` still
+# splits the search and every evaluation; see tune_work for the size it would be judged by.
+TUNE_AUTO_SPLITS = False
+
+
 def tune_work(config) -> int:
     """Monte-Carlo sample-steps of ``npgmv tune``, counted without JAX: the search (candidates
     generated plus the start, on the train samples) and each refinement step on the train,
     held-out and validation samples, weighted by the horizon's cost (a step of horizon ``N > 10``
     costs about ``N / 10`` times one of ``N = 10``, whose rate :data:`AUTO_MIN_SAMPLE_STEPS`
-    assumes)."""
+    assumes). 0 (``auto``: one process) while :data:`TUNE_AUTO_SPLITS` is False."""
+    if not TUNE_AUTO_SPLITS:
+        return 0
     s, r, v = config.search, config.refine, config.validation
     steps = round(config.scenario.duration / config.scenario.Ts)
     n = _n_candidates(s.candidates)

@@ -55,6 +55,7 @@ jax.config.update("jax_enable_x64", True)
 # the end.
 _LONG_FIRST = (
     "test_processes.py",
+    "test_tune_processes.py",
     "test_tune.py",
     "test_cli_reliability.py",
     "test_run.py",

@@ -104,20 +104,24 @@ def test_tune_two_processes_equal_one_and_resume_across_counts(tmp_path):
     assert len(set(steps)) == len(steps) == 3, steps
 
 
-def test_tune_work_sets_auto():
-    """``auto``: the tiny tune runs in one process, the arm tune (N = 40: 21 kept PD candidates
-    + the start on 16 train samples, 6 refinement steps on 48 samples, 300 steps each, weighted
-    N / 10 = 4) in one per core."""
+def test_tune_work_sets_auto(monkeypatch):
+    """``auto`` runs a tune in one process (measured slower with two: the refinement's gradient is
+    not split); the size rule it would use otherwise: the tiny tune stays below the threshold, the
+    smooth arm tune (N = 40: 23 PD candidates + the start on 16 train samples, 6 refinement steps
+    on 48 samples, 300 steps each, weighted N / 10 = 4) is above it."""
+    from experiments import launch
     from experiments.config import load_config, validate_config
     from experiments.launch import AUTO_MIN_SAMPLE_STEPS, resolve_processes, tune_work
     from tests.test_tune import tiny_data
 
     tiny = validate_config(tiny_data(), "tune")
+    arm = load_config(
+        Path(__file__).resolve().parents[1] / "configs" / "tune_robot_arm_smooth.yaml", kind="tune"
+    )
+    assert resolve_processes(arm.execution, tune_work(arm)) == 1
+    monkeypatch.setattr(launch, "TUNE_AUTO_SPLITS", True)
     assert tune_work(tiny) < AUTO_MIN_SAMPLE_STEPS
     assert resolve_processes(tiny.execution, tune_work(tiny)) == 1
-    arm = load_config(
-        Path(__file__).resolve().parents[1] / "configs" / "tune_robot_arm.yaml", kind="tune"
-    )
     # (23 generated + 1) x 16 + 6 x (16 + 16 + 16) = 672 rollouts of 300 steps, x 4
     assert tune_work(arm) == 672 * 300 * 4
     n = len(os.sched_getaffinity(0))
