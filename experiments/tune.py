@@ -86,6 +86,7 @@ from experiments.tune_report import (
     metrics_dict,
     result_rows,
     stage_weights,
+    validated_order,
     weights_config,
 )
 from tuning.refine import forward_mode
@@ -239,6 +240,12 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     t0 = time.perf_counter()
     res = search(problem, out / "search", resume, progress=progress)
     rows, order = _rank(problem, res)
+    order, search_choice = validated_order(problem, res, order, out / "validate_top", resume)
+    if search_choice:
+        _log(
+            f"search best by held-out and validation among the train top "
+            f"{config.search.validate_top} and the start: candidate {order[0]}"
+        )
     lap("search_s", t0)
     t0 = time.perf_counter()
     nominal = nominal_runs(problem)
@@ -272,6 +279,7 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
         "summary": summary, "refined": refined, "best": best, "final": final,
         "final_label": label, "rule": rule, "final_weights": wcfg, "candidates": cblock,
         "stability": stability, "timings": timings, "margin_labels": margin_labels,
+        "search_choice": search_choice,
     }  # fmt: skip
     metrics = metrics_dict(problem, ctx)
     metrics["execution"] = {"processes": jax.process_count(), "cpu_s": cpu}

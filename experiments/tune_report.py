@@ -36,6 +36,7 @@ __all__ = [
     "candidates_block",
     "evaluate_stages",
     "final_choice",
+    "validated_order",
     "result_rows",
     "weights_config",
 ]
@@ -204,10 +205,8 @@ def evaluate_stages(problem, names, weights, out: Path, resume: bool, known=None
     return summary
 
 
-def final_choice(summary: dict, names: list[str], tolerance: float = 0.0) -> tuple[str, str]:
-    """``(stage, rule)``: the final stage by :data:`FINAL_RULE` (module docstring); ``names[0]``
-    is the start, whose validation objective a stage may not exceed by more than ``tolerance``
-    (relative: ``validation.tolerance``, the refinement veto's)."""
+def _choice_key(summary: dict, names: list[str], tolerance: float):
+    """The sort key of :data:`FINAL_RULE` over ``summary`` (``names[0]``: the reference start)."""
     v0 = (summary[names[0]].get("validation") or {}).get("objective")
 
     def key(n):
@@ -225,9 +224,52 @@ def final_choice(summary: dict, names: list[str], tolerance: float = 0.0) -> tup
             k.append(s["train"]["objective"])
         return (*k, names.index(n))
 
+    return key
+
+
+def final_choice(summary: dict, names: list[str], tolerance: float = 0.0) -> tuple[str, str]:
+    """``(stage, rule)``: the final stage by :data:`FINAL_RULE` (module docstring); ``names[0]``
+    is the start, whose validation objective a stage may not exceed by more than ``tolerance``
+    (relative: ``validation.tolerance``, the refinement veto's)."""
     s0 = summary[names[0]]
     rule = FINAL_RULE if (s0.get("heldout") or s0.get("validation")) else "train objective"
-    return min(names, key=key), rule
+    return min(names, key=_choice_key(summary, names, tolerance)), rule
+
+
+def validated_order(problem, res, order, out: Path, resume: bool) -> tuple[list[int], list[dict]]:
+    """The search ranking with its head re-ranked on held-out and validation samples: the
+    ``search.validate_top`` best candidates by the train objective and the start, evaluated on
+    every set (resumable under ``out``), ordered by :data:`FINAL_RULE`; the rest keep their train
+    order. Returns ``(order, records)``: the new order (its first entry is the search best, which
+    the refinement starts from) and one record per re-ranked candidate."""
+    k = problem.config.search.validate_top
+    if k == 0 or (problem.heldout is None and problem.validation is None):
+        return list(order), []
+    ocfg = problem.config.search.objective
+    top = [int(i) for i in order[:k]]
+    cands = [0] + [i for i in top if i != 0]
+    names = [f"c{i}" for i in cands]
+    known = {
+        n: {"train": candidate_summary(res, i, ocfg, problem.m)}
+        for n, i in zip(names, cands, strict=True)
+    }
+    weights = stack_weights([problem.weights_of(i) for i in cands], problem.sizes)
+    summary = evaluate_stages(problem, names, weights, out, resume, known)
+    key = _choice_key(summary, names, problem.config.validation.tolerance)
+    choosable = [n for n, i in zip(names, cands, strict=True) if i != 0 or problem.rankable[0]]
+    ranked = [cands[names.index(n)] for n in sorted(choosable, key=key)]
+    records = [
+        {"index": i, "label": problem.candidates[i].label, "train_rank": _rank_of(order, i)}
+        | {s: summary[n][s] and {f: summary[n][s][f] for f in ("objective", "n_diverged")}
+           for s in SETS}
+        for n, i in zip(names, cands, strict=True)
+    ]  # fmt: skip
+    return ranked + [int(i) for i in order if int(i) not in ranked], records
+
+
+def _rank_of(order, i: int) -> int | None:
+    hits = [r for r, j in enumerate(order) if int(j) == i]
+    return hits[0] + 1 if hits else None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -383,6 +425,7 @@ def metrics_dict(problem, ctx: dict) -> dict:
             "index": int(best),
             "label": problem.candidates[best].label,
             "weights": weights_config(problem, problem.candidates[best]),
+            "chosen_among": ctx.get("search_choice") or [],  # validate_top: the re-ranked head
         },
         "refined": [
             {

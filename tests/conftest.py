@@ -21,6 +21,7 @@ benchmarks (``npgmv bench``) always do.
 """
 
 import os
+import time
 from pathlib import Path
 
 if os.environ.get("NPGMV_TEST_JAX_CACHE", "1") != "0":
@@ -44,8 +45,35 @@ if os.environ.get("NPGMV_TEST_XLA_FAST_COMPILE", "1") != "0":
     os.environ["XLA_FLAGS"] = " ".join(_flags)  # before jax starts XLA; subprocesses inherit it
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _repair_compilation_cache() -> None:
+    """Give every cache entry its access-time file. A process killed between JAX writing an
+    entry and its ``-atime`` file (the SIGINT / SIGTERM tests kill their subprocesses) leaves an
+    entry that makes every later write to the cache fail (JAX's eviction scan reads each entry's
+    atime), so the rest of the run would compile everything again."""
+    d = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if not d or not os.path.isdir(d):
+        return
+    for entry in Path(d).glob("*-cache"):
+        atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
+        if not atime.exists():
+            try:
+                atime.write_bytes(time.time_ns().to_bytes(8, "little"))
+            except OSError:
+                pass
+
+
+_repair_compilation_cache()
+
+
+@pytest.fixture(autouse=True)
+def _cache_kept_writable():
+    yield
+    _repair_compilation_cache()
 
 
 # The test files that take longest (subprocess CLI runs, multi-process runs, tunes, gradients

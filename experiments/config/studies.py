@@ -318,6 +318,12 @@ class SearchConfig(Model):
     objective: ObjectiveConfig = Field(default_factory=ObjectiveConfig, description="objective")
     n_train: PosInt = Field(64, description="Monte-Carlo samples used to rank candidates")
     n_heldout: NonNegInt = Field(64, description="fresh samples used to report the winners")
+    validate_top: NonNegInt = Field(
+        4,
+        description="the best candidates by the train objective that are also evaluated on the "
+        "held-out and validation samples; the search best is the best of them (and the start) by "
+        "the final choice's rule; 0 = the train ranking alone",
+    )
     stability: Bool = Field(
         True,
         description="screen every candidate's frozen loop at the nominal operating point "
