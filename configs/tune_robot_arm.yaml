@@ -10,19 +10,22 @@
 # What it does:
 # 1. candidates (search.candidates, family pid): the config's PID (the study's PD gains, from
 #    which its NPGMV weights are derived) and random PD gains per joint; each is screened on the
-#    frozen linearisation of the NPGMV's model at rest (delay-free, paper §6.2, plus the
-#    describing function of the 3 N m per sample rate limit); the survivors become NPGMV weights
+#    frozen linearisation of the NPGMV's model at rest (delay-free, paper §6.2; not the rate-limit
+#    describing function: the QP keeps every move within the limit, so the limiter never acts,
+#    and that test dropped 7 of 11 bounded candidates, the best among them); the survivors become
+#    NPGMV weights
 #    by §9 (Pc = the PID, Fc = F0/(1 - z^-1), F0 = (Ep E0)' scaled for N = 40 by the first-move
 #    gain rule; see docs/algorithm.md). Screened-out candidates are listed in results.csv, not
 #    simulated, except one nominal rollout each to measure the screen's hit rate.
 # 2. every kept candidate on the train samples of the uncertain arm (the constrained QP in every
-#    step of every rollout); CVaR of the per-sample cost;
+#    step of every rollout); CVaR of the per-sample cost; the 4 best and the start also on the
+#    held-out and validation samples, the search best chosen among them by the final rule (4.);
 # 3. Adam on the best candidate's log kp, log kd per joint and the control costing's scale,
 #    through the exact §9 map and the closed loop with its QP (forward mode; the QP's derivative
-#    is implicit, the KKT system at the active set it found: with this controller's qp.tol 1e-8
-#    that set is not always the exact one and the gradient is approximate, 1-54 % off central
-#    differences per component on a 0.6 s version of this loop, within 1.3e-3 with tol 1e-12;
-#    every step descended all the same); every step is evaluated on held-out and validation
+#    is implicit, the KKT system at the active set it found: at this controller's qp.tol 1e-8 that
+#    set is not always the exact one, 1-54 % off central differences per component on a 0.6 s
+#    version of this loop, so the gradient's rollouts solve the QP to 1e-12: within 1.3e-3);
+#    every step is evaluated on held-out and validation
 #    samples (a wider uncertainty: lighter and heavier payloads, more friction); a step that
 #    worsens the validation CVaR, adds validation divergences or pushes the frozen loop's
 #    spectral radius above rho_max at the margin points is vetoed;
@@ -38,18 +41,18 @@
 # 2.6 s instead of 6 s. The search ranges are
 # 1/2x..4x of the PD's kp and 1/4x..2x of its kd.
 #
-# Measured (float64, 2 CPU cores shared, 1-min load average 10.4-14.5, median 12.5; the job got
-# 23 % of the core-pair): 8.9 min wall (8.7 min inside run_tune: build 21 s, search 84 s, nominal
-# runs 9 s, refinement 348 s, report 59 s). 12 PD candidates generated, 8 dropped by the
-# rate-limit screen, 4 kept + the start; the screen's hit rate on the nominal arm 0.36 (4 kept
-# bounded, 0 kept diverged, 7 dropped bounded, 0 dropped diverged, 1 dropped without weights):
-# with the limit in the QP the plant's rate limiter never clips, so its describing function
-# drops bounded candidates here. CVaR (train / held-out / validation): start 28.16 / 28.51 /
-# 29.62, search best (kp = [90, 52.4], kd = [14.2, 4.47]) 25.78 / 26.26 / 28.11, refined (3
-# steps, none vetoed; kp = [145, 95.3], kd = [7.92, 2.47], control scale 0.559) 20.17 / 20.26 /
-# 21.31: held-out -28.9 %, validation -28.1 %; no sample diverged at any stage on any set (mean
-# RMS error on the held-out arms: start 10.5 / 11.1 deg, refined 8.2 / 6.8 deg). The train CVaR
-# still fell ~7 % per step at the end: more steps would gain more, at ~40-50 s each here.
+# Measured (float64, 2 CPU cores, 1-min load average 0.8-1.6: the machine nearly to itself):
+# 4.0 min wall (3.9 min inside run_tune: build 8 s, search 101 s with the validated head, nominal
+# runs 3 s, refinement 107 s, report 13 s). 12 PD candidates generated, 1 dropped (no weights:
+# the first-move gain check), 11 kept + the start; the screen's hit rate on the nominal arm 1.0
+# (11 kept bounded, none diverged: nothing for the delay-free screen to catch here). CVaR
+# (train / held-out / validation): start 28.16 / 28.51 / 29.62; the train ranking's best
+# (kp = [198, 196], kd = [7.79, 6.78]) 20.04 / 19.97 / 43.72 fails the validation rule, and so
+# does the 4th (validation 300.2); search best (train rank 2, kp = [245, 172], kd = [29.5, 9.84])
+# 22.50 / 22.43 / 22.57; refined (3 steps, none vetoed; kp = [193, 292], kd = [17.3, 5.64],
+# control scale 1.29) 19.21 / 19.26 / 20.50: held-out -32.4 %, validation -30.8 %; no sample
+# diverged at any stage on any set (mean RMS error on the held-out arms: start 10.6 / 11.1 deg,
+# refined 9.9 / 4.6 deg). The train CVaR still fell ~3 % per step at the end.
 #
 # Units: angles written as signals are degrees (reference, noise, initial output) and so is `de`;
 # torques N m; torque rates N m per sample; times s; gains act on rad (kp N m/rad, kd N m s/rad).
