@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, NamedTuple
 
 import jax
@@ -21,15 +22,30 @@ import jax.numpy as jnp
 from .model import AugMatrices, StateDependentModel, aug_offsets, augment
 
 # Largest product (rows x inner x columns multiply-adds) written as one elementwise
-# multiply-and-sum (see _small_matmul).
-SMALL_MATMUL_MAX = 4096
+# multiply-and-sum (see _small_matmul) while tracing inside fused_small_products(); 0 outside it.
+SMALL_MATMUL_MAX = 0
+
+
+@contextlib.contextmanager
+def fused_small_products(limit: int = 4096):
+    """Trace the horizon's small products as fused elementwise multiply-and-sums (``limit``:
+    the largest, in multiply-adds). For a batch-1 step (``npgmv_jax.control.lean``): one
+    kernel per horizon step instead of a dot plus the slicing around it (measured -8 % on the
+    lean step). Under ``vmap`` the dot is faster (measured 10-15 % more sample-steps/s at batch
+    64-256 without it), so it is off by default."""
+    global SMALL_MATMUL_MAX
+    old, SMALL_MATMUL_MAX = SMALL_MATMUL_MAX, int(limit)
+    try:
+        yield
+    finally:
+        SMALL_MATMUL_MAX = old
 
 
 def _small_matmul(a, b):
-    """``a @ b`` for a 2-D ``a`` (p, q) and ``b`` (q, s); a small product as an elementwise
-    multiply-and-sum, which XLA fuses with its neighbours (one kernel per horizon step instead
-    of a separate dot kernel plus the slicing and updates around it); the sum runs over ``q`` in
-    order, as the dot does, so the result is the same to rounding."""
+    """``a @ b`` for a 2-D ``a`` (p, q) and ``b`` (q, s); a small product (inside
+    :func:`fused_small_products`) as an elementwise multiply-and-sum, which XLA fuses with its
+    neighbours; the sum runs over ``q`` in order, as the dot does, so the result is the same to
+    rounding."""
     p, q = a.shape
     if p * q * b.shape[1] > SMALL_MATMUL_MAX:
         return a @ b

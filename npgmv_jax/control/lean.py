@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..predictor import fused_small_products
+
 
 class Packer:
     """Packs a pytree into one flat buffer per dtype and back (static layout).
@@ -101,7 +103,8 @@ class LeanStep:
         args = (self.params, sp.pack(state), observation, r_preview)
         if self._with_signals:
             args = args + (signals,)
-        lowered = jax.jit(lean).lower(*args)
+        with fused_small_products():  # batch 1: the fused form is faster (predictor)
+            lowered = jax.jit(lean).lower(*args)
         self.compiled = lowered.compile()
 
     def pack(self, state) -> tuple:
