@@ -373,6 +373,18 @@ def test_cli_tune_end_to_end_and_resume(tmp_path, capsys):
         list(stages).index(n),
     )
     assert m["final"] == min(stages, key=key)
+    # the search best: the best by the same rule among the train ranking's head and the start
+    among = m["search_best"]["chosen_among"]
+    assert among[0]["index"] == 0 and len(among) >= 2
+    v0 = among[0]["validation"]["objective"]
+    rule = lambda c: (  # noqa: E731
+        c["validation"]["n_diverged"],
+        c["validation"]["objective"] > v0,
+        c["heldout"]["objective"],
+        c["validation"]["objective"],
+    )
+    assert m["search_best"]["index"] == min(among, key=rule)["index"]
+    assert {c["train_rank"] for c in among[1:]} <= set(range(1, 5))
     for n, st in stages.items():  # every stage on every set, divergences counted
         assert {s: st[s]["n_diverged"] for s in ("train", "heldout", "validation")} == m[
             "divergences"
