@@ -114,7 +114,8 @@ def schema_markdown() -> str:
         seen: list = []
         _models_in(cls, seen)
         if title != "run":
-            seen = [m for m in seen if m is cls or m.__module__.endswith("studies")]
+            own = ("studies", "candidates")  # the tune / sweep modules (not the study's own)
+            seen = [m for m in seen if m is cls or m.__module__.endswith(own)]
         parts.append(f"## `npgmv {title}`\n")
         parts.extend(_model_section(m) for m in seen)
     return "\n".join(parts)
