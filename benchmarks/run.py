@@ -60,13 +60,19 @@ from tqdm import tqdm
 
 from benchmarks import bench_constrained as bc
 from benchmarks import numpy_ref as nr
+from benchmarks.bench_compare import compare_section
+from benchmarks.bench_profile import profile_section
 from benchmarks.bench_report import FLOP_NOTES, plot_scaling, render_markdown  # noqa: F401
 from benchmarks.latency import _STATES, latency_section  # noqa: F401 (monkeypatched in tests)
 from benchmarks.scaleout import _n_kinds, render_scaleout, scaleout_section, summary
-from benchmarks.scenario import X_INIT, Scenario, jax_setup, perturbed_thetas, theta_np
-from npgmv_jax.closed_loop import ClosedLoop
-from npgmv_jax.control import preview_window
-from npgmv_jax.simulate import plant_step
+from benchmarks.scenario import Scenario, jax_setup, perturbed_thetas
+from benchmarks.timing import (  # noqa: F401 - re-exported (device_check.sh, latency.py)
+    DTYPES,
+    _compile,
+    _rollout_axes,
+    _timed,
+    rollout_compiled,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Plans
@@ -127,68 +133,6 @@ QUICK = dict(
     scaleout_steps=50,
 )
 QUICK_BATCHES_F32 = (64,)  # quick mode: float32 throughput at one batch only
-DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
-
-
-def _timed(fn, *args, repeats=1, min_time=0.5, max_repeats=7):
-    """Run ``fn(*args)`` (already compiled) at least ``repeats`` times and until ``min_time``
-    seconds have been spent (at most ``max_repeats``); best wall and best CPU seconds."""
-    walls, cpus = [], []
-    out = None
-    while len(walls) < max(repeats, 1) or (sum(walls) < min_time and len(walls) < max_repeats):
-        t, c = time.perf_counter(), time.process_time()
-        out = jax.block_until_ready(fn(*args))
-        walls.append(time.perf_counter() - t)
-        cpus.append(time.process_time() - c)
-    return min(walls), min(cpus), out
-
-
-def _compile(fn, *args):
-    """``(compiled, trace+lower seconds, compile seconds)``."""
-    t = time.perf_counter()
-    low = jax.jit(fn).lower(*args)
-    t1 = time.perf_counter()
-    comp = low.compile()
-    return comp, t1 - t, time.perf_counter() - t1
-
-
-_ROLLOUTS: dict = {}
-
-
-def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0):
-    """Compiled metrics-only rollout of ``B`` samples (cached per configuration).
-
-    ``B = 1`` is the plain jitted single-sample rollout (no ``vmap``: under ``vmap`` every
-    ``lax.cond`` becomes a select of both branches); ``B > 1`` is ``jax.vmap`` over the true
-    plant parameters (``perturbed_thetas(B, seed=B)``). Returns ``(compiled, args, compile_s)``.
-    """
-    key = (N, dname, B, steps, nd)
-    if key not in _ROLLOUTS:
-        dt = DTYPES[dname]
-        sc = Scenario(N=N, nd=nd, steps=steps)
-        loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
-        lm = dataclasses.replace(loop, record="metrics")
-        thetas = perturbed_thetas(B, seed=B, dtype=dt)
-        if B == 1:
-            f = lm.rollout
-            simB = sim._replace(theta=jax.tree_util.tree_map(lambda a: a[0], thetas))
-        else:
-            f = jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))
-            simB = sim._replace(theta=thetas)
-        args = (simB, cparams, ref, jax.random.PRNGKey(0))
-        comp, t_low, t_comp = _compile(f, *args)
-        jax.block_until_ready(comp(*args))
-        _ROLLOUTS[key] = (comp, args, t_low + t_comp)
-    return _ROLLOUTS[key]
-
-
-def _rollout_axes(sim):
-    return (jax.tree_util.tree_map(lambda _: None, sim)._replace(theta=0), None, None, None)
-
-
-# ---------------------------------------------------------------------------------------------
-# Analytic flop count
-# ---------------------------------------------------------------------------------------------
 
 
 def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: int = 4):
@@ -283,148 +227,6 @@ def peak_matmul(n: int) -> dict:
     return out
 
 
-def _loop_step_fn(loop: ClosedLoop):
-    """One closed-loop sample-step (controller + limits + RK4 plant + noise) as one function,
-    the body of ``ClosedLoop.rollout`` without the metrics: ``(c, t) -> c``."""
-    plant, ctrl = loop.plant, loop.controller
-
-    def step(cparams, sim, ref, key, c, t):
-        k_w, k_v = jax.random.split(key)
-        dt = sim.x_init.dtype
-        x = c["x"]
-        zm = plant.output(x, sim.theta) + sim.v_std * jax.random.normal(
-            jax.random.fold_in(k_v, t), (plant.ny,), dt
-        )
-        u_cmd, cs, _ = ctrl.step(cparams, c["cs"], zm, preview_window(ref, t, ctrl.preview_length))
-        u_lim = jnp.clip(u_cmd, c["u_prev"] - sim.du_max, c["u_prev"] + sim.du_max)
-        u_lim = jnp.clip(u_lim, sim.u_min, sim.u_max)
-        x_next = plant_step(
-            plant, sim.theta, x, u_lim, c["w"] + sim.w_const, loop.Ts, loop.substeps
-        )
-        a = sim.w_pole
-        w = a * c["w"] + jnp.sqrt(1 - a**2) * sim.w_std * jax.random.normal(
-            jax.random.fold_in(k_w, t), (plant.nw,), dt
-        )
-        return dict(x=x_next, cs=cs, w=w, u_prev=u_lim), u_lim, x[:2]
-
-    return step
-
-
-def _python_loop(loop, cparams, sim, ref, key, steps, step_c):
-    """Closed loop driven from Python, one jitted sample-step per call."""
-    dt = sim.x_init.dtype
-    nw = loop.plant.nw
-    w0 = sim.w_std * jax.random.normal(jax.random.fold_in(key, 7), (nw,), dt)
-    c = dict(
-        x=sim.x_init, cs=loop.controller.init(cparams), w=w0, u_prev=jnp.zeros(loop.plant.m, dt)
-    )
-    us, ys = [], []
-    for t in range(steps):
-        c, u, y = step_c(cparams, sim, ref, key, c, jnp.asarray(t, jnp.int32))
-        us.append(u)
-        ys.append(y)
-    return np.asarray(jnp.stack(us)), np.asarray(jnp.stack(ys))
-
-
-def compare_section(plan, bar) -> list[dict]:
-    """Outputs of NumPy, the Python-looped jitted step and the scan rollout checked equal
-    (float64, 1e-8), then the three timed on the same work."""
-    rows = []
-    nr.limit_blas_threads(1)
-    for N in plan["compare_N"]:
-        sc = Scenario(N=N, steps=plan["eq_steps"])
-        loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
-        key = jax.random.PRNGKey(0)
-        # (c) scan rollout, batch 1, full record
-        roll = jax.jit(loop.rollout)
-        tr = jax.block_until_ready(roll(sim, cparams, ref, key)).trajectory
-        u_c, y_c = np.asarray(tr.u), np.asarray(tr.y)
-        # (b) jitted single-sample step from Python
-        step_c = jax.jit(_loop_step_fn(loop))
-        u_b, y_b = _python_loop(loop, cparams, sim, ref, key, sc.steps, step_c)
-        # (a) NumPy
-        ctrl_np = nr.from_scenario(sc, theta_np())  # same algorithms as the JAX step
-        # the variant a user writes first: scipy.linalg.expm of the 6x6 ZOH block and an LU solve
-        ctrl_np_x = nr.from_scenario(sc, theta_np(), zoh="expm", solver="lu")
-        out_a = nr.rollout(
-            ctrl_np, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts, sc.substeps
-        )
-        u_a, y_a = out_a["u"], out_a["y"]
-        out_x = nr.rollout(
-            ctrl_np_x, theta_np(), X_INIT, np.asarray(ref), sc.steps, sc.Ts, sc.substeps
-        )
-        u_scale = max(1.0, float(np.max(np.abs(u_c))))
-        diffs = {
-            "y_numpy_vs_scan": float(np.max(np.abs(y_a - y_c))),
-            "y_pyloop_vs_scan": float(np.max(np.abs(y_b - y_c))),
-            "u_numpy_vs_scan": float(np.max(np.abs(u_a - u_c))),
-            "u_pyloop_vs_scan": float(np.max(np.abs(u_b - u_c))),
-            "y_numpy_expm_vs_scan": float(np.max(np.abs(out_x["y"] - y_c))),
-            "u_numpy_expm_vs_scan": float(np.max(np.abs(out_x["u"] - u_c))),
-        }
-        ok = (
-            diffs["y_numpy_vs_scan"] <= 1e-8
-            and diffs["y_pyloop_vs_scan"] <= 1e-8
-            and diffs["u_numpy_vs_scan"] <= 1e-8 * u_scale
-            and diffs["u_pyloop_vs_scan"] <= 1e-8 * u_scale
-            and diffs["y_numpy_expm_vs_scan"] <= 1e-8
-            and diffs["u_numpy_expm_vs_scan"] <= 1e-8 * u_scale
-        )
-        if not ok:
-            raise RuntimeError(f"implementations disagree (N={N}): {diffs}")
-        # timing on the same work: impl_samples x impl_steps (the scan's compile excluded)
-        S, ns = plan["impl_steps"], plan["impl_samples"]
-        comp, args, _ = rollout_compiled(N, "float64", ns, S)
-        sc_wall, sc_cpu, _ = _timed(comp, *args, repeats=plan["repeats"])
-        sim_t, _, ref_t, _ = args
-        loop_t = dataclasses.replace(loop, steps=S)
-        if ns == 1:
-            th_list = [sim_t.theta]
-        else:
-            th_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], sim_t.theta) for i in range(ns)]
-        th_np = [theta_np(th) for th in th_list]
-        # the timed reference is longer than the check run's: compile the step for it first, so
-        # (b) is not charged a recompilation
-        _python_loop(loop_t, cparams, sim._replace(theta=th_list[0]), ref_t, key, 1, step_c)
-        np_wall, np_cpu, py_wall, py_cpu = np.inf, np.inf, np.inf, np.inf
-        npx_wall = np.inf
-        for _ in range(plan["impl_repeats"]):  # best of a few: less sensitive to other load
-            t, c = time.perf_counter(), time.process_time()
-            nr.rollout_batch(ctrl_np, th_np, X_INIT, np.asarray(ref_t), S, sc.Ts, sc.substeps)
-            np_wall = min(np_wall, time.perf_counter() - t)
-            np_cpu = min(np_cpu, time.process_time() - c)
-            t = time.perf_counter()
-            nr.rollout_batch(ctrl_np_x, th_np, X_INIT, np.asarray(ref_t), S, sc.Ts, sc.substeps)
-            npx_wall = min(npx_wall, time.perf_counter() - t)
-            t, c = time.perf_counter(), time.process_time()
-            for th in th_list:
-                _python_loop(loop_t, cparams, sim._replace(theta=th), ref_t, key, S, step_c)
-            py_wall = min(py_wall, time.perf_counter() - t)
-            py_cpu = min(py_cpu, time.process_time() - c)
-        work = ns * S
-        rows.append(
-            {
-                "N": N,
-                "dtype": "float64",
-                "check_steps": sc.steps,
-                "max_abs_diff": diffs,
-                "u_scale": u_scale,
-                "equal_1e-8": ok,
-                "samples": ns,
-                "steps": S,
-                "numpy_sps": work / np_wall,
-                "numpy_expm_lu_sps": work / npx_wall,
-                "pyloop_sps": work / py_wall,
-                "scan_sps": work / sc_wall,
-                "numpy_sps_cpu": work / np_cpu,
-                "pyloop_sps_cpu": work / py_cpu,
-                "scan_sps_cpu": work / sc_cpu,
-            }
-        )
-        bar.update(1)
-    return rows
-
-
 def throughput_section(plan, bar, quick) -> list[dict]:
     rows = []
     for N, dname in plan["throughput_configs"]:
@@ -451,133 +253,6 @@ def throughput_section(plan, bar, quick) -> list[dict]:
                 }
             )
             bar.update(1)
-    return rows
-
-
-def profile_section(plan, bar) -> list[dict]:
-    """Per-component cost of one control step under vmap (float64, N = 30), microseconds per
-    sample (wall and CPU), from separately jitted pieces fed with realistic inputs."""
-    from jax.scipy.linalg import cho_factor, cho_solve
-
-    from npgmv_jax.control import _markov_toeplitz
-    from npgmv_jax.predictor import Signals, eval_aug, predict_horizon, sizes_of
-
-    B, N = plan["profile_batch"], 30
-    sc = Scenario(N=N, steps=40)
-    loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
-    model = ctrl.model
-    sz = sizes_of(model, cparams, 1)
-    # realistic states: the end of the latency section's closed-loop run (N = 30, float64),
-    # perturbed per sample
-    cs_end, x_end = _STATES.get((N, "float64"), (ctrl.init(cparams), sim.x_init))
-    rng = np.random.default_rng(5)
-    thetas = perturbed_thetas(B, seed=5)
-    X = jnp.asarray(np.asarray(x_end) + 0.05 * rng.standard_normal((B, 4)))  # (B, 4)
-    csB = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), cs_end)
-    xa = csB.est.xhat.at[:, :4].set(X)  # (B, n)
-    csB = csB._replace(est=csB.est._replace(xhat=xa))
-    plan_du = csB.du0_plan
-    n_eval = N + 1 + sc.k + 1
-    xs_eval = xa[:, None, :] + jnp.asarray(0.05 * rng.standard_normal((B, n_eval, sz.n)))
-    rp = ref[: sc.L]
-    sig = Signals(
-        rp[sc.k :],
-        jnp.zeros((N + 1, 0)),
-        jnp.zeros((N + 1, 2)),
-        jnp.zeros((N + 1, 2)),
-        jnp.zeros((N + 1, 4)),
-    )
-
-    def p_of(th):
-        return cparams._replace(theta=th)
-
-    pieces = {}
-    pieces["full control step"] = (
-        lambda th, cs, x: jax.vmap(lambda th, cs, x: ctrl.step(p_of(th), cs, x[:2], rp)[0])(
-            th, cs, x
-        ),
-        (thetas, csB, X),
-    )
-    pieces[f"model evaluations (structured ZOH), {n_eval} per step"] = (
-        lambda th, xs: jax.vmap(
-            lambda th, xs: jax.vmap(
-                lambda x: eval_aug(model, p_of(th), sz, 1, x, jnp.zeros(2), jnp.zeros(0)).A
-            )(xs)
-        )(th, xs),
-        (thetas, xs_eval),
-    )
-    pieces["horizon prediction (Dt, Y_P; incl. N+1 model evals)"] = (
-        lambda th, x, pl: jax.vmap(
-            lambda th, x, pl: predict_horizon(model, p_of(th), sz, 1, x, pl, sig).YP
-        )(th, x, pl),
-        (thetas, xa, plan_du),
-    )
-    pred = jax.jit(jax.vmap(lambda th, x, pl: predict_horizon(model, p_of(th), sz, 1, x, pl, sig)))(
-        thetas, xa, plan_du
-    )
-    TF = _markov_toeplitz(cparams.Fc, N + 1, 2)
-    lam2 = cparams.lam.reshape(-1) ** 2
-
-    def normal_eq(YP, Dt):  # as the engine builds them for T_u = I (no T_u products)
-        return YP.T @ YP + TF + jnp.diag(lam2), YP.T @ Dt.reshape(-1)
-
-    pieces["normal equations as built (Gram + TF + Λ², T_u = I)"] = (
-        lambda YP, Dt: jax.vmap(normal_eq)(YP, Dt),
-        (pred.YP, pred.Dt),
-    )
-    pieces["normal equations, Gram only"] = (
-        lambda YP, Dt: jax.vmap(lambda Y, d: (Y.T @ Y, Y.T @ d.reshape(-1)))(YP, Dt),
-        (pred.YP, pred.Dt),
-    )
-    Mb = jax.jit(jax.vmap(normal_eq))(pred.YP, pred.Dt)
-    pieces["LU solve (jnp.linalg.solve; solver='special')"] = (
-        lambda M, b: jax.vmap(jnp.linalg.solve)(M, b),
-        Mb,
-    )
-    pieces["Cholesky solve (same matrix; solver='cholesky', used here)"] = (
-        lambda M, b: jax.vmap(lambda M, b: cho_solve(cho_factor(M), b))(M, b),
-        Mb,
-    )
-
-    from npgmv_jax import estimator as est_mod
-
-    def kalman(th, cs, x):
-        def one(th, cs, x):
-            aug = eval_aug(model, p_of(th), sz, 1, cs.est.xhat, jnp.zeros(2), jnp.zeros(0))
-            x_tt, P_tt, _ = est_mod.correct(
-                "kalman", aug, cs.est, x[:2], jnp.zeros(2), jnp.zeros(2), cparams.Rf, sz.n0 + sz.nd
-            )
-            return est_mod.time_update(aug, x_tt, P_tt, jnp.zeros(2), jnp.zeros(sz.n))
-
-        return jax.vmap(one)(th, cs, x)
-
-    pieces["Kalman correct + time update (incl. 1 model eval)"] = (kalman, (thetas, csB, X))
-    pieces["RK4 true plant (2 substeps)"] = (
-        lambda th, x: jax.vmap(
-            lambda th, x: plant_step(
-                loop.plant, th, x, jnp.ones(2), jnp.zeros(2), sc.Ts, sc.substeps
-            )
-        )(th, x),
-        (thetas, X),
-    )
-    rows = []
-    for name, (fn, args) in pieces.items():
-        comp, _, t_comp = _compile(fn, *args)
-        jax.block_until_ready(comp(*args))
-        wall, cpu, _ = _timed(comp, *args, repeats=3)
-        rows.append(
-            {
-                "component": name,
-                "batch": B,
-                "us_per_sample": wall / B * 1e6,
-                "us_per_sample_cpu": cpu / B * 1e6,
-                "compile_s": t_comp,
-            }
-        )
-        bar.update(1)
-    full = rows[0]["us_per_sample_cpu"]
-    for r in rows:
-        r["share_of_step_cpu"] = r["us_per_sample_cpu"] / full
     return rows
 
 

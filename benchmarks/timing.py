@@ -1,0 +1,81 @@
+"""Compiling and timing for ``npgmv bench``: the compiled metrics-only rollouts (cached per
+configuration) and best-of-N wall and CPU timings. Shared by the bench's sections."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.bench_report import FLOP_NOTES, plot_scaling, render_markdown  # noqa: F401
+from benchmarks.latency import _STATES, latency_section  # noqa: F401 (monkeypatched in tests)
+from benchmarks.scenario import Scenario, jax_setup, perturbed_thetas
+
+# ---------------------------------------------------------------------------------------------
+# Plans
+# ---------------------------------------------------------------------------------------------
+
+DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
+
+
+def _timed(fn, *args, repeats=1, min_time=0.5, max_repeats=7):
+    """Run ``fn(*args)`` (already compiled) at least ``repeats`` times and until ``min_time``
+    seconds have been spent (at most ``max_repeats``); best wall and best CPU seconds."""
+    walls, cpus = [], []
+    out = None
+    while len(walls) < max(repeats, 1) or (sum(walls) < min_time and len(walls) < max_repeats):
+        t, c = time.perf_counter(), time.process_time()
+        out = jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus), out
+
+
+def _compile(fn, *args):
+    """``(compiled, trace+lower seconds, compile seconds)``."""
+    t = time.perf_counter()
+    low = jax.jit(fn).lower(*args)
+    t1 = time.perf_counter()
+    comp = low.compile()
+    return comp, t1 - t, time.perf_counter() - t1
+
+
+_ROLLOUTS: dict = {}
+
+
+def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0):
+    """Compiled metrics-only rollout of ``B`` samples (cached per configuration).
+
+    ``B = 1`` is the plain jitted single-sample rollout (no ``vmap``: under ``vmap`` every
+    ``lax.cond`` becomes a select of both branches); ``B > 1`` is ``jax.vmap`` over the true
+    plant parameters (``perturbed_thetas(B, seed=B)``). Returns ``(compiled, args, compile_s)``.
+    """
+    key = (N, dname, B, steps, nd)
+    if key not in _ROLLOUTS:
+        dt = DTYPES[dname]
+        sc = Scenario(N=N, nd=nd, steps=steps)
+        loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
+        lm = dataclasses.replace(loop, record="metrics")
+        thetas = perturbed_thetas(B, seed=B, dtype=dt)
+        if B == 1:
+            f = lm.rollout
+            simB = sim._replace(theta=jax.tree_util.tree_map(lambda a: a[0], thetas))
+        else:
+            f = jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))
+            simB = sim._replace(theta=thetas)
+        args = (simB, cparams, ref, jax.random.PRNGKey(0))
+        comp, t_low, t_comp = _compile(f, *args)
+        jax.block_until_ready(comp(*args))
+        _ROLLOUTS[key] = (comp, args, t_low + t_comp)
+    return _ROLLOUTS[key]
+
+
+def _rollout_axes(sim):
+    return (jax.tree_util.tree_map(lambda _: None, sim)._replace(theta=0), None, None, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Analytic flop count
+# ---------------------------------------------------------------------------------------------
