@@ -48,6 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.latency import pin_threads
+
 HORIZONS = (5, 10, 20, 30, 40, 60)
 QUICK_HORIZONS = (5, 10, 20, 40)
 BATCHES = (1, 64)
@@ -58,15 +60,6 @@ STUDY_PROFILE = ((1, 5), (4, 9))  # N + 1 = 41
 # normal equations lose accuracy (cond(M) ~ 5e6 at N = 40, 6e7 at N = 60 on the arm: the dense
 # solution is then ~1e-10 .. 1e-9 relative from the QR least-squares one, the Riccati one ~1e-13).
 CHECK_TOL = 1e-8
-
-
-def set_affinity(cpus) -> None:
-    """CPU affinity of every thread of this process (threads created later inherit it)."""
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setaffinity(int(tid), cpus)
-        except OSError:  # a thread that ended meanwhile
-            pass
 
 
 def _problem(N: int, profile=None):
@@ -243,7 +236,7 @@ def run(quick: bool = False, horizons=None, batches=BATCHES, progress=print) -> 
             all_cases[(key, name)] = c
     out = {k: dict(v) for k, v in meta.items()}
     for label, cpus in (("pinned", core), ("unpinned", mask)):
-        set_affinity(cpus)
+        pin_threads(cpus)
         progress(f"timing {label} ({len(cpus)} cpus)")
         # the cases of one (N, B) side by side; (N, B) groups one after the other
         for key in meta:
@@ -257,7 +250,7 @@ def run(quick: bool = False, horizons=None, batches=BATCHES, progress=print) -> 
                 out[key][f"{label}_solve_speedup{sfx}"] = (
                     t["dense_solve"][j] / t["riccati_solve"][j]
                 )
-    set_affinity(mask)
+    pin_threads(mask)
     crossover = {}
     for label in ("pinned", "unpinned"):
         for sfx in ("", "_cpu"):
@@ -388,7 +381,7 @@ def run_step(quick: bool = False, horizons=None, batches=BATCHES, progress=print
         meta[key] = dict(N=N, batch=B, profile=prof, compile_s=comp, rel_err_vs_special=errs)
     out = {k: dict(v) for k, v in meta.items()}
     for label, cpus in (("pinned", core), ("unpinned", mask)):
-        set_affinity(cpus)
+        pin_threads(cpus)
         progress(f"timing {label} ({len(cpus)} cpus)")
         for key, cases in groups.items():
             t = _timed(cases, reps)
@@ -397,7 +390,7 @@ def run_step(quick: bool = False, horizons=None, batches=BATCHES, progress=print
                 out[key][f"{label}_{name}_cpu_us"] = cpu * 1e6
             for name in STEP_SOLVERS:
                 out[key][f"{label}_speedup_{name}"] = t["special"][0] / t[name][0]
-    set_affinity(mask)
+    pin_threads(mask)
     crossover = {}
     for label in ("pinned", "unpinned"):
         for solver in ("riccati", "riccati_lu"):

@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from experiments.execution import without_device_count
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -128,7 +130,7 @@ def measure(
         raise ValueError(f"processes: expected <= {cpu_count()} (the cores here), got {processes}")
     cuts = [batch * i // processes for i in range(processes + 1)]
     coord = f"127.0.0.1:{_free_port()}" if distributed else None
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("JAX_PLATFORMS", "cpu")
     with tempfile.TemporaryDirectory(prefix="npgmv-scaleout-") as folder:
