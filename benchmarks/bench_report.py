@@ -276,6 +276,7 @@ def render_markdown(res: dict) -> str:
         _table(
             [
                 "case",
+                "solver",
                 "N",
                 "nd",
                 "n (augmented)",
@@ -288,13 +289,14 @@ def render_markdown(res: dict) -> str:
             [
                 [
                     k,
+                    r.get("solver", "cholesky"),
                     r["N"],
                     r["nd"],
                     r["n"],
                     f"{r['batch']}x{r['steps']}",
                     _fmt(r["us_per_sample_step"], 1),
                     _fmt(r["us_per_sample_step_cpu"], 1),
-                    _fmt(float(r["flops"]), 0),
+                    "-" if r.get("flops") is None else _fmt(float(r["flops"]), 0),
                     _fmt(r["compile_s"], 1),
                 ]
                 for k in ("vs_N", "vs_state")
@@ -302,6 +304,15 @@ def render_markdown(res: dict) -> str:
             ],
         ),
     ]
+    if sc.get("riccati_speedup_vs_N"):
+        md += [
+            "",
+            "Dense special form (Cholesky) over the O(N) Riccati recursion (`riccati_lu`), the "
+            "same closed loop: "
+            + ", ".join(f"N = {N}: {v:.2f}x" for N, v in sc["riccati_speedup_vs_N"].items())
+            + " (> 1: Riccati faster; `solver: auto` picks it from "
+            "`npgmv_jax.control.solvers.RICCATI_MIN_N`). Analytic flops: the dense algorithm's.",
+        ]
     mem = res["memory"]
     if "error" in mem:
         md += ["", "## Memory", "", f"memory probe failed: {mem['error'][-300:]}"]
@@ -353,16 +364,26 @@ def plot_scaling(res: dict, path: Path) -> None:
         (axs[0], "vs_N", "N", "horizon N"),
         (axs[1], "vs_state", "n", "augmented state size n"),
     ):
-        rows = sc[kind]
-        x = [r[xk] for r in rows]
-        ax.plot(x, [r["us_per_sample_step"] for r in rows], "o-", label="wall")
-        ax.plot(x, [r["us_per_sample_step_cpu"] for r in rows], "s--", label="CPU time")
+        for solver, mark in (("cholesky", "o"), ("riccati_lu", "^")):
+            rows = [r for r in sc[kind] if r.get("solver", "cholesky") == solver]
+            if not rows:
+                continue
+            x = [r[xk] for r in rows]
+            lab = "dense" if solver == "cholesky" else "Riccati"
+            ax.plot(x, [r["us_per_sample_step"] for r in rows], f"{mark}-", label=f"{lab}, wall")
+            ax.plot(
+                x, [r["us_per_sample_step_cpu"] for r in rows], f"{mark}--", label=f"{lab}, CPU"
+            )
+        rows = [r for r in sc[kind] if r.get("flops") is not None]
         ax.set_xlabel(xl)
+        if not rows:  # (the quick plan has no state-size scaling)
+            ax.text(0.5, 0.5, "not in this plan", ha="center", transform=ax.transAxes)
+            continue
         ax.set_ylabel("µs per sample-step")
         ax.set_title(f"cost {kind.replace('_', ' ')} (batch {rows[0]['batch']})")
         ax2 = ax.twinx()
-        ax2.plot(x, [r["flops"] / 1e3 for r in rows], "k:", label="analytic kflop")
-        ax2.set_ylabel("analytic kflop / sample-step")
+        ax2.plot([r[xk] for r in rows], [r["flops"] / 1e3 for r in rows], "k:")
+        ax2.set_ylabel("analytic kflop / sample-step (dense, dotted)")
         ax.legend(loc="upper left", fontsize=8)
     ax = axs[2]
     for N, dname in sorted({(r["N"], r["dtype"]) for r in res["throughput"]}):

@@ -16,8 +16,10 @@ Measured in one run, side by side (so ratios are meaningful on a shared, noisy m
    fraction of the measured peak;
 6. a component profile of one control step under ``vmap`` (model evaluation / ZOH ``expm``,
    horizon prediction, normal equations, LU, Kalman filter, RK4);
-7. cost vs horizon N, vs state size (disturbance-model states) and vs batch (``scaling.png``);
-8. peak memory (``ru_maxrss``) of an 8192-sample metrics-only run, in a subprocess;
+7. cost vs horizon N for the dense special form (Cholesky) and the O(N) Riccati recursion
+   (``riccati_lu``) side by side, and vs state size (disturbance-model states) and batch
+   (``scaling.png``);
+8. peak memory (``ru_maxrss``) of an 8192-sample (quick: 1024) metrics-only run, in a subprocess;
 9. the batched constrained control step (QP, torque rate limits) beside the unconstrained one on
    the study's N = 40 robot-arm controllers (:mod:`benchmarks.bench_constrained`);
 10. scale-out (:mod:`benchmarks.scaleout`): one unpinned process, one pinned, one pinned process
@@ -28,10 +30,12 @@ Measured in one run, side by side (so ratios are meaningful on a shared, noisy m
 
 Outputs: ``bench.json``, ``bench.md`` (Markdown tables, printed), ``scaling.png`` and
 ``bench_constrained.json`` / ``.md`` in ``out`` (default ``bench_out/``). ``quick=True`` shrinks
-steps, batches and repeats, and drops some compile-heavy cases (the lean step in float64 only,
-the three-implementation check at N = 10 only, N = 30 throughput up to batch 64, scaling at
-N = 10, 30, 50 and nd = 0, 8, the constrained step at batch 1 and 64), and uses JAX's
-persistent compilation cache (:func:`enable_compile_cache`): most of its time is XLA
+steps, batches and repeats, and drops some compile-heavy cases (the latency rows at N = 10 only,
+the lean step in float64 only, the three-implementation check at N = 10 only, five throughput
+cases, scaling at N = 10 and 30 and no state-size scaling, the constrained step at batch 64, the
+memory probe at batch 1024), and uses JAX's
+persistent compilation cache (:func:`enable_compile_cache`; the throughput cases at batch 512 are
+the scale-out workers' programs, which then load them instead of compiling): most of its time is XLA
 compilation (~30 compiles of 2-9 s on a quiet machine, several times that on a loaded one). The full plan
 is long on a CPU: 8192 samples x 1000 steps at N = 30 is ~1 hour per dtype at the ~2.5k
 sample-steps/s measured on two cores; run it on an accelerator or trim ``FULL``.
@@ -91,6 +95,8 @@ FULL = dict(
     impl_repeats=1,
     scale_N=(10, 20, 30, 50),
     scale_nd=(0, 2, 4, 8),
+    # the dense special form (Cholesky) and the O(N) Riccati recursion across N (vs_N only)
+    scale_solvers=("cholesky", "riccati_lu"),
     scale_batch=1024,
     scale_steps=200,
     profile_batch=1024,
@@ -109,30 +115,54 @@ FULL = dict(
 )
 QUICK = dict(
     steps=50,
-    batches=(1, 64, 256),
-    max_batch={30: 64},  # quick: N = 30 at batch 1 and 64 only (one compile less)
+    # quick: explicit (N, dtype, batch) cases. Batch 512 is the scale-out's per-process half of
+    # 1024: its compiled program goes to the persistent cache, so the pinned workers load it
+    # instead of compiling it twice at once (float32 likewise).
+    throughput_cases=(
+        (10, "float64", 1),
+        (10, "float64", 64),
+        (10, "float64", 512),
+        (30, "float64", 64),
+        (10, "float32", 512),
+    ),
     latency_calls=200,
     eq_steps=50,
     impl_steps=50,
     impl_samples=1,
     impl_repeats=3,
-    scale_N=(10, 30, 50),
-    scale_nd=(0, 8),
+    scale_N=(10, 30),  # the dense ones shared with the throughput cases (batch 64)
+    scale_solvers=("cholesky", "riccati_lu"),
+    scale_nd=(),  # quick: no state-size scaling (one compile of ~10 s each)
     scale_batch=64,
     scale_steps=50,
     profile_batch=256,
-    mem_samples=8192,
-    mem_steps=5,
+    # quick: the scale-out's one-process program (batch 1024 x 50 steps), so its unpinned
+    # worker loads it from the persistent cache
+    mem_samples=1024,
+    mem_steps=50,
     peak_n=1024,
     repeats=1,
-    throughput_configs=((10, "float64"), (30, "float64"), (30, "float32")),
-    latency_N=(10, 30),
+    latency_N=(10,),  # quick: the issue's horizon only
     latency_lean_dtypes=("float64",),  # quick: the lean step in float64 only
     compare_N=(10,),  # quick: fewer compiles (room for the constrained step)
+    constrained_batches=(64,),  # quick: the batch of the compaction and the cost ratio
     scaleout_cases=((10, "float64", 1024, "upP"), (10, "float32", 1024, "P")),
     scaleout_steps=50,
 )
-QUICK_BATCHES_F32 = (64,)  # quick mode: float32 throughput at one batch only
+
+
+def throughput_cases(plan) -> list[tuple[int, str, int]]:
+    """The ``(N, dtype, batch)`` cases of the throughput section: the plan's explicit
+    ``throughput_cases``, else ``throughput_configs`` x ``batches`` (up to ``max_batch[N]``)."""
+    if "throughput_cases" in plan:
+        return [tuple(c) for c in plan["throughput_cases"]]
+    cap = plan.get("max_batch", {})
+    return [
+        (N, d, B)
+        for N, d in plan["throughput_configs"]
+        for B in plan["batches"]
+        if B <= cap.get(N, B)
+    ]
 
 
 def flop_count(N: int, nd: int = 0, k: int = 1, substeps: int = 2, squarings: int = 4):
@@ -227,44 +257,42 @@ def peak_matmul(n: int) -> dict:
     return out
 
 
-def throughput_section(plan, bar, quick) -> list[dict]:
+def throughput_section(plan, bar) -> list[dict]:
     rows = []
-    for N, dname in plan["throughput_configs"]:
-        batches = QUICK_BATCHES_F32 if (quick and dname == "float32") else plan["batches"]
-        cap = plan.get("max_batch", {}).get(N)  # the largest batches only where they fit in time
-        for B in batches:
-            if cap is not None and B > cap:
-                continue
-            comp, args, t_c = rollout_compiled(N, dname, B, plan["steps"])
-            wall, cpu, res = _timed(comp, *args, repeats=plan["repeats"])
-            rows.append(
-                {
-                    "N": N,
-                    "dtype": dname,
-                    "batch": B,
-                    "steps": plan["steps"],
-                    "vmapped": B > 1,
-                    "compile_s": t_c,
-                    "wall_s": wall,
-                    "cpu_s": cpu,
-                    "sps": B * plan["steps"] / wall,
-                    "sps_cpu": B * plan["steps"] / cpu,
-                    "diverged": int(np.sum(np.asarray(res.metrics.diverged))),
-                }
-            )
-            bar.update(1)
+    for N, dname, B in throughput_cases(plan):
+        comp, args, t_c = rollout_compiled(N, dname, B, plan["steps"])
+        wall, cpu, res = _timed(comp, *args, repeats=plan["repeats"])
+        rows.append(
+            {
+                "N": N,
+                "dtype": dname,
+                "batch": B,
+                "steps": plan["steps"],
+                "vmapped": B > 1,
+                "compile_s": t_c,
+                "wall_s": wall,
+                "cpu_s": cpu,
+                "sps": B * plan["steps"] / wall,
+                "sps_cpu": B * plan["steps"] / cpu,
+                "diverged": int(np.sum(np.asarray(res.metrics.diverged))),
+            }
+        )
+        bar.update(1)
     return rows
 
 
 def scaling_section(plan, bar) -> dict:
-    """Cost per sample-step vs N (nd = 0) and vs the state size (N = 10), float64."""
+    """Cost per sample-step vs N (nd = 0) for each of the plan's ``scale_solvers`` (the dense
+    special form by Cholesky, the bench's default, and the O(N) Riccati recursion
+    ``riccati_lu``), and vs the state size (N = 10, dense), float64."""
     B, S = plan["scale_batch"], plan["scale_steps"]
     out = {"vs_N": [], "vs_state": []}
-    cases = [("vs_N", N, 0) for N in plan["scale_N"]] + [
-        ("vs_state", 10, nd) for nd in plan["scale_nd"]
+    solvers = plan.get("scale_solvers", ("cholesky",))
+    cases = [("vs_N", N, 0, s) for s in solvers for N in plan["scale_N"]] + [
+        ("vs_state", 10, nd, "cholesky") for nd in plan["scale_nd"]
     ]
-    for kind, N, nd in cases:
-        comp, args, t_c = rollout_compiled(N, "float64", B, S, nd)
+    for kind, N, nd, solver in cases:
+        comp, args, t_c = rollout_compiled(N, "float64", B, S, nd, solver)
         wall, cpu, _ = _timed(comp, *args, repeats=plan["repeats"])
         fl = flop_count(N, nd, Scenario.k, Scenario.substeps)
         out[kind].append(
@@ -272,15 +300,23 @@ def scaling_section(plan, bar) -> dict:
                 "N": N,
                 "nd": nd,
                 "n": fl["sizes"]["n"],
+                "solver": solver,
                 "batch": B,
                 "steps": S,
                 "us_per_sample_step": wall / (B * S) * 1e6,
                 "us_per_sample_step_cpu": cpu / (B * S) * 1e6,
-                "flops": fl["total"],
+                # the analytic count is the dense algorithm's (flop_count)
+                "flops": fl["total"] if solver == "cholesky" else None,
                 "compile_s": t_c,
             }
         )
         bar.update(1)
+    by = {(r["solver"], r["N"]): r["us_per_sample_step"] for r in out["vs_N"]}
+    out["riccati_speedup_vs_N"] = {
+        str(N): by[("cholesky", N)] / by[("riccati_lu", N)]
+        for N in plan["scale_N"]
+        if ("cholesky", N) in by and ("riccati_lu", N) in by
+    }
     return out
 
 
@@ -418,21 +454,13 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
     res = {"quick": bool(quick), "plan": plan_json, "machine": machine_info()}
     res["compile_cache"] = cache_dir
     sections: dict = {}
-    n_thr = sum(
-        sum(
-            1
-            for B in (QUICK_BATCHES_F32 if (quick and d == "float32") else plan["batches"])
-            if B <= plan.get("max_batch", {}).get(N, B)
-        )
-        for N, d in plan["throughput_configs"]
-    )
     total = (
         1
         + 2 * len(plan["latency_N"])
         + len(plan["compare_N"])
-        + n_thr
+        + len(throughput_cases(plan))
         + 9
-        + len(plan["scale_N"])
+        + len(plan["scale_N"]) * len(plan.get("scale_solvers", ("cholesky",)))
         + len(plan["scale_nd"])
         + 1
         + 1
@@ -462,8 +490,13 @@ def main(out=None, quick: bool = False, resume: bool = False) -> dict:
         section("peak", counted(lambda: peak_matmul(plan["peak_n"])))
         section("latency", lambda: latency_section(plan, bar))
         section("compare", lambda: compare_section(plan, bar))
-        section("throughput", lambda: throughput_section(plan, bar, quick))
-        section("constrained", counted(lambda: bc.run(quick=quick)))
+        section("throughput", lambda: throughput_section(plan, bar))
+        section(
+            "constrained",
+            counted(
+                lambda: bc.run(quick=quick, batches=plan.get("constrained_batches", bc.BATCHES))
+            ),
+        )
         section("profile", lambda: profile_section(plan, bar))
         section("scaling", lambda: scaling_section(plan, bar))
         section("memory", counted(lambda: memory_section(plan)))

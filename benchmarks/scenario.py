@@ -33,6 +33,9 @@ from npgmv_jax.plants.arm import arm_model, arm_nominal, arm_plant
 ARM_FIELDS = ("m1", "l1", "me", "de", "I1", "lc1", "Ie", "lce", "d1", "d2")
 
 
+SOLVERS = ("cholesky", "special", "riccati_lu")  # Scenario.solver
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Static options of the benchmark loop (every value is a Python scalar)."""
@@ -52,13 +55,13 @@ class Scenario:
     v_std: float = 0.0  # measurement-noise std in the true loop
     w_std: float = 0.0  # torque-disturbance std in the true loop
     w_pole: float = 0.9
-    solver: str = "cholesky"  # special form by Cholesky (F0 = f0 I is symmetric) | "special" (LU)
+    # special form by Cholesky (F0 = f0 I is symmetric) | "special" (dense LU) | "riccati_lu"
+    # (the O(N) recursion, the scaling section's comparison)
+    solver: str = "cholesky"
 
     def __post_init__(self):
-        if self.solver not in ("cholesky", "special"):
-            raise ValueError(
-                f"scenario.solver: expected 'cholesky' or 'special', got {self.solver!r}"
-            )
+        if self.solver not in SOLVERS:
+            raise ValueError(f"scenario.solver: expected one of {SOLVERS}, got {self.solver!r}")
         if self.nd % 2:
             raise ValueError(f"scenario.nd: expected an even number of states, got {self.nd}")
 

@@ -45,17 +45,18 @@ def _compile(fn, *args):
 _ROLLOUTS: dict = {}
 
 
-def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0):
+def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0, solver: str = "cholesky"):
     """Compiled metrics-only rollout of ``B`` samples (cached per configuration).
 
     ``B = 1`` is the plain jitted single-sample rollout (no ``vmap``: under ``vmap`` every
     ``lax.cond`` becomes a select of both branches); ``B > 1`` is ``jax.vmap`` over the true
-    plant parameters (``perturbed_thetas(B, seed=B)``). Returns ``(compiled, args, compile_s)``.
+    plant parameters (``perturbed_thetas(B, seed=B)``); ``solver`` the controller's
+    (:class:`~benchmarks.scenario.Scenario`). Returns ``(compiled, args, compile_s)``.
     """
-    key = (N, dname, B, steps, nd)
+    key = (N, dname, B, steps, nd, solver)
     if key not in _ROLLOUTS:
         dt = DTYPES[dname]
-        sc = Scenario(N=N, nd=nd, steps=steps)
+        sc = Scenario(N=N, nd=nd, steps=steps, solver=solver)
         loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
         lm = dataclasses.replace(loop, record="metrics")
         thetas = perturbed_thetas(B, seed=B, dtype=dt)
