@@ -14,7 +14,7 @@ from benchmarks.scenario import Scenario, jax_setup, perturbed_thetas
 # ---------------------------------------------------------------------------------------------
 # Plans
 # ---------------------------------------------------------------------------------------------
-from benchmarks.timing import _compile, _timed
+from benchmarks.timing import _timed, compile_parallel
 from npgmv_jax.simulate import plant_step
 
 
@@ -125,8 +125,8 @@ def profile_section(plan, bar) -> list[dict]:
         (thetas, X),
     )
     rows = []
-    for name, (fn, args) in pieces.items():
-        comp, _, t_comp = _compile(fn, *args)
+    compiled = compile_parallel([jax.jit(fn).lower(*args) for fn, args in pieces.values()])
+    for (name, (_fn, args)), (comp, t_comp) in zip(pieces.items(), compiled, strict=True):
         jax.block_until_ready(comp(*args))
         wall, cpu, _ = _timed(comp, *args, repeats=3)
         rows.append(

@@ -75,6 +75,7 @@ from benchmarks.timing import (  # noqa: F401 - re-exported (device_check.sh, la
     _compile,
     _rollout_axes,
     _timed,
+    precompile_rollouts,
     rollout_compiled,
 )
 
@@ -257,7 +258,22 @@ def peak_matmul(n: int) -> dict:
     return out
 
 
+def _rollout_keys(plan) -> list[tuple]:
+    """Every rollout the throughput and scaling sections time (compiled together, in
+    parallel, before the throughput section's timings)."""
+    keys = [(N, d, B, plan["steps"], 0, "cholesky") for N, d, B in throughput_cases(plan)]
+    B, S = plan["scale_batch"], plan["scale_steps"]
+    keys += [
+        (N, "float64", B, S, 0, s)
+        for s in plan.get("scale_solvers", ("cholesky",))
+        for N in plan["scale_N"]
+    ]
+    keys += [(10, "float64", B, S, nd, "cholesky") for nd in plan["scale_nd"]]
+    return keys
+
+
 def throughput_section(plan, bar) -> list[dict]:
+    precompile_rollouts(_rollout_keys(plan))
     rows = []
     for N, dname, B in throughput_cases(plan):
         comp, args, t_c = rollout_compiled(N, dname, B, plan["steps"])

@@ -4,6 +4,7 @@ configuration) and best-of-N wall and CPU timings. Shared by the bench's section
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import jax
@@ -42,7 +43,59 @@ def _compile(fn, *args):
     return comp, t1 - t, time.perf_counter() - t1
 
 
+def compile_parallel(lowered: list) -> list[tuple]:
+    """Compile ``jax.stages.Lowered`` programs in threads, one per core (XLA:CPU compiles a
+    program on one thread and releases the GIL, so on a quiet machine P programs compile in
+    about the time of one per core). Returns ``[(compiled, compile seconds)]`` in order; each
+    time is that program's own wall time (longer than alone when the cores are shared)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(low):
+        t = time.perf_counter()
+        comp = low.compile()
+        return comp, time.perf_counter() - t
+
+    if len(lowered) <= 1:
+        return [one(low) for low in lowered]
+    workers = min(
+        len(lowered),
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1,
+    )
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+        return list(ex.map(one, lowered))
+
+
 _ROLLOUTS: dict = {}
+
+
+def _lower_rollout(N, dname, B, steps, nd, solver):
+    dt = DTYPES[dname]
+    sc = Scenario(N=N, nd=nd, steps=steps, solver=solver)
+    loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
+    lm = dataclasses.replace(loop, record="metrics")
+    thetas = perturbed_thetas(B, seed=B, dtype=dt)
+    if B == 1:
+        f = lm.rollout
+        simB = sim._replace(theta=jax.tree_util.tree_map(lambda a: a[0], thetas))
+    else:
+        f = jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))
+        simB = sim._replace(theta=thetas)
+    args = (simB, cparams, ref, jax.random.PRNGKey(0))
+    t = time.perf_counter()
+    low = jax.jit(f).lower(*args)
+    return low, args, time.perf_counter() - t
+
+
+def precompile_rollouts(keys) -> None:
+    """Compile the rollouts of ``keys`` (``(N, dtype, B, steps, nd, solver)``) not yet cached,
+    in parallel (:func:`compile_parallel`); each is run once after its compile."""
+    todo = [k for k in dict.fromkeys(tuple(k) for k in keys) if k not in _ROLLOUTS]
+    lowered = [_lower_rollout(*k) for k in todo]
+    for k, (_low, args, t_low), (comp, t_comp) in zip(
+        todo, lowered, compile_parallel([lw[0] for lw in lowered]), strict=True
+    ):
+        jax.block_until_ready(comp(*args))
+        _ROLLOUTS[k] = (comp, args, t_low + t_comp)
 
 
 def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0, solver: str = "cholesky"):
@@ -51,25 +104,11 @@ def rollout_compiled(N: int, dname: str, B: int, steps: int, nd: int = 0, solver
     ``B = 1`` is the plain jitted single-sample rollout (no ``vmap``: under ``vmap`` every
     ``lax.cond`` becomes a select of both branches); ``B > 1`` is ``jax.vmap`` over the true
     plant parameters (``perturbed_thetas(B, seed=B)``); ``solver`` the controller's
-    (:class:`~benchmarks.scenario.Scenario`). Returns ``(compiled, args, compile_s)``.
+    (:class:`~benchmarks.scenario.Scenario`). Returns ``(compiled, args, compile_s)``
+    (``compile_s``: trace, lower and compile seconds).
     """
     key = (N, dname, B, steps, nd, solver)
-    if key not in _ROLLOUTS:
-        dt = DTYPES[dname]
-        sc = Scenario(N=N, nd=nd, steps=steps, solver=solver)
-        loop, ctrl, cparams, sim, ref = jax_setup(sc, dt)
-        lm = dataclasses.replace(loop, record="metrics")
-        thetas = perturbed_thetas(B, seed=B, dtype=dt)
-        if B == 1:
-            f = lm.rollout
-            simB = sim._replace(theta=jax.tree_util.tree_map(lambda a: a[0], thetas))
-        else:
-            f = jax.vmap(lm.rollout, in_axes=_rollout_axes(sim))
-            simB = sim._replace(theta=thetas)
-        args = (simB, cparams, ref, jax.random.PRNGKey(0))
-        comp, t_low, t_comp = _compile(f, *args)
-        jax.block_until_ready(comp(*args))
-        _ROLLOUTS[key] = (comp, args, t_low + t_comp)
+    precompile_rollouts([key])
     return _ROLLOUTS[key]
 
 
