@@ -407,7 +407,8 @@ def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax):
             )  # amplitude kept; the others moved
             lo_u, hi_u = jnp.where(bad, point, lo_u), jnp.where(bad, point, hi_u)
             relaxed = jnp.any(bad)
-        hard = Rows(jnp.asarray(A_all[keep], dtype), lo_u, hi_u)
+        # G stays a NumPy constant: the QP recognises simple bounds on it (qp.bounds_rows)
+        hard = Rows(np.asarray(A_all[keep], np.dtype(dtype)), lo_u, hi_u)
     else:
         hard = Rows(
             jnp.concatenate([jnp.asarray(A, dtype) for A in As]),
@@ -514,6 +515,9 @@ def solve_constrained(
     M, b = jnp.asarray(M), jnp.asarray(b)
     dtype = jnp.result_type(M, b, float)
     M, b = M.astype(dtype), b.astype(dtype)
+    # a NumPy G (constraint_rows' static rows) is kept for the QP, which skips the products with
+    # rows that are simple bounds (qp.bounds_rows)
+    G_np = np.asarray(G, np.dtype(dtype)) if isinstance(G, np.ndarray) else None
     G, lo, hi = (jnp.asarray(a, dtype) for a in (G, lo, hi))
     nV = b.shape[0]
     ms = 0 if soft is None else soft.G.shape[0]
@@ -525,6 +529,8 @@ def solve_constrained(
     if soft is not None:
         feasible &= row_violation(soft.G, soft.lo, soft.hi, V_unc) <= 0
     Hq, gq, Gq, loq, hiq = _qp_data(M, b, G, lo, hi, soft, objective)
+    if soft is None and G_np is not None:
+        Gq = G_np
 
     if warm is not None:
         V_w, y_w = warm

@@ -38,6 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 
 SOLVED, MAX_ITER, INFEASIBLE = 0, 1, 2
 S0_WARM = 1e-2  # least slack / dual when warm-started from (x, y != 0); 1 otherwise
@@ -91,6 +92,7 @@ def solve_qp(
     dtype = jnp.result_type(H, g, G, lo, hi)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
+    bounds = bounds_rows(G)
     H, g, G, lo, hi = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi))
     n, mc = g.shape[0], lo.shape[0]
     if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,):
@@ -103,7 +105,13 @@ def solve_qp(
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
     H = 0.5 * (H + H.T)
-    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, int(iters), tol, warm_x, warm_y)
+    if bounds is None:
+        x, y, stats = _solve(H, g, G, lo, hi, xw, yw, int(iters), tol, warm_x, warm_y)
+    else:
+        lo_x, hi_x, yw_x = _to_bounds(bounds, n, lo, hi, yw)
+        eye = jnp.eye(n, dtype=dtype)
+        x, y, stats = _solve(H, g, eye, lo_x, hi_x, xw, yw_x, int(iters), tol, warm_x, warm_y, True)
+        y, stats = _from_bounds(bounds, G, lo, hi, x, y, stats)
     objective = 0.5 * x @ (H @ x) + g @ x
     info = QPInfo(
         status=stats[0].astype(jnp.int32),
@@ -121,6 +129,52 @@ def row_violation(G: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> j
     Gx = G @ x
     v = jnp.maximum(jnp.maximum(lo - Gx, Gx - hi), 0.0)
     return jnp.max(v, initial=0.0)
+
+
+def bounds_rows(G) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(cols, scale)`` when the rows of a concrete (NumPy) ``G`` are simple bounds, else None.
+
+    Simple bounds: every row has exactly one nonzero, ``G[i, cols[i]] = scale[i]``, and no two
+    rows share a column. Then ``lo <= G x <= hi`` is a box on ``x`` and the solvers skip every
+    product with ``G`` (the Newton matrix is ``H`` plus a diagonal). A traced ``G`` (a
+    ``jax.Array`` inside ``jit``) is never recognised: pass the NumPy array to get this path.
+    """
+    if not isinstance(G, np.ndarray) or G.ndim != 2 or G.shape[0] == 0:
+        return None
+    if not np.issubdtype(G.dtype, np.number) or not np.all(np.isfinite(G)):
+        return None
+    nz = G != 0
+    if not np.all(nz.sum(axis=1) == 1):
+        return None
+    cols = np.argmax(nz, axis=1)
+    if np.unique(cols).size != cols.size:
+        return None
+    return cols, G[np.arange(cols.size), cols]
+
+
+def _to_bounds(bounds, n, lo, hi, yw):
+    """Rows ``lo_i <= scale_i x[cols_i] <= hi_i`` as bounds on ``x`` ((n,) each, +-inf where a
+    variable has no row) and the row multipliers ``yw`` as those of the bounds."""
+    cols, scale = bounds
+    pos = scale > 0
+    lo_r, hi_r = jnp.where(pos, lo, hi) / scale, jnp.where(pos, hi, lo) / scale
+    if cols.size == n and np.array_equal(cols, np.arange(n)):
+        return lo_r, hi_r, yw * scale
+    lo_x = jnp.full(n, -jnp.inf, lo.dtype).at[cols].set(lo_r)
+    hi_x = jnp.full(n, jnp.inf, lo.dtype).at[cols].set(hi_r)
+    return lo_x, hi_x, jnp.zeros(n, yw.dtype).at[cols].set(yw * scale)
+
+
+def _from_bounds(bounds, G, lo, hi, x, y_x, stats, active=None):
+    """The row multipliers from those of the bounds; the row violation in the rows' units."""
+    cols, scale = bounds
+    y = y_x[cols] / scale
+    if np.any(np.abs(scale) != 1):
+        viol = row_violation(G, lo, hi, x)
+        if active is not None:
+            viol = jnp.where(active, viol, 0.0)
+        stats = stats.at[2].set(viol.astype(stats.dtype))
+    return y, stats
 
 
 # ------------------------------------------------------------------------------------------------
@@ -144,7 +198,7 @@ def _max_step(v, dv, mask):
     return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
 
-def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
+def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
     dtype = g.dtype
     n, mc = g.shape[0], lo.shape[0]
     eps = jnp.finfo(dtype).eps
@@ -154,10 +208,34 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
     fl, fu = fin_l & ~eq, fin_u & ~eq  # inequality sides
     lo0, hi0 = jnp.where(fin_l, lo, 0.0), jnp.where(fin_u, hi, 0.0)
 
-    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal.
-    rn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
-    rs = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)  # (mc,)
-    Gs, los, his = G * rs[:, None], lo0 * rs, hi0 * rs
+    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal. ``ident``: G is the
+    # identity (simple bounds on x, static), its products are skipped.
+    if ident:
+        rs = jnp.ones(mc, dtype)
+        Gs, los, his = None, lo0, hi0
+
+        def Gmul(v):
+            return v
+
+        def GTmul(v):
+            return v
+
+        def GWG(w):
+            return jnp.diag(w)
+    else:
+        rn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+        rs = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)  # (mc,)
+        Gs, los, his = G * rs[:, None], lo0 * rs, hi0 * rs
+
+        def Gmul(v):
+            return Gs @ v
+
+        def GTmul(v):
+            return Gs.T @ v
+
+        def GWG(w):
+            return (Gs.T * w) @ Gs
+
     hd = jnp.mean(jnp.abs(jnp.diag(H))) if n else jnp.ones((), dtype)
     cs = 1.0 / jnp.where(hd > 0, hd, 1.0)
     Hs, gs = H * cs, g * cs
@@ -171,7 +249,7 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
         x = xw
     else:
         x = jsl.cho_solve(jsl.cho_factor(Hs + reg), -gs)
-    Gx = Gs @ x
+    Gx = Gmul(x)
     if warm_y:
         ys = yw * cs / rs  # scaled multipliers
         zl0, zu0 = jnp.maximum(-ys, 0.0), jnp.maximum(ys, 0.0)
@@ -193,8 +271,8 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
     mu_tol = 1e-3 * tol  # complementarity governs the accuracy of x: ask for more
 
     def residuals(st):
-        Gx = Gs @ st.x
-        rd = Hs @ st.x + gs - Gs.T @ (st.zl - st.zu)
+        Gx = Gmul(st.x)
+        rd = Hs @ st.x + gs - GTmul(st.zl - st.zu)
         rpl = jnp.where(fl, Gx - st.sl - los, 0.0)
         rpu = jnp.where(fu, Gx + st.su - his, 0.0)
         rpe = jnp.where(eq, Gx - his, 0.0)
@@ -215,25 +293,25 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
         cu = jnp.where(
             fu, (st.zu * rpu - rcu) / (st.su + delta * st.zu), jnp.where(eq, rpe / delta, 0.0)
         )
-        dx = jsl.cho_solve(K_chol, -rd - Gs.T @ (cl + cu))
-        Gdx = Gs @ dx
+        dx = jsl.cho_solve(K_chol, -rd - GTmul(cl + cu))
+        Gdx = Gmul(dx)
         dzl = jnp.where(fl, -Wl * Gdx - cl, 0.0)
         dzu = jnp.where(fu | eq, Wu * Gdx + cu, 0.0)
         dsl = jnp.where(fl, Gdx + rpl + delta * dzl, 0.0)
         dsu = jnp.where(fu, -rpu - Gdx + delta * dzu, 0.0)
         return dx, dsl, dsu, dzl, dzu
 
-    def step_len(st, dsl, dsu, dzl, dzu):
-        return jnp.minimum(
-            jnp.minimum(_max_step(st.sl, dsl, fl), _max_step(st.su, dsu, fu)),
-            jnp.minimum(_max_step(st.zl, dzl, fl), _max_step(st.zu, dzu, fu)),
-        )
+    mask4 = jnp.concatenate([fl, fu, fl, fu])
+
+    def step_len(st, dsl, dsu, dzl, dzu):  # one reduction over the four (mc,) vectors
+        v = jnp.concatenate([st.sl, st.su, st.zl, st.zu])
+        return _max_step(v, jnp.concatenate([dsl, dsu, dzl, dzu]), mask4)
 
     def body(st):
         rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
         conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
         Wl, Wu = weights(st)
-        K = Hs + (Gs.T * (Wl + Wu)) @ Gs + reg
+        K = Hs + GWG(Wl + Wu) + reg
         K_chol = jsl.cho_factor(K)
         # predictor (affine scaling)
         rcl, rcu = st.sl * st.zl, st.su * st.zu
@@ -261,8 +339,7 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
             done=st.done,
             bad=st.bad,
         )
-        finite = jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.zl + new.zu))
-        finite &= jnp.all(jnp.isfinite(new.sl + new.su))
+        finite = jnp.all(jnp.isfinite(jnp.concatenate([new.x, new.zl + new.zu, new.sl + new.su])))
         keep = conv | ~finite
         out = jax.tree_util.tree_map(lambda o, nw: jnp.where(keep, o, nw), st, new)
         return out._replace(
@@ -280,8 +357,9 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
 
     x = st.x
     y = (st.zu - st.zl) * rs / cs  # unscaled multipliers, OSQP convention
-    viol = row_violation(G, lo, hi, x)
-    dres_u = jnp.max(jnp.abs(H @ x + g + G.T @ y), initial=0.0) / (
+    Gx_u, GTy = (x, y) if ident else (G @ x, G.T @ y)
+    viol = jnp.max(jnp.maximum(jnp.maximum(lo - Gx_u, Gx_u - hi), 0.0), initial=0.0)
+    dres_u = jnp.max(jnp.abs(H @ x + g + GTy), initial=0.0) / (
         1.0 + jnp.max(jnp.abs(g), initial=0.0)
     )
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
@@ -299,9 +377,9 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
 # Implicit differentiation at the active set.
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10))
-def _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
-    return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+@partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10, 11))
+def _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
+    return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
 
 def active_set(G, lo, hi, x, y):
@@ -343,10 +421,10 @@ def _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi):
 
 
 @_solve.defjvp
-def _solve_jvp(iters, tol, warm_x, warm_y, primals, tangents):
+def _solve_jvp(iters, tol, warm_x, warm_y, ident, primals, tangents):
     H, g, G, lo, hi, xw, yw = primals
     dH, dg, dG, dlo, dhi, _, _ = tangents
-    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
     dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
     return (x, y, stats), (dx, dy, jnp.zeros_like(stats))
 
@@ -401,6 +479,7 @@ def solve_qp_lanes(
     dtype = jnp.result_type(H, g, G, lo, hi, x_default)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
+    bounds = bounds_rows(G)
     H, g, G, lo, hi, x_default = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi, x_default))
     n, mc = g.shape[0], lo.shape[0]
     if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
@@ -421,8 +500,14 @@ def solve_qp_lanes(
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
     H = 0.5 * (H + H.T)
-    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity)
-    x, y, stats = fn(jnp.asarray(active, bool), x_default, H, g, G, lo, hi, xw, yw)
+    active = jnp.asarray(active, bool)
+    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None)
+    if bounds is None:
+        x, y, stats = fn(active, x_default, H, g, G, lo, hi, xw, yw)
+    else:
+        lo_x, hi_x, yw_x = _to_bounds(bounds, n, lo, hi, yw)
+        x, y, stats = fn(active, x_default, H, g, jnp.eye(n, dtype=dtype), lo_x, hi_x, xw, yw_x)
+        y, stats = _from_bounds(bounds, G, lo, hi, x, y, stats, active)
     info = QPInfo(
         status=stats[0].astype(jnp.int32),
         iterations=stats[1].astype(jnp.int32),
@@ -443,11 +528,11 @@ def _capacity_lanes(capacity, batch: int) -> int:
 
 
 @functools.cache
-def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity):
+def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False):
     """The custom_jvp(custom_vmap(...)) solver for one set of static options."""
 
     def ipm(H, g, G, lo, hi, xw, yw):
-        return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+        return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
     @jax.custom_batching.custom_vmap
     def lanes(active, x_default, H, g, G, lo, hi, xw, yw):
@@ -462,31 +547,40 @@ def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity):
     @lanes.def_vmap
     def lanes_rule(axis_size, in_batched, *args):
         B = axis_size
-        args = [
+        active, x_default = (
             a if b else jnp.broadcast_to(a, (B,) + a.shape)
-            for a, b in zip(args, in_batched, strict=True)
-        ]
-        active, x_default, H, g, G, lo, hi, xw, yw = args
+            for a, b in zip(args[:2], in_batched[:2], strict=True)
+        )
+        # the problem data keep their batching: data shared by all lanes (e.g. the rows G of a
+        # controller's limits) stay unbatched, so their products are single matrix products
+        data, batched = args[2:], in_batched[2:]
+        axes = tuple(0 if b else None for b in batched)
+        solve = jax.vmap(ipm, in_axes=axes)
         C = _capacity_lanes(capacity, B)
-        mc = lo.shape[1]
+        mc = args[5].shape[-1]
         y0 = jnp.zeros((B, mc), x_default.dtype)
         st0 = jnp.zeros((B, 4), x_default.dtype)  # SOLVED, 0 iterations, 0 residuals
+        if not any(batched):  # the same problem on every lane: solve it once
+            x, y, st = ipm(*data)
+            x, y, st = (jnp.broadcast_to(v, (B,) + v.shape) for v in (x, y, st))
+            a = active[:, None]
+            out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
+            return out, (True, True, True)
         if C >= B:
-            x, y, st = jax.vmap(ipm)(H, g, G, lo, hi, xw, yw)
+            x, y, st = solve(*data)
             a = active[:, None]
             out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
             return out, (True, True, True)
         rank = jnp.cumsum(active.astype(jnp.int32)) - 1
         count = jnp.sum(active.astype(jnp.int32))
-        data = (H, g, G, lo, hi, xw, yw)
 
         def one_pass(carry):
             p, x_out, y_out, st_out = carry
             sel = active & (rank >= p * C) & (rank < (p + 1) * C)
             idx = jnp.nonzero(sel, size=C, fill_value=B)[0]
             gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
-            sub = [a[gidx] for a in data]
-            xs, ys, sts = jax.vmap(ipm)(*sub)
+            sub = [a[gidx] if b else a for a, b in zip(data, batched, strict=True)]
+            xs, ys, sts = solve(*sub)
             x_out = x_out.at[idx].set(xs, mode="drop")
             y_out = y_out.at[idx].set(ys, mode="drop")
             st_out = st_out.at[idx].set(sts, mode="drop")
