@@ -183,10 +183,9 @@ def _from_bounds(bounds, G, lo, hi, x, y_x, stats, active=None):
 
 class _IPState(NamedTuple):
     x: jax.Array  # (n,)
-    sl: jax.Array  # (mc,) slack of G x - lo >= 0 (1 where lo = -inf)
-    su: jax.Array  # (mc,) slack of hi - G x >= 0 (1 where hi = +inf)
-    zl: jax.Array  # (mc,) dual of the lower side (0 where lo = -inf)
-    zu: jax.Array  # (mc,) dual of the upper side (0 where hi = +inf)
+    s: jax.Array  # (2, mc) slacks [G x - lo; hi - G x] >= 0 (1 on an infinite side)
+    z: jax.Array  # (2, mc) duals of the [lower; upper] sides (0 on an infinite side; an equality
+    #   row's free multiplier in z[1])
     k: jax.Array  # () int32 iterations taken
     done: jax.Array  # () bool converged (or stopped on a non-finite step)
     bad: jax.Array  # () bool a non-finite step was seen
@@ -198,50 +197,45 @@ def _max_step(v, dv, mask):
     return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
 
+def _row_products(G, ident):
+    """``(Gmul, GTmul, GWG)``: ``v -> G v``, ``v -> G' v``, ``w -> G' diag(w) G``; ``ident``: G is
+    the identity (simple bounds on x, static) and the products are skipped."""
+    if ident:
+        return (lambda v: v), (lambda v: v), jnp.diag
+    return (lambda v: G @ v), (lambda v: G.T @ v), (lambda w: (G.T * w) @ G)
+
+
 def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
+    """The interior point iterations; ``(x, y, stats)`` with ``stats = [status, iterations,
+    row violation, dual residual]``. The two sides of the rows are stacked ((2, mc): lower,
+    upper; sign ``sg = [-1, +1]``) so that each elementwise step is one operation on both."""
     dtype = g.dtype
     n, mc = g.shape[0], lo.shape[0]
     eps = jnp.finfo(dtype).eps
     fin_l, fin_u = jnp.isfinite(lo), jnp.isfinite(hi)
     infeasible_bounds = jnp.any(fin_l & fin_u & (lo > hi))
-    eq = fin_l & fin_u & (lo == hi)  # equality rows: free multiplier (kept in zu), no slacks
-    fl, fu = fin_l & ~eq, fin_u & ~eq  # inequality sides
+    eq = fin_l & fin_u & (lo == hi)  # equality rows: free multiplier (kept in z[1]), no slacks
+    m2 = jnp.stack([fin_l & ~eq, fin_u & ~eq])  # (2, mc) inequality sides
+    eq2 = jnp.stack([jnp.zeros_like(eq), eq])
+    sg = jnp.asarray([[-1.0], [1.0]], dtype)
     lo0, hi0 = jnp.where(fin_l, lo, 0.0), jnp.where(fin_u, hi, 0.0)
 
-    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal. ``ident``: G is the
-    # identity (simple bounds on x, static), its products are skipped.
+    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal
     if ident:
         rs = jnp.ones(mc, dtype)
-        Gs, los, his = None, lo0, hi0
-
-        def Gmul(v):
-            return v
-
-        def GTmul(v):
-            return v
-
-        def GWG(w):
-            return jnp.diag(w)
+        Gs = None
     else:
         rn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
         rs = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)  # (mc,)
-        Gs, los, his = G * rs[:, None], lo0 * rs, hi0 * rs
-
-        def Gmul(v):
-            return Gs @ v
-
-        def GTmul(v):
-            return Gs.T @ v
-
-        def GWG(w):
-            return (Gs.T * w) @ Gs
-
+        Gs = G * rs[:, None]
+    Gmul, GTmul, GWG = _row_products(Gs, ident)
+    bnd = jnp.stack([lo0 * rs, hi0 * rs])  # (2, mc) scaled bounds
     hd = jnp.mean(jnp.abs(jnp.diag(H))) if n else jnp.ones((), dtype)
     cs = 1.0 / jnp.where(hd > 0, hd, 1.0)
     Hs, gs = H * cs, g * cs
     reg = 10 * eps * jnp.eye(n, dtype=dtype)
-    nfin = jnp.maximum(jnp.sum(fl) + jnp.sum(fu), 1).astype(dtype)
-    bscale = 1.0 + jnp.max(jnp.abs(jnp.concatenate([los, his])), initial=0.0)
+    nfin = jnp.maximum(jnp.sum(m2), 1).astype(dtype)
+    bscale = 1.0 + jnp.max(jnp.abs(bnd), initial=0.0)
     dscale = 1.0 + jnp.max(jnp.abs(gs), initial=0.0)
 
     # --- starting point
@@ -252,16 +246,14 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
     Gx = Gmul(x)
     if warm_y:
         ys = yw * cs / rs  # scaled multipliers
-        zl0, zu0 = jnp.maximum(-ys, 0.0), jnp.maximum(ys, 0.0)
+        z0 = jnp.maximum(sg * ys, 0.0)  # [max(-ys, 0); max(ys, 0)]
     else:
-        ys = zl0 = zu0 = jnp.zeros(mc, dtype)
+        ys, z0 = jnp.zeros(mc, dtype), jnp.zeros((2, mc), dtype)
     # least slack / dual at the start; an all-zero multiplier warm start (e.g. the previous step
     # needed no QP) starts like the moves-only warm start
     s0 = jnp.where(jnp.any(yw != 0), S0_WARM, 1.0) if (warm_x and warm_y) else 1.0
-    sl = jnp.where(fl, jnp.maximum(Gx - los, s0), 1.0)
-    su = jnp.where(fu, jnp.maximum(his - Gx, s0), 1.0)
-    zl = jnp.where(fl, jnp.maximum(zl0, s0), 0.0)
-    zu = jnp.where(fu, jnp.maximum(zu0, s0), jnp.where(eq, ys, 0.0))
+    s = jnp.where(m2, jnp.maximum(-sg * (Gx - bnd), s0), 1.0)  # [Gx - lo; hi - Gx]
+    z = jnp.where(m2, jnp.maximum(z0, s0), jnp.where(eq2, ys, 0.0))
     floor = eps * eps  # keeps slacks and duals > 0 (0.99 of the step to the boundary)
     # Primal regularisation delta: each side's Newton row reads G dx -+ ds = -r_p +- delta dz, so
     # the weights W = z / (s + delta z) <= 1 / delta stay bounded (Cholesky-safe in float32) and
@@ -271,92 +263,65 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
     mu_tol = 1e-3 * tol  # complementarity governs the accuracy of x: ask for more
 
     def residuals(st):
+        """Dual residual, side residuals [Gx - s - lo; Gx + s - hi], equality residual, mean
+        complementarity, scaled primal and dual residual norms."""
         Gx = Gmul(st.x)
-        rd = Hs @ st.x + gs - GTmul(st.zl - st.zu)
-        rpl = jnp.where(fl, Gx - st.sl - los, 0.0)
-        rpu = jnp.where(fu, Gx + st.su - his, 0.0)
-        rpe = jnp.where(eq, Gx - his, 0.0)
-        mu = (
-            jnp.sum(jnp.where(fl, st.sl * st.zl, 0.0)) + jnp.sum(jnp.where(fu, st.su * st.zu, 0.0))
-        ) / nfin
-        pres = jnp.max(jnp.abs(jnp.concatenate([rpl, rpu, rpe])), initial=0.0) / bscale
+        rd = Hs @ st.x + gs + GTmul(st.z[1] - st.z[0])
+        rp = jnp.where(m2, Gx + sg * st.s - bnd, 0.0)
+        rpe = jnp.where(eq, Gx - bnd[1], 0.0)
+        mu = jnp.sum(jnp.where(m2, st.s * st.z, 0.0)) / nfin
+        pres = jnp.maximum(jnp.max(jnp.abs(rp), initial=0.0), jnp.max(jnp.abs(rpe), initial=0.0))
         dres = jnp.max(jnp.abs(rd), initial=0.0) / dscale
-        return rd, rpl, rpu, rpe, mu, pres, dres
+        return rd, rp, rpe, mu, pres / bscale, dres
 
-    def weights(st):
-        Wl = jnp.where(fl, st.zl / (st.sl + delta * st.zl), 0.0)
-        Wu = jnp.where(fu, st.zu / (st.su + delta * st.zu), jnp.where(eq, 1.0 / delta, 0.0))
-        return Wl, Wu
-
-    def newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu):
-        cl = jnp.where(fl, (st.zl * rpl + rcl) / (st.sl + delta * st.zl), 0.0)
-        cu = jnp.where(
-            fu, (st.zu * rpu - rcu) / (st.su + delta * st.zu), jnp.where(eq, rpe / delta, 0.0)
-        )
-        dx = jsl.cho_solve(K_chol, -rd - GTmul(cl + cu))
+    def newton(st, K_chol, W, sz, rd, rp, rpe, rc):
+        c = jnp.where(m2, (st.z * rp - sg * rc) / sz, jnp.where(eq2, rpe / delta, 0.0))
+        dx = jsl.cho_solve(K_chol, -rd - GTmul(c[0] + c[1]))
         Gdx = Gmul(dx)
-        dzl = jnp.where(fl, -Wl * Gdx - cl, 0.0)
-        dzu = jnp.where(fu | eq, Wu * Gdx + cu, 0.0)
-        dsl = jnp.where(fl, Gdx + rpl + delta * dzl, 0.0)
-        dsu = jnp.where(fu, -rpu - Gdx + delta * dzu, 0.0)
-        return dx, dsl, dsu, dzl, dzu
+        dz = jnp.where(m2 | eq2, sg * (W * Gdx + c), 0.0)
+        ds = jnp.where(m2, -sg * (Gdx + rp) + delta * dz, 0.0)
+        return dx, ds, dz
 
-    mask4 = jnp.concatenate([fl, fu, fl, fu])
-
-    def step_len(st, dsl, dsu, dzl, dzu):  # one reduction over the four (mc,) vectors
-        v = jnp.concatenate([st.sl, st.su, st.zl, st.zu])
-        return _max_step(v, jnp.concatenate([dsl, dsu, dzl, dzu]), mask4)
+    def step_len(st, ds, dz):  # one reduction over slacks and duals
+        return _max_step(jnp.stack([st.s, st.z]), jnp.stack([ds, dz]), m2[None])
 
     def body(st):
-        rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
+        rd, rp, rpe, mu, pres, dres = residuals(st)
         conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
-        Wl, Wu = weights(st)
-        K = Hs + GWG(Wl + Wu) + reg
-        K_chol = jsl.cho_factor(K)
+        sz = st.s + delta * st.z
+        W = jnp.where(m2, st.z / sz, jnp.where(eq2, 1.0 / delta, 0.0))
+        K_chol = jsl.cho_factor(Hs + GWG(W[0] + W[1]) + reg)
         # predictor (affine scaling)
-        rcl, rcu = st.sl * st.zl, st.su * st.zu
-        dx, dsl, dsu, dzl, dzu = newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu)
-        a = step_len(st, dsl, dsu, dzl, dzu)
-        mu_aff = (
-            jnp.sum(jnp.where(fl, (st.sl + a * dsl) * (st.zl + a * dzl), 0.0))
-            + jnp.sum(jnp.where(fu, (st.su + a * dsu) * (st.zu + a * dzu), 0.0))
-        ) / nfin
+        rc = st.s * st.z
+        dx, ds, dz = newton(st, K_chol, W, sz, rd, rp, rpe, rc)
+        a = step_len(st, ds, dz)
+        mu_aff = jnp.sum(jnp.where(m2, (st.s + a * ds) * (st.z + a * dz), 0.0)) / nfin
         sigma = jnp.clip((mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny)) ** 3, 0.0, 1.0)
         # corrector
-        rcl = jnp.where(fl, rcl + dsl * dzl - sigma * mu, 0.0)
-        rcu = jnp.where(fu, rcu + dsu * dzu - sigma * mu, 0.0)
-        dx, dsl, dsu, dzl, dzu = newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu)
-        a = 0.99 * step_len(st, dsl, dsu, dzl, dzu)
-        new = _IPState(
-            x=st.x + a * dx,
-            sl=jnp.where(fl, jnp.maximum(st.sl + a * dsl, floor), 1.0),
-            su=jnp.where(fu, jnp.maximum(st.su + a * dsu, floor), 1.0),
-            zl=jnp.where(fl, jnp.maximum(st.zl + a * dzl, floor), 0.0),
-            zu=jnp.where(
-                fu, jnp.maximum(st.zu + a * dzu, floor), jnp.where(eq, st.zu + a * dzu, 0.0)
-            ),
-            k=st.k,
-            done=st.done,
-            bad=st.bad,
-        )
-        finite = jnp.all(jnp.isfinite(jnp.concatenate([new.x, new.zl + new.zu, new.sl + new.su])))
+        rc = jnp.where(m2, rc + ds * dz - sigma * mu, 0.0)
+        dx, ds, dz = newton(st, K_chol, W, sz, rd, rp, rpe, rc)
+        a = 0.99 * step_len(st, ds, dz)
+        x_n = st.x + a * dx
+        s_n = jnp.where(m2, jnp.maximum(st.s + a * ds, floor), 1.0)
+        z_n = jnp.where(m2, jnp.maximum(st.z + a * dz, floor), jnp.where(eq2, st.z + a * dz, 0.0))
+        finite = jnp.all(jnp.isfinite(x_n)) & jnp.all(jnp.isfinite(s_n + z_n))
         keep = conv | ~finite
-        out = jax.tree_util.tree_map(lambda o, nw: jnp.where(keep, o, nw), st, new)
-        return out._replace(
+        return _IPState(
+            x=jnp.where(keep, st.x, x_n),
+            s=jnp.where(keep, st.s, s_n),
+            z=jnp.where(keep, st.z, z_n),
             k=st.k + jnp.where(keep, 0, 1).astype(jnp.int32),
             done=keep,
             bad=st.bad | ~finite,
         )
 
-    st = _IPState(
-        x, sl, su, zl, zu, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool)
-    )
+    st = _IPState(x, s, z, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool))
     st = jax.lax.while_loop(lambda s: (s.k < iters) & ~s.done, body, st)
-    rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
+    rd, rp, rpe, mu, pres, dres = residuals(st)
     conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
 
     x = st.x
-    y = (st.zu - st.zl) * rs / cs  # unscaled multipliers, OSQP convention
+    y = (st.z[1] - st.z[0]) * rs / cs  # unscaled multipliers, OSQP convention
     Gx_u, GTy = (x, y) if ident else (G @ x, G.T @ y)
     viol = jnp.max(jnp.maximum(jnp.maximum(lo - Gx_u, Gx_u - hi), 0.0), initial=0.0)
     dres_u = jnp.max(jnp.abs(H @ x + g + GTy), initial=0.0) / (
@@ -458,6 +423,9 @@ def solve_qp_lanes(
     ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). Unused
     slots of the last pass repeat one of its lanes (no extra iterations) and are dropped at the
     scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
+    Problem data that are not batched (e.g. a controller's rows ``G``) stay shared by the
+    sub-batch; a NumPy ``G`` of simple bounds takes the box path of :func:`solve_qp`
+    (:func:`bounds_rows`).
 
     Per lane the result equals the unbatched one (the interior-point iterates of a lane do not
     depend on the other lanes; a converged lane is frozen).
