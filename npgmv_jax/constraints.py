@@ -20,7 +20,9 @@ so infeasible output limits never fail the step.
 rows. Its unconstrained minimiser is the special-form solution ``V = -M^-1 b``; when that is
 feasible it is returned exactly (no QP round-off), so with no active limit the constrained and
 unconstrained controllers agree to machine precision. Under ``jax.vmap`` the QP can run on the
-lanes that need it only (``compact=``, see ``qp.solve_qp_lanes``).
+lanes that need it only (``compact=``, see ``qp.solve_qp_lanes``). Static hard rows that are
+simple bounds on ``V`` (a NumPy ``G`` with one nonzero per row, distinct columns; no soft rows)
+are solved as a box (``qp.bounds_rows``).
 
 Status codes (``ConstrainedInfo.status``): 0 solved (or no limit active), 1 QP iteration budget
 spent, 2 failed (infeasible bounds, stalled, non-finite), 3 ``RELAXED``: the hard rows were
@@ -63,7 +65,7 @@ class Limits(NamedTuple):
 class Rows(NamedTuple):
     """Hard QP rows ``lo <= G V <= hi``."""
 
-    G: Any  # (mc, nV)
+    G: Any  # (mc, nV); a NumPy array when the rows are static (deduplicated from a concrete T_u)
     lo: Any  # (mc,)
     hi: Any  # (mc,)
 
@@ -309,7 +311,10 @@ def constraint_rows(
     Returns:
       ``(hard, soft)``: ``Rows`` with the hard rows (without dedupe: blocks u, du, v in that order,
       each per sample with the channel minor, (N+1) m + (N+1) m + nV rows), and ``SoftRows`` for
-      the output limits ((N+1) r rows, sample-major; ``None`` without ``y_free``/``Gy``).
+      the output limits ((N+1) r rows, sample-major; ``None`` without ``y_free``/``Gy``). With
+      dedupe and a concrete ``T_u`` the hard ``G`` is a NumPy constant, so that
+      ``solve_constrained`` can recognise simple bounds on ``V`` (``qp.bounds_rows``: e.g. the
+      rate rows of an incremental plan, ``G = I``) and skip the products with ``G`` in the QP.
     """
     hard, soft, _ = _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, relax=False)
     return hard, soft

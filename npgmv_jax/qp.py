@@ -9,9 +9,14 @@ Rows with ``lo == hi`` are equalities. Multipliers ``y`` follow the OSQP sign co
 ``H x + g + G' y = 0``: ``y_i > 0`` at an active upper bound, ``y_i < 0`` at an active lower bound.
 
 Method: a primal-dual interior point method with Mehrotra's predictor-corrector, written for the
-two-sided rows directly (one slack/dual pair per finite side, no doubling of ``G``). Each iteration
-forms and Cholesky-factors the ``n x n`` normal matrix ``H + G' W G``. The problem is scaled first
-(rows of ``G`` to unit infinity norm, the cost to unit mean diagonal). A ``lax.while_loop`` with a
+two-sided rows directly (one slack/dual pair per finite side, no doubling of ``G``; the two sides
+are stacked so that each elementwise step is one operation). Each iteration forms and
+Cholesky-factors the ``n x n`` normal matrix ``H + G' W G``. The problem is scaled first (rows of
+``G`` to unit infinity norm, the cost to unit mean diagonal). Simple bounds: when ``G`` is a
+NumPy array whose rows each hold one nonzero in distinct columns (:func:`bounds_rows`; e.g. the
+rate rows of an incremental move plan), the rows become bounds on ``x`` and every product with
+``G`` is skipped (the normal matrix is ``H`` plus a diagonal); the multipliers and residuals are
+returned for the rows as given. A ``lax.while_loop`` with a
 small, fixed maximum number of iterations stops when all lanes of a batch have converged; converged
 lanes are frozen (no drift) while others finish.
 
