@@ -173,7 +173,7 @@ def _to_bounds(bounds, n, lo, hi, yw):
 def _from_bounds(bounds, G, lo, hi, x, y_x, stats, active=None):
     """The row multipliers from those of the bounds; the row violation in the rows' units."""
     cols, scale = bounds
-    y = y_x[cols] / scale
+    y = (y_x if np.array_equal(cols, np.arange(y_x.shape[-1])) else y_x[cols]) / scale
     if np.any(np.abs(scale) != 1):
         viol = row_violation(G, lo, hi, x)
         if active is not None:
