@@ -425,9 +425,9 @@ def solve_qp_lanes(
     (``jax.custom_batching.custom_vmap``) gathers the active lanes into a sub-batch of ``C`` lanes
     (``capacity`` lanes if an int, ``ceil(capacity * batch)`` if a float in (0, 1]), solves it,
     scatters the results back, and repeats for the next ``C`` active lanes until none is left (a
-    ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). Unused
-    slots of the last pass repeat one of its lanes (no extra iterations) and are dropped at the
-    scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
+    ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). The last
+    pass runs in a sub-batch of ``ceil(3 C / 4)`` lanes when the lanes left fit it. Unused slots
+    of a pass repeat one of its lanes (no extra iterations) and are dropped at the scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
     Problem data that are not batched (e.g. a controller's rows ``G``) stay shared by the
     sub-batch; a NumPy ``G`` of simple bounds takes the box path of :func:`solve_qp`
     (:func:`bounds_rows`).
@@ -500,6 +500,14 @@ def _capacity_lanes(capacity, batch: int) -> int:
     return max(1, min(batch, capacity))
 
 
+def _small_pass(C: int) -> int | None:
+    """Size of the smaller sub-batch (``ceil(3 C / 4)``) that the last pass takes when the lanes
+    left fit it (the Cholesky factorisations and triangular solves cost in proportion to the
+    lanes, padding included); None when it would not be smaller than ``C``."""
+    small = math.ceil(3 * C / 4)
+    return small if small < C else None
+
+
 @functools.cache
 def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False):
     """The custom_jvp(custom_vmap(...)) solver for one set of static options."""
@@ -546,24 +554,32 @@ def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, i
             return out, (True, True, True)
         rank = jnp.cumsum(active.astype(jnp.int32)) - 1
         count = jnp.sum(active.astype(jnp.int32))
+        small = _small_pass(C)
 
-        def one_pass(carry):
-            p, x_out, y_out, st_out = carry
-            sel = active & (rank >= p * C) & (rank < (p + 1) * C)
-            idx = jnp.nonzero(sel, size=C, fill_value=B)[0]
+        def solve_pass(size, start, outs):
+            """The active lanes of rank start .. start + size - 1 as a sub-batch of ``size``."""
+            sel = active & (rank >= start) & (rank < start + size)
+            idx = jnp.nonzero(sel, size=size, fill_value=B)[0]
             gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
             sub = [a[gidx] if b else a for a, b in zip(data, batched, strict=True)]
-            xs, ys, sts = solve(*sub)
-            x_out = x_out.at[idx].set(xs, mode="drop")
-            y_out = y_out.at[idx].set(ys, mode="drop")
-            st_out = st_out.at[idx].set(sts, mode="drop")
-            return p + 1, x_out, y_out, st_out
+            res = solve(*sub)
+            return tuple(o.at[idx].set(r, mode="drop") for o, r in zip(outs, res, strict=True))
+
+        def one_pass(carry):
+            start, outs = carry
+            if small is None:
+                return start + C, solve_pass(C, start, outs)
+            fits = count - start <= small  # the lanes left fit the smaller sub-batch
+            outs = jax.lax.cond(
+                fits, partial(solve_pass, small), partial(solve_pass, C), start, outs
+            )
+            return start + jnp.where(fits, small, C).astype(jnp.int32), outs
 
         def more(carry):
-            return carry[0] * C < count
+            return carry[0] < count
 
-        carry = (jnp.zeros((), jnp.int32), x_default, y0, st0)
-        _, x, y, st = jax.lax.while_loop(more, one_pass, carry)
+        carry = (jnp.zeros((), jnp.int32), (x_default, y0, st0))
+        _, (x, y, st) = jax.lax.while_loop(more, one_pass, carry)
         return (x, y, st), (True, True, True)
 
     @jax.custom_jvp

@@ -147,3 +147,39 @@ def test_bounds_path_float32():
     # float32: 1e-3 relative to the float64 solution
     err = np.max(np.abs(np.asarray(x, np.float64) - np.asarray(xd)))
     assert err <= 1e-3 * (1 + np.max(np.abs(np.asarray(xd))))
+
+
+def test_small_last_pass_sizes():
+    from npgmv_jax.qp import _small_pass
+
+    assert [_small_pass(c) for c in (1, 2, 4, 8, 16, 256)] == [None, None, 3, 6, 12, 192]
+
+
+@pytest.mark.parametrize("n_active", [5, 6, 7, 8, 9, 14, 15])
+def test_pass_boundaries_equal_uncompacted(n_active):
+    """Capacity 8 (a smaller last pass of 6 lanes): every active lane is solved once, whatever
+    the count left for the last pass (below, at and above 6 and 8), and equals the QP on every
+    lane; inactive lanes keep the default."""
+    n, cols, scale = CASES["identity"]
+    rng = np.random.default_rng(n_active)
+    probs = [box_qp(rng, n, cols, scale, inf_frac=0.0) for _ in range(16)]
+    H, g, _, lo, hi = (np.stack(a) for a in zip(*probs, strict=True))
+    G = probs[0][2]
+    active = np.zeros(16, bool)
+    active[rng.permutation(16)[:n_active]] = True
+    x_def = np.zeros((16, n))
+
+    def run(cap):
+        def one(a, xd, H, g, lo, hi):
+            x, info = solve_qp_lanes(a, xd, H, g, G, lo, hi, capacity=cap)
+            return x, info.status, info.iterations
+
+        return jax.jit(jax.vmap(one))(active, x_def, H, g, lo, hi)
+
+    xc, sc, kc = run(8)
+    xe, se, ke = run(None)
+    np.testing.assert_allclose(np.asarray(xc), np.asarray(xe), rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(np.asarray(sc), np.asarray(se))
+    assert np.all(np.abs(np.asarray(kc) - np.asarray(ke)) <= 1)
+    assert np.all(np.asarray(kc)[active] > 0) and np.all(np.asarray(kc)[~active] == 0)
+    assert np.all(np.asarray(xc)[~active] == 0.0)
