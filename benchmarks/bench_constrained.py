@@ -26,7 +26,8 @@ back to back for about 20 ms; median over repeats):
 - the constrained step with the QP only on the lanes that need it (``qp_options`` ``compact``,
   the controller's default ``COMPACT`` = ``npgmv_jax.control.options.DEFAULT_COMPACT``;
   ``qp.solve_qp_lanes``: the lanes whose special-form solution breaks a row are gathered into a
-  sub-batch of ``ceil(COMPACT * B)`` lanes, more passes if more need it), for the plan's
+  sub-batch of ``ceil(COMPACT * B)`` lanes, more passes if more need it, the last one in
+  ``ceil(3/4 ceil(COMPACT * B))`` lanes when the lanes left fit), for the plan's
   ``compact_batches`` (quick: 64 only), checked against the constrained step with the QP on
   every lane (``compact=None``: the "constrained" column) to ``COMPACT_RTOL``. The share of
   lanes that need the QP is reported per batch.
@@ -34,6 +35,9 @@ back to back for about 20 ms; median over repeats):
   are driven again by the unbatched step with the shifted multipliers carried in the state;
   the total QP iterations and the largest control difference against the moves-only warm start
   are reported (``warm_multipliers``).
+- (both constrained cases) the rate rows of this incremental plan are simple bounds on the moves
+  (``G = I``, a NumPy constant from ``constraint_rows``), so the QP takes its box path
+  (``qp.bounds_rows``: no products with ``G``, Newton matrix ``H`` + a diagonal).
 - ``jax.jit(ctrl.step)`` without ``vmap`` on one state (latency): the constrained step on a
   state where the limit binds and on one where it does not (there the ``lax.cond`` skips the QP),
   and the unconstrained step.
