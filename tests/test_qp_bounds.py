@@ -183,3 +183,52 @@ def test_pass_boundaries_equal_uncompacted(n_active):
     assert np.all(np.abs(np.asarray(kc) - np.asarray(ke)) <= 1)
     assert np.all(np.asarray(kc)[active] > 0) and np.all(np.asarray(kc)[~active] == 0)
     assert np.all(np.asarray(xc)[~active] == 0.0)
+
+
+@pytest.mark.parametrize("bounds", [True, False])
+def test_gram_factor_equals_explicit_cost(bounds):
+    """``solve_qp_lanes(..., gram=True)`` with a factor ``F`` (cost ``F'F`` formed in the
+    sub-batch) = the explicit ``H = F'F`` per lane (x to 1e-10, statuses, iterations), for the
+    compacted (with overflow) and the every-lane rule; its derivative in ``F`` = that through
+    ``H`` (jacfwd, 1e-8)."""
+    n = 8
+    rng = np.random.default_rng(11)
+    F = rng.standard_normal((16, n + 2, n)) / np.sqrt(n) + 0.3 * np.eye(n + 2, n)
+    g = 3.0 * rng.standard_normal((16, n))
+    G = np.eye(n) if bounds else rng.standard_normal((6, n))
+    Gx0 = np.einsum("ij,bj->bi", G, 0.2 * rng.standard_normal((16, n)))
+    lo, hi = Gx0 - 0.2, Gx0 + 0.2
+    active = np.arange(16) % 4 != 1  # 12 of 16
+    x_def = np.zeros((16, n))
+    Hf = np.einsum("bki,bkj->bij", F, F)
+
+    def run(Hm, cap, gram):
+        def one(a, xd, Hm, g, lo, hi):
+            x, info = solve_qp_lanes(a, xd, Hm, g, G, lo, hi, capacity=cap, gram=gram)
+            return x, info.status, info.iterations, info.objective
+
+        return jax.jit(jax.vmap(one))(active, x_def, Hm, g, lo, hi)
+
+    for cap in (0.25, None):
+        xg, sg, kg, og = run(F, cap, True)
+        xh, sh, kh, oh = run(Hf, cap, False)
+        np.testing.assert_allclose(np.asarray(xg), np.asarray(xh), rtol=0, atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(sg), np.asarray(sh))
+        np.testing.assert_array_equal(np.asarray(kg), np.asarray(kh))
+        np.testing.assert_allclose(np.asarray(og), np.asarray(oh), rtol=1e-12, atol=1e-12)
+        assert np.all(np.asarray(kg)[active] > 0)
+
+    lo1, hi1 = lo[0].copy(), hi[0].copy()
+    lo1[::2], hi1[1::2] = -np.inf, np.inf  # a few rows active, not a vertex
+
+    def x_of(gram):
+        def f(F0):
+            Hm = F0 if gram else F0.T @ F0
+            return solve_qp_lanes(True, x_def[0], Hm, g[0], G, lo1, hi1, gram=gram)[0]
+
+        return f
+
+    jg = jax.jacfwd(x_of(True))(F[0])
+    jh = jax.jacfwd(x_of(False))(F[0])
+    np.testing.assert_allclose(np.asarray(jg), np.asarray(jh), rtol=0, atol=1e-8)
+    assert np.max(np.abs(np.asarray(jg))) > 1e-3
