@@ -563,11 +563,9 @@ def solve_constrained(
         # and the result is selected per sample).
         x, qinfo = jax.lax.cond(feasible, unconstrained, constrained, None)
     else:  # under vmap: the QP on the infeasible lanes only, gathered
-        # the signal form without soft rows: H = M'M formed for the gathered lanes only
-        gram = objective == "signal" and soft is None
         x, qinfo = solve_qp_lanes(
-            ~feasible, x_unc, M if gram else Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters,
-            tol=tol, capacity=compact, gram=gram,
+            ~feasible, x_unc, Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters, tol=tol,
+            capacity=compact,
         )  # fmt: skip
     status = qinfo.status
     if relaxed is not None:

@@ -417,7 +417,6 @@ def solve_qp_lanes(
     iters: int = 30,
     tol: float | None = None,
     capacity: float | int | None = None,
-    gram: bool = False,
 ) -> tuple[jax.Array, QPInfo]:
     """``solve_qp`` where ``active``, ``x_default`` (no iterations, zero multipliers) elsewhere.
 
@@ -445,9 +444,6 @@ def solve_qp_lanes(
       x_default: (n,) returned where inactive (e.g. the unconstrained minimiser).
       H, g, G, lo, hi, x_warm, y_warm, iters, tol: as :func:`solve_qp`.
       capacity: static; None, an int >= 1 or a float in (0, 1].
-      gram: static; ``H`` holds a factor ``F`` (k, n) and the cost matrix is ``F' F``, formed
-        inside the compacted sub-batch only (the lanes that need the QP; e.g. ``F = M`` of the
-        NPGMV signal ``||M V + b||^2``).
 
     Returns:
       ``x`` (n,) and ``QPInfo`` (``iterations`` 0 and ``y`` zeros where inactive).
@@ -459,11 +455,9 @@ def solve_qp_lanes(
     bounds = bounds_rows(G)
     H, g, G, lo, hi, x_default = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi, x_default))
     n, mc = g.shape[0], lo.shape[0]
-    h_ok = (H.ndim == 2 and H.shape[1] == n) if gram else H.shape == (n, n)
-    if not h_ok or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
+    if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
         raise ValueError(
-            f"solve_qp_lanes: expected H (n, n) (a factor (k, n) with gram), g (n,), G (mc, n), "
-            f"lo (mc,), hi (mc,), "
+            f"solve_qp_lanes: expected H (n, n), g (n,), G (mc, n), lo (mc,), hi (mc,), "
             f"x_default (n,); got H {H.shape}, g {g.shape}, G {G.shape}, lo {lo.shape}, "
             f"hi {hi.shape}, x_default {x_default.shape}"
         )
@@ -478,10 +472,9 @@ def solve_qp_lanes(
     warm_x, warm_y = x_warm is not None, y_warm is not None
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
-    if not gram:
-        H = 0.5 * (H + H.T)
+    H = 0.5 * (H + H.T)
     active = jnp.asarray(active, bool)
-    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None, bool(gram))
+    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None)
     if bounds is None:
         x, y, stats = fn(active, x_default, H, g, G, lo, hi, xw, yw)
     else:
@@ -493,7 +486,7 @@ def solve_qp_lanes(
         iterations=stats[1].astype(jnp.int32),
         primal_residual=stats[2],
         dual_residual=stats[3],
-        objective=(0.5 * jnp.sum((H @ x) ** 2) if gram else 0.5 * x @ (H @ x)) + g @ x,
+        objective=0.5 * x @ (H @ x) + g @ x,
         y=y,
     )
     return x, info
@@ -516,20 +509,11 @@ def _small_pass(C: int) -> int | None:
 
 
 @functools.cache
-def _lane_solver(
-    iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False, gram=False
-):
-    """The custom_jvp(custom_vmap(...)) solver for one set of static options (``gram``: the
-    argument ``H`` is a factor ``F`` of the cost matrix ``F' F``)."""
-
-    def cost(H):
-        if not gram:
-            return H
-        H = H.T @ H
-        return 0.5 * (H + H.T)
+def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False):
+    """The custom_jvp(custom_vmap(...)) solver for one set of static options."""
 
     def ipm(H, g, G, lo, hi, xw, yw):
-        return _ipm(cost(H), g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
+        return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
     @jax.custom_batching.custom_vmap
     def lanes(active, x_default, H, g, G, lo, hi, xw, yw):
@@ -607,9 +591,7 @@ def _lane_solver(
         active, x_default, H, g, G, lo, hi, xw, yw = primals
         _, dxd, dH, dg, dG, dlo, dhi, _, _ = tangents
         x, y, st = lanes(*primals)
-        if gram:  # d(F'F) = dF'F + F'dF
-            dH = dH.T @ H + H.T @ dH
-        dx, dy = _kkt_tangent(cost(H), G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
+        dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
         dx = jnp.where(active, dx, dxd)
         dy = jnp.where(active, dy, 0.0)
         return (x, y, st), (dx, dy, jnp.zeros_like(st))
