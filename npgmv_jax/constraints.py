@@ -20,7 +20,9 @@ so infeasible output limits never fail the step.
 rows. Its unconstrained minimiser is the special-form solution ``V = -M^-1 b``; when that is
 feasible it is returned exactly (no QP round-off), so with no active limit the constrained and
 unconstrained controllers agree to machine precision. Under ``jax.vmap`` the QP can run on the
-lanes that need it only (``compact=``, see ``qp.solve_qp_lanes``).
+lanes that need it only (``compact=``, see ``qp.solve_qp_lanes``). Static hard rows that are
+simple bounds on ``V`` (a NumPy ``G`` with one nonzero per row, distinct columns; no soft rows)
+are solved as a box (``qp.bounds_rows``).
 
 Status codes (``ConstrainedInfo.status``): 0 solved (or no limit active), 1 QP iteration budget
 spent, 2 failed (infeasible bounds, stalled, non-finite), 3 ``RELAXED``: the hard rows were
@@ -63,7 +65,7 @@ class Limits(NamedTuple):
 class Rows(NamedTuple):
     """Hard QP rows ``lo <= G V <= hi``."""
 
-    G: Any  # (mc, nV)
+    G: Any  # (mc, nV); a NumPy array when the rows are static (deduplicated from a concrete T_u)
     lo: Any  # (mc,)
     hi: Any  # (mc,)
 
@@ -309,7 +311,10 @@ def constraint_rows(
     Returns:
       ``(hard, soft)``: ``Rows`` with the hard rows (without dedupe: blocks u, du, v in that order,
       each per sample with the channel minor, (N+1) m + (N+1) m + nV rows), and ``SoftRows`` for
-      the output limits ((N+1) r rows, sample-major; ``None`` without ``y_free``/``Gy``).
+      the output limits ((N+1) r rows, sample-major; ``None`` without ``y_free``/``Gy``). With
+      dedupe and a concrete ``T_u`` the hard ``G`` is a NumPy constant, so that
+      ``solve_constrained`` can recognise simple bounds on ``V`` (``qp.bounds_rows``: e.g. the
+      rate rows of an incremental plan, ``G = I``) and skip the products with ``G`` in the QP.
     """
     hard, soft, _ = _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, relax=False)
     return hard, soft
@@ -407,7 +412,8 @@ def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax):
             )  # amplitude kept; the others moved
             lo_u, hi_u = jnp.where(bad, point, lo_u), jnp.where(bad, point, hi_u)
             relaxed = jnp.any(bad)
-        hard = Rows(jnp.asarray(A_all[keep], dtype), lo_u, hi_u)
+        # G stays a NumPy constant: the QP recognises simple bounds on it (qp.bounds_rows)
+        hard = Rows(np.asarray(A_all[keep], np.dtype(dtype)), lo_u, hi_u)
     else:
         hard = Rows(
             jnp.concatenate([jnp.asarray(A, dtype) for A in As]),
@@ -514,6 +520,9 @@ def solve_constrained(
     M, b = jnp.asarray(M), jnp.asarray(b)
     dtype = jnp.result_type(M, b, float)
     M, b = M.astype(dtype), b.astype(dtype)
+    # a NumPy G (constraint_rows' static rows) is kept for the QP, which skips the products with
+    # rows that are simple bounds (qp.bounds_rows)
+    G_np = np.asarray(G, np.dtype(dtype)) if isinstance(G, np.ndarray) else None
     G, lo, hi = (jnp.asarray(a, dtype) for a in (G, lo, hi))
     nV = b.shape[0]
     ms = 0 if soft is None else soft.G.shape[0]
@@ -525,6 +534,8 @@ def solve_constrained(
     if soft is not None:
         feasible &= row_violation(soft.G, soft.lo, soft.hi, V_unc) <= 0
     Hq, gq, Gq, loq, hiq = _qp_data(M, b, G, lo, hi, soft, objective)
+    if soft is None and G_np is not None:
+        Gq = G_np
 
     if warm is not None:
         V_w, y_w = warm

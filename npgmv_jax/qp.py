@@ -9,9 +9,14 @@ Rows with ``lo == hi`` are equalities. Multipliers ``y`` follow the OSQP sign co
 ``H x + g + G' y = 0``: ``y_i > 0`` at an active upper bound, ``y_i < 0`` at an active lower bound.
 
 Method: a primal-dual interior point method with Mehrotra's predictor-corrector, written for the
-two-sided rows directly (one slack/dual pair per finite side, no doubling of ``G``). Each iteration
-forms and Cholesky-factors the ``n x n`` normal matrix ``H + G' W G``. The problem is scaled first
-(rows of ``G`` to unit infinity norm, the cost to unit mean diagonal). A ``lax.while_loop`` with a
+two-sided rows directly (one slack/dual pair per finite side, no doubling of ``G``; the two sides
+are stacked so that each elementwise step is one operation). Each iteration forms and
+Cholesky-factors the ``n x n`` normal matrix ``H + G' W G``. The problem is scaled first (rows of
+``G`` to unit infinity norm, the cost to unit mean diagonal). Simple bounds: when ``G`` is a
+NumPy array whose rows each hold one nonzero in distinct columns (:func:`bounds_rows`; e.g. the
+rate rows of an incremental move plan), the rows become bounds on ``x`` and every product with
+``G`` is skipped (the normal matrix is ``H`` plus a diagonal); the multipliers and residuals are
+returned for the rows as given. A ``lax.while_loop`` with a
 small, fixed maximum number of iterations stops when all lanes of a batch have converged; converged
 lanes are frozen (no drift) while others finish.
 
@@ -38,6 +43,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 
 SOLVED, MAX_ITER, INFEASIBLE = 0, 1, 2
 S0_WARM = 1e-2  # least slack / dual when warm-started from (x, y != 0); 1 otherwise
@@ -91,6 +97,7 @@ def solve_qp(
     dtype = jnp.result_type(H, g, G, lo, hi)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
+    bounds = bounds_rows(G)
     H, g, G, lo, hi = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi))
     n, mc = g.shape[0], lo.shape[0]
     if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,):
@@ -103,7 +110,13 @@ def solve_qp(
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
     H = 0.5 * (H + H.T)
-    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, int(iters), tol, warm_x, warm_y)
+    if bounds is None:
+        x, y, stats = _solve(H, g, G, lo, hi, xw, yw, int(iters), tol, warm_x, warm_y)
+    else:
+        lo_x, hi_x, yw_x = _to_bounds(bounds, n, lo, hi, yw)
+        eye = jnp.eye(n, dtype=dtype)
+        x, y, stats = _solve(H, g, eye, lo_x, hi_x, xw, yw_x, int(iters), tol, warm_x, warm_y, True)
+        y, stats = _from_bounds(bounds, G, lo, hi, x, y, stats)
     objective = 0.5 * x @ (H @ x) + g @ x
     info = QPInfo(
         status=stats[0].astype(jnp.int32),
@@ -123,16 +136,61 @@ def row_violation(G: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> j
     return jnp.max(v, initial=0.0)
 
 
+def bounds_rows(G) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(cols, scale)`` when the rows of a concrete (NumPy) ``G`` are simple bounds, else None.
+
+    Simple bounds: every row has exactly one nonzero, ``G[i, cols[i]] = scale[i]``, and no two
+    rows share a column. Then ``lo <= G x <= hi`` is a box on ``x`` and the solvers skip every
+    product with ``G`` (the Newton matrix is ``H`` plus a diagonal). A traced ``G`` (a
+    ``jax.Array`` inside ``jit``) is never recognised: pass the NumPy array to get this path.
+    """
+    if not isinstance(G, np.ndarray) or G.ndim != 2 or G.shape[0] == 0:
+        return None
+    if not np.issubdtype(G.dtype, np.number) or not np.all(np.isfinite(G)):
+        return None
+    nz = G != 0
+    if not np.all(nz.sum(axis=1) == 1):
+        return None
+    cols = np.argmax(nz, axis=1)
+    if np.unique(cols).size != cols.size:
+        return None
+    return cols, G[np.arange(cols.size), cols]
+
+
+def _to_bounds(bounds, n, lo, hi, yw):
+    """Rows ``lo_i <= scale_i x[cols_i] <= hi_i`` as bounds on ``x`` ((n,) each, +-inf where a
+    variable has no row) and the row multipliers ``yw`` as those of the bounds."""
+    cols, scale = bounds
+    pos = scale > 0
+    lo_r, hi_r = jnp.where(pos, lo, hi) / scale, jnp.where(pos, hi, lo) / scale
+    if cols.size == n and np.array_equal(cols, np.arange(n)):
+        return lo_r, hi_r, yw * scale
+    lo_x = jnp.full(n, -jnp.inf, lo.dtype).at[cols].set(lo_r)
+    hi_x = jnp.full(n, jnp.inf, lo.dtype).at[cols].set(hi_r)
+    return lo_x, hi_x, jnp.zeros(n, yw.dtype).at[cols].set(yw * scale)
+
+
+def _from_bounds(bounds, G, lo, hi, x, y_x, stats, active=None):
+    """The row multipliers from those of the bounds; the row violation in the rows' units."""
+    cols, scale = bounds
+    y = (y_x if np.array_equal(cols, np.arange(y_x.shape[-1])) else y_x[cols]) / scale
+    if np.any(np.abs(scale) != 1):
+        viol = row_violation(G, lo, hi, x)
+        if active is not None:
+            viol = jnp.where(active, viol, 0.0)
+        stats = stats.at[2].set(viol.astype(stats.dtype))
+    return y, stats
+
+
 # ------------------------------------------------------------------------------------------------
 # Interior point core (primal values only; derivatives come from the custom_jvp below).
 
 
 class _IPState(NamedTuple):
     x: jax.Array  # (n,)
-    sl: jax.Array  # (mc,) slack of G x - lo >= 0 (1 where lo = -inf)
-    su: jax.Array  # (mc,) slack of hi - G x >= 0 (1 where hi = +inf)
-    zl: jax.Array  # (mc,) dual of the lower side (0 where lo = -inf)
-    zu: jax.Array  # (mc,) dual of the upper side (0 where hi = +inf)
+    s: jax.Array  # (2, mc) slacks [G x - lo; hi - G x] >= 0 (1 on an infinite side)
+    z: jax.Array  # (2, mc) duals of the [lower; upper] sides (0 on an infinite side; an equality
+    #   row's free multiplier in z[1])
     k: jax.Array  # () int32 iterations taken
     done: jax.Array  # () bool converged (or stopped on a non-finite step)
     bad: jax.Array  # () bool a non-finite step was seen
@@ -144,26 +202,45 @@ def _max_step(v, dv, mask):
     return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
 
-def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
+def _row_products(G, ident):
+    """``(Gmul, GTmul, GWG)``: ``v -> G v``, ``v -> G' v``, ``w -> G' diag(w) G``; ``ident``: G is
+    the identity (simple bounds on x, static) and the products are skipped."""
+    if ident:
+        return (lambda v: v), (lambda v: v), jnp.diag
+    return (lambda v: G @ v), (lambda v: G.T @ v), (lambda w: (G.T * w) @ G)
+
+
+def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
+    """The interior point iterations; ``(x, y, stats)`` with ``stats = [status, iterations,
+    row violation, dual residual]``. The two sides of the rows are stacked ((2, mc): lower,
+    upper; sign ``sg = [-1, +1]``) so that each elementwise step is one operation on both."""
     dtype = g.dtype
     n, mc = g.shape[0], lo.shape[0]
     eps = jnp.finfo(dtype).eps
     fin_l, fin_u = jnp.isfinite(lo), jnp.isfinite(hi)
     infeasible_bounds = jnp.any(fin_l & fin_u & (lo > hi))
-    eq = fin_l & fin_u & (lo == hi)  # equality rows: free multiplier (kept in zu), no slacks
-    fl, fu = fin_l & ~eq, fin_u & ~eq  # inequality sides
+    eq = fin_l & fin_u & (lo == hi)  # equality rows: free multiplier (kept in z[1]), no slacks
+    m2 = jnp.stack([fin_l & ~eq, fin_u & ~eq])  # (2, mc) inequality sides
+    eq2 = jnp.stack([jnp.zeros_like(eq), eq])
+    sg = jnp.asarray([[-1.0], [1.0]], dtype)
     lo0, hi0 = jnp.where(fin_l, lo, 0.0), jnp.where(fin_u, hi, 0.0)
 
-    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal.
-    rn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
-    rs = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)  # (mc,)
-    Gs, los, his = G * rs[:, None], lo0 * rs, hi0 * rs
+    # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal
+    if ident:
+        rs = jnp.ones(mc, dtype)
+        Gs = None
+    else:
+        rn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+        rs = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)  # (mc,)
+        Gs = G * rs[:, None]
+    Gmul, GTmul, GWG = _row_products(Gs, ident)
+    bnd = jnp.stack([lo0 * rs, hi0 * rs])  # (2, mc) scaled bounds
     hd = jnp.mean(jnp.abs(jnp.diag(H))) if n else jnp.ones((), dtype)
     cs = 1.0 / jnp.where(hd > 0, hd, 1.0)
     Hs, gs = H * cs, g * cs
     reg = 10 * eps * jnp.eye(n, dtype=dtype)
-    nfin = jnp.maximum(jnp.sum(fl) + jnp.sum(fu), 1).astype(dtype)
-    bscale = 1.0 + jnp.max(jnp.abs(jnp.concatenate([los, his])), initial=0.0)
+    nfin = jnp.maximum(jnp.sum(m2), 1).astype(dtype)
+    bscale = 1.0 + jnp.max(jnp.abs(bnd), initial=0.0)
     dscale = 1.0 + jnp.max(jnp.abs(gs), initial=0.0)
 
     # --- starting point
@@ -171,19 +248,17 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
         x = xw
     else:
         x = jsl.cho_solve(jsl.cho_factor(Hs + reg), -gs)
-    Gx = Gs @ x
+    Gx = Gmul(x)
     if warm_y:
         ys = yw * cs / rs  # scaled multipliers
-        zl0, zu0 = jnp.maximum(-ys, 0.0), jnp.maximum(ys, 0.0)
+        z0 = jnp.maximum(sg * ys, 0.0)  # [max(-ys, 0); max(ys, 0)]
     else:
-        ys = zl0 = zu0 = jnp.zeros(mc, dtype)
+        ys, z0 = jnp.zeros(mc, dtype), jnp.zeros((2, mc), dtype)
     # least slack / dual at the start; an all-zero multiplier warm start (e.g. the previous step
     # needed no QP) starts like the moves-only warm start
     s0 = jnp.where(jnp.any(yw != 0), S0_WARM, 1.0) if (warm_x and warm_y) else 1.0
-    sl = jnp.where(fl, jnp.maximum(Gx - los, s0), 1.0)
-    su = jnp.where(fu, jnp.maximum(his - Gx, s0), 1.0)
-    zl = jnp.where(fl, jnp.maximum(zl0, s0), 0.0)
-    zu = jnp.where(fu, jnp.maximum(zu0, s0), jnp.where(eq, ys, 0.0))
+    s = jnp.where(m2, jnp.maximum(-sg * (Gx - bnd), s0), 1.0)  # [Gx - lo; hi - Gx]
+    z = jnp.where(m2, jnp.maximum(z0, s0), jnp.where(eq2, ys, 0.0))
     floor = eps * eps  # keeps slacks and duals > 0 (0.99 of the step to the boundary)
     # Primal regularisation delta: each side's Newton row reads G dx -+ ds = -r_p +- delta dz, so
     # the weights W = z / (s + delta z) <= 1 / delta stay bounded (Cholesky-safe in float32) and
@@ -193,95 +268,68 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
     mu_tol = 1e-3 * tol  # complementarity governs the accuracy of x: ask for more
 
     def residuals(st):
-        Gx = Gs @ st.x
-        rd = Hs @ st.x + gs - Gs.T @ (st.zl - st.zu)
-        rpl = jnp.where(fl, Gx - st.sl - los, 0.0)
-        rpu = jnp.where(fu, Gx + st.su - his, 0.0)
-        rpe = jnp.where(eq, Gx - his, 0.0)
-        mu = (
-            jnp.sum(jnp.where(fl, st.sl * st.zl, 0.0)) + jnp.sum(jnp.where(fu, st.su * st.zu, 0.0))
-        ) / nfin
-        pres = jnp.max(jnp.abs(jnp.concatenate([rpl, rpu, rpe])), initial=0.0) / bscale
+        """Dual residual, side residuals [Gx - s - lo; Gx + s - hi], equality residual, mean
+        complementarity, scaled primal and dual residual norms."""
+        Gx = Gmul(st.x)
+        rd = Hs @ st.x + gs + GTmul(st.z[1] - st.z[0])
+        rp = jnp.where(m2, Gx + sg * st.s - bnd, 0.0)
+        rpe = jnp.where(eq, Gx - bnd[1], 0.0)
+        mu = jnp.sum(jnp.where(m2, st.s * st.z, 0.0)) / nfin
+        pres = jnp.maximum(jnp.max(jnp.abs(rp), initial=0.0), jnp.max(jnp.abs(rpe), initial=0.0))
         dres = jnp.max(jnp.abs(rd), initial=0.0) / dscale
-        return rd, rpl, rpu, rpe, mu, pres, dres
+        return rd, rp, rpe, mu, pres / bscale, dres
 
-    def weights(st):
-        Wl = jnp.where(fl, st.zl / (st.sl + delta * st.zl), 0.0)
-        Wu = jnp.where(fu, st.zu / (st.su + delta * st.zu), jnp.where(eq, 1.0 / delta, 0.0))
-        return Wl, Wu
+    def newton(st, K_chol, W, sz, rd, rp, rpe, rc):
+        c = jnp.where(m2, (st.z * rp - sg * rc) / sz, jnp.where(eq2, rpe / delta, 0.0))
+        dx = jsl.cho_solve(K_chol, -rd - GTmul(c[0] + c[1]))
+        Gdx = Gmul(dx)
+        dz = jnp.where(m2 | eq2, sg * (W * Gdx + c), 0.0)
+        ds = jnp.where(m2, -sg * (Gdx + rp) + delta * dz, 0.0)
+        return dx, ds, dz
 
-    def newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu):
-        cl = jnp.where(fl, (st.zl * rpl + rcl) / (st.sl + delta * st.zl), 0.0)
-        cu = jnp.where(
-            fu, (st.zu * rpu - rcu) / (st.su + delta * st.zu), jnp.where(eq, rpe / delta, 0.0)
-        )
-        dx = jsl.cho_solve(K_chol, -rd - Gs.T @ (cl + cu))
-        Gdx = Gs @ dx
-        dzl = jnp.where(fl, -Wl * Gdx - cl, 0.0)
-        dzu = jnp.where(fu | eq, Wu * Gdx + cu, 0.0)
-        dsl = jnp.where(fl, Gdx + rpl + delta * dzl, 0.0)
-        dsu = jnp.where(fu, -rpu - Gdx + delta * dzu, 0.0)
-        return dx, dsl, dsu, dzl, dzu
-
-    def step_len(st, dsl, dsu, dzl, dzu):
-        return jnp.minimum(
-            jnp.minimum(_max_step(st.sl, dsl, fl), _max_step(st.su, dsu, fu)),
-            jnp.minimum(_max_step(st.zl, dzl, fl), _max_step(st.zu, dzu, fu)),
-        )
+    def step_len(st, ds, dz):  # one reduction over slacks and duals
+        return _max_step(jnp.stack([st.s, st.z]), jnp.stack([ds, dz]), m2[None])
 
     def body(st):
-        rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
+        rd, rp, rpe, mu, pres, dres = residuals(st)
         conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
-        Wl, Wu = weights(st)
-        K = Hs + (Gs.T * (Wl + Wu)) @ Gs + reg
-        K_chol = jsl.cho_factor(K)
+        sz = st.s + delta * st.z
+        W = jnp.where(m2, st.z / sz, jnp.where(eq2, 1.0 / delta, 0.0))
+        K_chol = jsl.cho_factor(Hs + GWG(W[0] + W[1]) + reg)
         # predictor (affine scaling)
-        rcl, rcu = st.sl * st.zl, st.su * st.zu
-        dx, dsl, dsu, dzl, dzu = newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu)
-        a = step_len(st, dsl, dsu, dzl, dzu)
-        mu_aff = (
-            jnp.sum(jnp.where(fl, (st.sl + a * dsl) * (st.zl + a * dzl), 0.0))
-            + jnp.sum(jnp.where(fu, (st.su + a * dsu) * (st.zu + a * dzu), 0.0))
-        ) / nfin
+        rc = st.s * st.z
+        dx, ds, dz = newton(st, K_chol, W, sz, rd, rp, rpe, rc)
+        a = step_len(st, ds, dz)
+        mu_aff = jnp.sum(jnp.where(m2, (st.s + a * ds) * (st.z + a * dz), 0.0)) / nfin
         sigma = jnp.clip((mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny)) ** 3, 0.0, 1.0)
         # corrector
-        rcl = jnp.where(fl, rcl + dsl * dzl - sigma * mu, 0.0)
-        rcu = jnp.where(fu, rcu + dsu * dzu - sigma * mu, 0.0)
-        dx, dsl, dsu, dzl, dzu = newton(st, K_chol, Wl, Wu, rd, rpl, rpu, rpe, rcl, rcu)
-        a = 0.99 * step_len(st, dsl, dsu, dzl, dzu)
-        new = _IPState(
-            x=st.x + a * dx,
-            sl=jnp.where(fl, jnp.maximum(st.sl + a * dsl, floor), 1.0),
-            su=jnp.where(fu, jnp.maximum(st.su + a * dsu, floor), 1.0),
-            zl=jnp.where(fl, jnp.maximum(st.zl + a * dzl, floor), 0.0),
-            zu=jnp.where(
-                fu, jnp.maximum(st.zu + a * dzu, floor), jnp.where(eq, st.zu + a * dzu, 0.0)
-            ),
-            k=st.k,
-            done=st.done,
-            bad=st.bad,
-        )
-        finite = jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.zl + new.zu))
-        finite &= jnp.all(jnp.isfinite(new.sl + new.su))
+        rc = jnp.where(m2, rc + ds * dz - sigma * mu, 0.0)
+        dx, ds, dz = newton(st, K_chol, W, sz, rd, rp, rpe, rc)
+        a = 0.99 * step_len(st, ds, dz)
+        x_n = st.x + a * dx
+        s_n = jnp.where(m2, jnp.maximum(st.s + a * ds, floor), 1.0)
+        z_n = jnp.where(m2, jnp.maximum(st.z + a * dz, floor), jnp.where(eq2, st.z + a * dz, 0.0))
+        finite = jnp.all(jnp.isfinite(x_n)) & jnp.all(jnp.isfinite(s_n + z_n))
         keep = conv | ~finite
-        out = jax.tree_util.tree_map(lambda o, nw: jnp.where(keep, o, nw), st, new)
-        return out._replace(
+        return _IPState(
+            x=jnp.where(keep, st.x, x_n),
+            s=jnp.where(keep, st.s, s_n),
+            z=jnp.where(keep, st.z, z_n),
             k=st.k + jnp.where(keep, 0, 1).astype(jnp.int32),
             done=keep,
             bad=st.bad | ~finite,
         )
 
-    st = _IPState(
-        x, sl, su, zl, zu, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool)
-    )
+    st = _IPState(x, s, z, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool))
     st = jax.lax.while_loop(lambda s: (s.k < iters) & ~s.done, body, st)
-    rd, rpl, rpu, rpe, mu, pres, dres = residuals(st)
+    rd, rp, rpe, mu, pres, dres = residuals(st)
     conv = (pres < tol) & (dres < tol) & (mu < mu_tol)
 
     x = st.x
-    y = (st.zu - st.zl) * rs / cs  # unscaled multipliers, OSQP convention
-    viol = row_violation(G, lo, hi, x)
-    dres_u = jnp.max(jnp.abs(H @ x + g + G.T @ y), initial=0.0) / (
+    y = (st.z[1] - st.z[0]) * rs / cs  # unscaled multipliers, OSQP convention
+    Gx_u, GTy = (x, y) if ident else (G @ x, G.T @ y)
+    viol = jnp.max(jnp.maximum(jnp.maximum(lo - Gx_u, Gx_u - hi), 0.0), initial=0.0)
+    dres_u = jnp.max(jnp.abs(H @ x + g + GTy), initial=0.0) / (
         1.0 + jnp.max(jnp.abs(g), initial=0.0)
     )
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
@@ -299,9 +347,9 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
 # Implicit differentiation at the active set.
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10))
-def _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y):
-    return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+@partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10, 11))
+def _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
+    return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
 
 def active_set(G, lo, hi, x, y):
@@ -343,10 +391,10 @@ def _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi):
 
 
 @_solve.defjvp
-def _solve_jvp(iters, tol, warm_x, warm_y, primals, tangents):
+def _solve_jvp(iters, tol, warm_x, warm_y, ident, primals, tangents):
     H, g, G, lo, hi, xw, yw = primals
     dH, dg, dG, dlo, dhi, _, _ = tangents
-    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
     dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
     return (x, y, stats), (dx, dy, jnp.zeros_like(stats))
 
@@ -377,9 +425,12 @@ def solve_qp_lanes(
     (``jax.custom_batching.custom_vmap``) gathers the active lanes into a sub-batch of ``C`` lanes
     (``capacity`` lanes if an int, ``ceil(capacity * batch)`` if a float in (0, 1]), solves it,
     scatters the results back, and repeats for the next ``C`` active lanes until none is left (a
-    ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). Unused
-    slots of the last pass repeat one of its lanes (no extra iterations) and are dropped at the
-    scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
+    ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). The last
+    pass runs in a sub-batch of ``ceil(3 C / 4)`` lanes when the lanes left fit it. Unused slots
+    of a pass repeat one of its lanes (no extra iterations) and are dropped at the scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
+    Problem data that are not batched (e.g. a controller's rows ``G``) stay shared by the
+    sub-batch; a NumPy ``G`` of simple bounds takes the box path of :func:`solve_qp`
+    (:func:`bounds_rows`).
 
     Per lane the result equals the unbatched one (the interior-point iterates of a lane do not
     depend on the other lanes; a converged lane is frozen).
@@ -401,6 +452,7 @@ def solve_qp_lanes(
     dtype = jnp.result_type(H, g, G, lo, hi, x_default)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
+    bounds = bounds_rows(G)
     H, g, G, lo, hi, x_default = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi, x_default))
     n, mc = g.shape[0], lo.shape[0]
     if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
@@ -421,8 +473,14 @@ def solve_qp_lanes(
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
     H = 0.5 * (H + H.T)
-    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity)
-    x, y, stats = fn(jnp.asarray(active, bool), x_default, H, g, G, lo, hi, xw, yw)
+    active = jnp.asarray(active, bool)
+    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None)
+    if bounds is None:
+        x, y, stats = fn(active, x_default, H, g, G, lo, hi, xw, yw)
+    else:
+        lo_x, hi_x, yw_x = _to_bounds(bounds, n, lo, hi, yw)
+        x, y, stats = fn(active, x_default, H, g, jnp.eye(n, dtype=dtype), lo_x, hi_x, xw, yw_x)
+        y, stats = _from_bounds(bounds, G, lo, hi, x, y, stats, active)
     info = QPInfo(
         status=stats[0].astype(jnp.int32),
         iterations=stats[1].astype(jnp.int32),
@@ -442,12 +500,20 @@ def _capacity_lanes(capacity, batch: int) -> int:
     return max(1, min(batch, capacity))
 
 
+def _small_pass(C: int) -> int | None:
+    """Size of the smaller sub-batch (``ceil(3 C / 4)``) that the last pass takes when the lanes
+    left fit it (the Cholesky factorisations and triangular solves cost in proportion to the
+    lanes, padding included); None when it would not be smaller than ``C``."""
+    small = math.ceil(3 * C / 4)
+    return small if small < C else None
+
+
 @functools.cache
-def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity):
+def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False):
     """The custom_jvp(custom_vmap(...)) solver for one set of static options."""
 
     def ipm(H, g, G, lo, hi, xw, yw):
-        return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y)
+        return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
     @jax.custom_batching.custom_vmap
     def lanes(active, x_default, H, g, G, lo, hi, xw, yw):
@@ -462,41 +528,58 @@ def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity):
     @lanes.def_vmap
     def lanes_rule(axis_size, in_batched, *args):
         B = axis_size
-        args = [
+        active, x_default = (
             a if b else jnp.broadcast_to(a, (B,) + a.shape)
-            for a, b in zip(args, in_batched, strict=True)
-        ]
-        active, x_default, H, g, G, lo, hi, xw, yw = args
+            for a, b in zip(args[:2], in_batched[:2], strict=True)
+        )
+        # the problem data keep their batching: data shared by all lanes (e.g. the rows G of a
+        # controller's limits) stay unbatched, so their products are single matrix products
+        data, batched = args[2:], in_batched[2:]
+        axes = tuple(0 if b else None for b in batched)
+        solve = jax.vmap(ipm, in_axes=axes)
         C = _capacity_lanes(capacity, B)
-        mc = lo.shape[1]
+        mc = args[5].shape[-1]
         y0 = jnp.zeros((B, mc), x_default.dtype)
         st0 = jnp.zeros((B, 4), x_default.dtype)  # SOLVED, 0 iterations, 0 residuals
+        if not any(batched):  # the same problem on every lane: solve it once
+            x, y, st = ipm(*data)
+            x, y, st = (jnp.broadcast_to(v, (B,) + v.shape) for v in (x, y, st))
+            a = active[:, None]
+            out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
+            return out, (True, True, True)
         if C >= B:
-            x, y, st = jax.vmap(ipm)(H, g, G, lo, hi, xw, yw)
+            x, y, st = solve(*data)
             a = active[:, None]
             out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
             return out, (True, True, True)
         rank = jnp.cumsum(active.astype(jnp.int32)) - 1
         count = jnp.sum(active.astype(jnp.int32))
-        data = (H, g, G, lo, hi, xw, yw)
+        small = _small_pass(C)
+
+        def solve_pass(size, start, outs):
+            """The active lanes of rank start .. start + size - 1 as a sub-batch of ``size``."""
+            sel = active & (rank >= start) & (rank < start + size)
+            idx = jnp.nonzero(sel, size=size, fill_value=B)[0]
+            gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
+            sub = [a[gidx] if b else a for a, b in zip(data, batched, strict=True)]
+            res = solve(*sub)
+            return tuple(o.at[idx].set(r, mode="drop") for o, r in zip(outs, res, strict=True))
 
         def one_pass(carry):
-            p, x_out, y_out, st_out = carry
-            sel = active & (rank >= p * C) & (rank < (p + 1) * C)
-            idx = jnp.nonzero(sel, size=C, fill_value=B)[0]
-            gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
-            sub = [a[gidx] for a in data]
-            xs, ys, sts = jax.vmap(ipm)(*sub)
-            x_out = x_out.at[idx].set(xs, mode="drop")
-            y_out = y_out.at[idx].set(ys, mode="drop")
-            st_out = st_out.at[idx].set(sts, mode="drop")
-            return p + 1, x_out, y_out, st_out
+            start, outs = carry
+            if small is None:
+                return start + C, solve_pass(C, start, outs)
+            fits = count - start <= small  # the lanes left fit the smaller sub-batch
+            outs = jax.lax.cond(
+                fits, partial(solve_pass, small), partial(solve_pass, C), start, outs
+            )
+            return start + jnp.where(fits, small, C).astype(jnp.int32), outs
 
         def more(carry):
-            return carry[0] * C < count
+            return carry[0] < count
 
-        carry = (jnp.zeros((), jnp.int32), x_default, y0, st0)
-        _, x, y, st = jax.lax.while_loop(more, one_pass, carry)
+        carry = (jnp.zeros((), jnp.int32), (x_default, y0, st0))
+        _, (x, y, st) = jax.lax.while_loop(more, one_pass, carry)
         return (x, y, st), (True, True, True)
 
     @jax.custom_jvp
