@@ -12,13 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import numpy_ref as nr
-from benchmarks.bench_report import FLOP_NOTES, plot_scaling, render_markdown  # noqa: F401
-from benchmarks.latency import _STATES, latency_section  # noqa: F401 (monkeypatched in tests)
 from benchmarks.scenario import X_INIT, Scenario, jax_setup, theta_np
-
-# ---------------------------------------------------------------------------------------------
-# Plans
-# ---------------------------------------------------------------------------------------------
 from benchmarks.timing import _timed, rollout_compiled
 from npgmv_jax.closed_loop import ClosedLoop
 from npgmv_jax.control import preview_window

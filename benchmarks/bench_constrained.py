@@ -47,8 +47,9 @@ constrained control equals the unconstrained one to 1e-10 N m; the QP ran wherev
 unconstrained first move breaks the rate limit; every QP status is 0 (solved); the hard-row
 violation is at most 1e-8 and the applied rate at most the limit + 1e-8.
 
-Quick mode (``npgmv bench --quick``) takes fewer repeats only; the run is compile-bound
-(8 compiles of the N = 40 step, about 40 s on two CPU cores).
+Quick mode (``npgmv bench --quick``) takes fewer repeats, one recorded loop (800 problems) and
+no multiplier warm-start loops (reported by the full plan only); the run is compile-bound (5-7
+compiles of the N = 40 step, about 8 s each on two CPU cores).
 
 Outputs in ``out`` (default ``bench_out/``): ``bench_constrained.json`` and
 ``bench_constrained.md`` (printed).
@@ -73,9 +74,19 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_arm_smooth.yam
 NAMES = ("npgmv_constrained", "npgmv")  # constrained first
 BATCHES = (1, 64, 1024)
 SEEDS = 2  # noise seeds of the recorded closed loops (pool = SEEDS x steps states)
-FULL = dict(repeats=15, latency_calls=200, compact_batches=(64, 1024))
+FULL = dict(
+    repeats=15, latency_calls=200, compact_batches=(64, 1024), seeds=SEEDS, warm_multipliers=True
+)
 # quick: batches 1 and 64 only (the compaction and the cost ratio at 64: four compiles fewer)
-QUICK = dict(repeats=5, latency_calls=50, compact_batches=(64,), batches=(1, 64))
+# (and one recorded loop, no multiplier warm-start loops: a compile and two loops fewer)
+QUICK = dict(
+    repeats=5,
+    latency_calls=50,
+    compact_batches=(64,),
+    batches=(1, 64),
+    seeds=1,
+    warm_multipliers=False,
+)
 EQ_TOL = 1e-10  # constrained == unconstrained where no limit is active [N m]
 COMPACT = 0.25  # QP capacity as a fraction of the batch (the compacted case)
 # compacted vs uncompacted constrained step: the QP objective ||M V + b|| to COMPACT_RTOL
@@ -107,6 +118,11 @@ def _compile(fn, *args):
     t = time.perf_counter()
     comp = jax.jit(fn).lower(*args).compile()
     return comp, time.perf_counter() - t
+
+
+def _compile_all(items) -> list[tuple]:
+    """``[(compiled, seconds)]`` of ``[(fn, args)]`` (:func:`_compile` of each)."""
+    return [_compile(fn, *args) for fn, args in items]
 
 
 def setup(config_path=CONFIG):
@@ -296,27 +312,35 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
     # the unbatched steps first: the constrained one also drives the recorded closed loops
     unbatched = {}
     init_args = (c_con.init(p_con), jnp.zeros(2), ref[: c_con.preview_length])
-    for key, ctrl, params in (("constrained", c_con, p_con), ("unconstrained", c_unc, p_unc)):
-        note(f"compile unbatched {key}")
-        unbatched[key] = _compile(ctrl.step, params, *init_args)
+    note("compile unbatched steps")
+    pairs = (("constrained", c_con, p_con), ("unconstrained", c_unc, p_unc))
+    for (key, _, _), compiled in zip(
+        pairs,
+        _compile_all([(ctrl.step, (params, *init_args)) for _, ctrl, params in pairs]),
+        strict=True,
+    ):
+        unbatched[key] = compiled
     note("record states")
+    seeds = plan.get("seeds", SEEDS)
     pool, pool_its, rec_s = record_states(
-        config, theta, c_con, p_con, ref, steps, unbatched["constrained"][0]
+        config, theta, c_con, p_con, ref, steps, unbatched["constrained"][0], seeds
     )
-    # the same loops with the multiplier warm start (the moves-only loops above are the reference)
-    note("record states, warm multipliers")
-    c_wy = with_qp(c_con, qp_warm_multipliers=True)
-    step_wy, _ = _compile(c_wy.step, p_con, c_wy.init(p_con), *init_args[1:])
-    pool_wy, its_wy, _ = record_states(config, theta, c_wy, p_con, ref, steps, step_wy)
-    warm_y = {
-        "qp_iterations_total_moves_only": int(pool_its.sum()),
-        "qp_iterations_total_warm_multipliers": int(its_wy.sum()),
-        "qp_steps_moves_only": int((pool_its > 0).sum()),
-        "qp_steps_warm_multipliers": int((its_wy > 0).sum()),
-        "max_abs_u_prev_diff": float(
-            np.max(np.abs(np.asarray(pool_wy[0].u_prev) - np.asarray(pool[0].u_prev)))
-        ),
-    }
+    warm_y = None
+    if plan.get("warm_multipliers", True):
+        # the same loops with the multiplier warm start (the moves-only loops are the reference)
+        note("record states, warm multipliers")
+        c_wy = with_qp(c_con, qp_warm_multipliers=True)
+        step_wy, _ = _compile(c_wy.step, p_con, c_wy.init(p_con), *init_args[1:])
+        pool_wy, its_wy, _ = record_states(config, theta, c_wy, p_con, ref, steps, step_wy, seeds)
+        warm_y = {
+            "qp_iterations_total_moves_only": int(pool_its.sum()),
+            "qp_iterations_total_warm_multipliers": int(its_wy.sum()),
+            "qp_steps_moves_only": int((pool_its > 0).sum()),
+            "qp_steps_warm_multipliers": int((its_wy > 0).sum()),
+            "max_abs_u_prev_diff": float(
+                np.max(np.abs(np.asarray(pool_wy[0].u_prev) - np.asarray(pool[0].u_prev)))
+            ),
+        }
     P = int(pool_its.shape[0])
     active = pool_its > 0  # the QP was needed (recorded along the loops)
     if not active.any() or active.all():
@@ -347,12 +371,15 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
             raise ValueError(f"batches: expected <= pool size {P}, got {B}")
         idx = [i_active] if B == 1 else perm[:B]
         args = _take(pool, idx)
-        for name, step, params in (
+        todo = [
             ("constrained", step_every_lane, p_con),
             ("unconstrained", c_unc.step, p_unc),
-        ):
-            note(f"compile B={B} {name}")
-            comp, t_c = _compile(vstep(step), params, *args)
+        ]
+        if B in plan["compact_batches"]:
+            todo.append(("constrained_compact", step_compact, p_con))
+        note(f"compile B={B} " + ", ".join(t[0] for t in todo))
+        compiled = _compile_all([(vstep(step), (params, *args)) for _, step, params in todo])
+        for (name, _, params), (comp, t_c) in zip(todo, compiled, strict=True):
             out = jax.block_until_ready(comp(params, *args))
             cases[(B, name)] = (comp, (params, *args))
             meta[(B, name)] = (t_c, out)
@@ -362,11 +389,7 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         names = ["constrained", "unconstrained"]
         compact_diff = res_diff = None
         if B in plan["compact_batches"]:
-            note(f"compile B={B} constrained_compact")
-            comp, t_c = _compile(vstep(step_compact), p_con, *args)
-            out = jax.block_until_ready(comp(p_con, *args))
-            cases[(B, "constrained_compact")] = (comp, (p_con, *args))
-            meta[(B, "constrained_compact")] = (t_c, out)
+            out = meta[(B, "constrained_compact")][1]
             names.append("constrained_compact")
             compact_diff = float(np.max(np.abs(np.asarray(out[0]) - np.asarray(uc))))
             r0, r1 = np.asarray(dc.residual), np.asarray(out[2].residual)
@@ -456,8 +479,8 @@ def run(quick: bool = False, batches=BATCHES, config_path=CONFIG, progress=None)
         },
         "dtype": "float64",
         "compact": COMPACT,
-        "warm_multipliers": warm_y,
-        "pool": {"seeds": SEEDS, "steps": steps, "size": P, "record_s": rec_s, **pool_stats},
+        **({"warm_multipliers": warm_y} if warm_y is not None else {}),
+        "pool": {"seeds": seeds, "steps": steps, "size": P, "record_s": rec_s, **pool_stats},
         "batched": rows,
         "unbatched": latency,
         "machine": {

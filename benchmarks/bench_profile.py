@@ -7,31 +7,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.bench_report import FLOP_NOTES, plot_scaling, render_markdown  # noqa: F401
-from benchmarks.latency import _STATES, latency_section  # noqa: F401 (monkeypatched in tests)
+from benchmarks.latency import _STATES
 from benchmarks.scenario import Scenario, jax_setup, perturbed_thetas
-
-# ---------------------------------------------------------------------------------------------
-# Plans
-# ---------------------------------------------------------------------------------------------
-from benchmarks.timing import _timed, compile_parallel
+from benchmarks.timing import _compile, _timed
 from npgmv_jax.simulate import plant_step
 
 
 def profile_section(plan, bar) -> list[dict]:
-    """Per-component cost of one control step under vmap (float64, N = 30), microseconds per
+    """Per-component cost of one control step under vmap (float64, N = ``plan["profile_N"]``,
+    default 30), microseconds per
     sample (wall and CPU), from separately jitted pieces fed with realistic inputs."""
     from jax.scipy.linalg import cho_factor, cho_solve
 
     from npgmv_jax.control import _markov_toeplitz
     from npgmv_jax.predictor import Signals, eval_aug, predict_horizon, sizes_of
 
-    B, N = plan["profile_batch"], 30
+    B, N = plan["profile_batch"], plan.get("profile_N", 30)
     sc = Scenario(N=N, steps=40)
     loop, ctrl, cparams, sim, ref = jax_setup(sc, jnp.float64)
     model = ctrl.model
     sz = sizes_of(model, cparams, 1)
-    # realistic states: the end of the latency section's closed-loop run (N = 30, float64),
+    # realistic states: the end of the latency section's closed-loop run (same N, float64),
     # perturbed per sample
     cs_end, x_end = _STATES.get((N, "float64"), (ctrl.init(cparams), sim.x_init))
     rng = np.random.default_rng(5)
@@ -125,13 +121,14 @@ def profile_section(plan, bar) -> list[dict]:
         (thetas, X),
     )
     rows = []
-    compiled = compile_parallel([jax.jit(fn).lower(*args) for fn, args in pieces.values()])
-    for (name, (_fn, args)), (comp, t_comp) in zip(pieces.items(), compiled, strict=True):
+    for name, (fn, args) in pieces.items():
+        comp, _, t_comp = _compile(fn, *args)
         jax.block_until_ready(comp(*args))
         wall, cpu, _ = _timed(comp, *args, repeats=3)
         rows.append(
             {
                 "component": name,
+                "N": N,
                 "batch": B,
                 "us_per_sample": wall / B * 1e6,
                 "us_per_sample_cpu": cpu / B * 1e6,

@@ -252,7 +252,7 @@ def render_markdown(res: dict) -> str:
         md += ["", bc.render_markdown(res["constrained"], level=2)]
     md += [
         "",
-        f"## Profile of one control step under vmap (float64, N = 30, batch "
+        f"## Profile of one control step under vmap (float64, N = {res['profile'][0].get('N', 30)}, batch "
         f"{res['profile'][0]['batch']})",
         "",
         _table(
