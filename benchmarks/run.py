@@ -259,8 +259,8 @@ def peak_matmul(n: int) -> dict:
 
 
 def _rollout_keys(plan) -> list[tuple]:
-    """Every rollout the throughput and scaling sections time (compiled together, in
-    parallel, before the throughput section's timings)."""
+    """Every rollout the throughput and scaling sections time (all compiled before the
+    throughput section's timings)."""
     keys = [(N, d, B, plan["steps"], 0, "cholesky") for N, d, B in throughput_cases(plan)]
     B, S = plan["scale_batch"], plan["scale_steps"]
     keys += [

@@ -4,7 +4,6 @@ configuration) and best-of-N wall and CPU timings. Shared by the bench's section
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 
 import jax
@@ -43,28 +42,6 @@ def _compile(fn, *args):
     return comp, t1 - t, time.perf_counter() - t1
 
 
-def compile_parallel(lowered: list) -> list[tuple]:
-    """Compile ``jax.stages.Lowered`` programs in threads, one per core (XLA:CPU compiles a
-    program on one thread and releases the GIL, so on a quiet machine P programs compile in
-    about the time of one per core). Returns ``[(compiled, compile seconds)]`` in order; each
-    time is that program's own wall time (longer than alone when the cores are shared)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    def one(low):
-        t = time.perf_counter()
-        comp = low.compile()
-        return comp, time.perf_counter() - t
-
-    if len(lowered) <= 1:
-        return [one(low) for low in lowered]
-    workers = min(
-        len(lowered),
-        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1,
-    )
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
-        return list(ex.map(one, lowered))
-
-
 _ROLLOUTS: dict = {}
 
 
@@ -88,12 +65,14 @@ def _lower_rollout(N, dname, B, steps, nd, solver):
 
 def precompile_rollouts(keys) -> None:
     """Compile the rollouts of ``keys`` (``(N, dtype, B, steps, nd, solver)``) not yet cached,
-    in parallel (:func:`compile_parallel`); each is run once after its compile."""
-    todo = [k for k in dict.fromkeys(tuple(k) for k in keys) if k not in _ROLLOUTS]
-    lowered = [_lower_rollout(*k) for k in todo]
-    for k, (_low, args, t_low), (comp, t_comp) in zip(
-        todo, lowered, compile_parallel([lw[0] for lw in lowered]), strict=True
-    ):
+    in turn; each is run once after its compile."""
+    for k in dict.fromkeys(tuple(k) for k in keys):
+        if k in _ROLLOUTS:
+            continue
+        low, args, t_low = _lower_rollout(*k)
+        t = time.perf_counter()
+        comp = low.compile()
+        t_comp = time.perf_counter() - t
         jax.block_until_ready(comp(*args))
         _ROLLOUTS[k] = (comp, args, t_low + t_comp)
 
