@@ -358,12 +358,11 @@ def plot_scaling(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(1, 3, figsize=(13, 3.8))
     sc = res["scaling"]
-    for ax, kind, xk, xl in (
-        (axs[0], "vs_N", "N", "horizon N"),
-        (axs[1], "vs_state", "n", "augmented state size n"),
-    ):
+    kinds = [("vs_N", "N", "horizon N"), ("vs_state", "n", "augmented state size n")]
+    kinds = [k for k in kinds if sc.get(k[0])]  # (the quick plan has no state-size scaling)
+    fig, axs = plt.subplots(1, len(kinds) + 1, figsize=(4.4 * (len(kinds) + 1), 3.8))
+    for ax, (kind, xk, xl) in zip(axs, kinds, strict=False):
         for solver, mark in (("cholesky", "o"), ("riccati_lu", "^")):
             rows = [r for r in sc[kind] if r.get("solver", "cholesky") == solver]
             if not rows:
@@ -376,16 +375,13 @@ def plot_scaling(res: dict, path: Path) -> None:
             )
         rows = [r for r in sc[kind] if r.get("flops") is not None]
         ax.set_xlabel(xl)
-        if not rows:  # (the quick plan has no state-size scaling)
-            ax.text(0.5, 0.5, "not in this plan", ha="center", transform=ax.transAxes)
-            continue
         ax.set_ylabel("µs per sample-step")
         ax.set_title(f"cost {kind.replace('_', ' ')} (batch {rows[0]['batch']})")
         ax2 = ax.twinx()
         ax2.plot([r[xk] for r in rows], [r["flops"] / 1e3 for r in rows], "k:")
         ax2.set_ylabel("analytic kflop / sample-step (dense, dotted)")
         ax.legend(loc="upper left", fontsize=8)
-    ax = axs[2]
+    ax = axs[-1]
     for N, dname in sorted({(r["N"], r["dtype"]) for r in res["throughput"]}):
         rows = [r for r in res["throughput"] if r["N"] == N and r["dtype"] == dname]
         ax.plot([r["batch"] for r in rows], [r["sps"] for r in rows], "o-", label=f"N={N} {dname}")
