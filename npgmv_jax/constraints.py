@@ -520,9 +520,9 @@ def solve_constrained(
     M, b = jnp.asarray(M), jnp.asarray(b)
     dtype = jnp.result_type(M, b, float)
     M, b = M.astype(dtype), b.astype(dtype)
-    # a NumPy G (constraint_rows' static rows) is kept for the QP, which skips the products with
-    # rows that are simple bounds (qp.bounds_rows)
-    G_np = np.asarray(G, np.dtype(dtype)) if isinstance(G, np.ndarray) else None
+    # a NumPy G (constraint_rows' static rows) goes to the QP as it is: the QP skips the
+    # products with rows that are simple bounds (qp.bounds_rows)
+    G_qp = np.asarray(G, np.dtype(dtype)) if isinstance(G, np.ndarray) else None
     G, lo, hi = (jnp.asarray(a, dtype) for a in (G, lo, hi))
     nV = b.shape[0]
     ms = 0 if soft is None else soft.G.shape[0]
@@ -533,9 +533,7 @@ def solve_constrained(
     feasible = row_violation(G, lo, hi, V_unc) <= 0
     if soft is not None:
         feasible &= row_violation(soft.G, soft.lo, soft.hi, V_unc) <= 0
-    Hq, gq, Gq, loq, hiq = _qp_data(M, b, G, lo, hi, soft, objective)
-    if soft is None and G_np is not None:
-        Gq = G_np
+    Hq, gq, Gq, loq, hiq = _qp_data(M, b, G if G_qp is None else G_qp, lo, hi, soft, objective)
 
     if warm is not None:
         V_w, y_w = warm
