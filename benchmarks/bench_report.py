@@ -311,7 +311,12 @@ def render_markdown(res: dict) -> str:
             "same closed loop: "
             + ", ".join(f"N = {N}: {v:.2f}x" for N, v in sc["riccati_speedup_vs_N"].items())
             + " (> 1: Riccati faster; `solver: auto` picks it from "
-            "`npgmv_jax.control.solvers.RICCATI_MIN_N`). Analytic flops: the dense algorithm's.",
+            "`npgmv_jax.control.solvers.RICCATI_MIN_N`); per-sample RMS errors of the two loops "
+            "checked equal (largest relative difference "
+            + ", ".join(
+                f"N = {N}: {v:.1e}" for N, v in sc.get("riccati_max_rel_rms_diff", {}).items()
+            )
+            + "). Analytic flops: the dense algorithm's.",
         ]
     mem = res["memory"]
     if "error" in mem:

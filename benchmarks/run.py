@@ -297,6 +297,11 @@ def throughput_section(plan, bar) -> list[dict]:
     return rows
 
 
+# dense vs Riccati closed loops, per-sample RMS error (measured 4e-15 at N = 10, 1.6e-12 at
+# N = 30 over 50 steps; the dense normal equations lose digits as N grows)
+SCALE_SOLVER_RTOL = 1e-8
+
+
 def scaling_section(plan, bar) -> dict:
     """Cost per sample-step vs N (nd = 0) for each of the plan's ``scale_solvers`` (the dense
     special form by Cholesky, the bench's default, and the O(N) Riccati recursion
@@ -307,9 +312,12 @@ def scaling_section(plan, bar) -> dict:
     cases = [("vs_N", N, 0, s) for s in solvers for N in plan["scale_N"]] + [
         ("vs_state", 10, nd, "cholesky") for nd in plan["scale_nd"]
     ]
+    rms = {}
     for kind, N, nd, solver in cases:
         comp, args, t_c = rollout_compiled(N, "float64", B, S, nd, solver)
-        wall, cpu, _ = _timed(comp, *args, repeats=plan["repeats"])
+        wall, cpu, res = _timed(comp, *args, repeats=plan["repeats"])
+        if kind == "vs_N":
+            rms[(solver, N)] = np.asarray(res.metrics.rms_error)
         fl = flop_count(N, nd, Scenario.k, Scenario.substeps)
         out[kind].append(
             {
@@ -327,6 +335,18 @@ def scaling_section(plan, bar) -> dict:
             }
         )
         bar.update(1)
+    # the solvers run the same closed loop: their per-sample RMS errors agree (relative)
+    diff = {}
+    for (solver, N), v in rms.items():
+        if solver != "cholesky" and ("cholesky", N) in rms:
+            ref = rms[("cholesky", N)]
+            diff[str(N)] = float(np.max(np.abs(v - ref) / np.maximum(np.abs(ref), 1e-300)))
+            if not diff[str(N)] <= SCALE_SOLVER_RTOL:
+                raise RuntimeError(
+                    f"scaling (N={N}): {solver} != cholesky: RMS errors differ by "
+                    f"{diff[str(N)]:.2e} relative > {SCALE_SOLVER_RTOL}"
+                )
+    out["riccati_max_rel_rms_diff"] = diff
     by = {(r["solver"], r["N"]): r["us_per_sample_step"] for r in out["vs_N"]}
     out["riccati_speedup_vs_N"] = {
         str(N): by[("cholesky", N)] / by[("riccati_lu", N)]
