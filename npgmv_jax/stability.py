@@ -457,7 +457,11 @@ def frequency_response(loop: FrozenLoop, omegas, channel: str = "output", tol: f
     complex array (len(omegas), m, n_in). Computed on the minimal realisation of the channel, so
     unreachable/unobservable modes on the unit circle do not matter."""
     A, B, C, D = _channel(loop, channel)
-    Am, Bm, Cm = _minimal(A, B, C, tol)
+    return _response(*_minimal(A, B, C, tol), D, omegas)
+
+
+def _response(Am, Bm, Cm, D, omegas):
+    """``Cm (e^{jw} I - Am)^-1 Bm + D`` (len(omegas), m, n_in) of a realisation."""
     w = np.atleast_1d(np.asarray(omegas, float))
     z = np.exp(1j * w)
     n = Am.shape[0]
@@ -468,8 +472,9 @@ def frequency_response(loop: FrozenLoop, omegas, channel: str = "output", tol: f
     return Cm[None] @ X + D[None]
 
 
-def _sigma_max(loop, w, channel, tol):
-    H = frequency_response(loop, w, channel, tol)
+def _sigma_max(realisation, w):
+    """Largest singular value of the realisation's response at each of ``w``."""
+    H = _response(*realisation, w)
     if H.shape[1] == 0 or H.shape[2] == 0:
         return np.zeros(np.size(w))
     return np.linalg.svd(H, compute_uv=False)[..., 0]
@@ -484,8 +489,10 @@ def hinf_norm(
     then a golden-section search on the bracket around the best grid point. ``inf`` when the
     channel's minimal realisation is not stable (``rho >= 1``).
     """
-    A, B, C, _ = _channel(loop, channel)
-    Am, _, _ = _minimal(A, B, C, tol)
+    A, B, C, D = _channel(loop, channel)
+    # the minimal realisation once: every frequency below is evaluated on it
+    real = (*_minimal(A, B, C, tol), D)
+    Am = real[0]
     if Am.size and np.max(np.abs(np.linalg.eigvals(Am))) >= 1.0:
         return float("inf"), float("nan")
     w = np.unique(
@@ -493,10 +500,10 @@ def hinf_norm(
             [np.linspace(0.0, np.pi, n_grid), np.logspace(-5, np.log10(np.pi), max(n_grid // 4, 2))]
         )
     )
-    s = _sigma_max(loop, w, channel, tol)
+    s = _sigma_max(real, w)
     i = int(np.argmax(s))
     lo, hi = w[max(i - 1, 0)], w[min(i + 1, w.size - 1)]
-    f = lambda x: float(_sigma_max(loop, np.array([x]), channel, tol)[0])
+    f = lambda x: float(_sigma_max(real, np.array([x]))[0])
     g = (np.sqrt(5.0) - 1.0) / 2.0
     a, b = lo, hi
     c, d = b - g * (b - a), a + g * (b - a)

@@ -90,12 +90,17 @@ def _reachable_basis(A: np.ndarray, B: np.ndarray, tol: float) -> np.ndarray:
     return Q
 
 
+UNIT_CIRCLE_TOL = 1e-9
+"""A zero within this distance of the unit circle is not strictly inside it: rounding puts an
+exact zero at ``z = 1`` at ``1 - 1e-16`` with some LAPACK builds, and either side of 1 is noise."""
+
+
 class InverseCondition(NamedTuple):
     """The paper's §6 stable-inverse condition at one frozen point (see the module docstring)."""
 
     zeros: np.ndarray  # complex: the predicted closed-loop characteristic roots (N = 0)
     radius: float  # max |zero| (0.0 when there are none)
-    stable: bool  # radius < 1
+    stable: bool  # radius < 1 - UNIT_CIRCLE_TOL
 
 
 def gmv_operator(mats: SDMatrices, Pc: ErrorWeighting, Fc=None, beta: int = 0, lam=None):
@@ -156,7 +161,8 @@ def inverse_condition(
     modes: str = "reachable",
 ) -> InverseCondition:
     """The §6 condition: zeros of ``Fck D_beta + (Ep E0)' Pc W'`` (:func:`gmv_operator`) and
-    whether they all lie strictly inside the unit circle (the N = 0 closed loop is stable).
+    whether they all lie strictly inside the unit circle, by more than :data:`UNIT_CIRCLE_TOL`
+    (the N = 0 closed loop is stable).
 
     ``modes="reachable"`` (default) takes the zeros of the realisation's part reachable from ``u``:
     a mode no input reaches is a zero of the realisation but never excited in the loop (as
@@ -171,7 +177,7 @@ def inverse_condition(
         A, B, C = Q.T @ A @ Q, Q.T @ B, C @ Q
     z = transmission_zeros(A, B, C, D, tol=tol)
     radius = float(np.max(np.abs(z))) if z.size else 0.0
-    return InverseCondition(z, radius, bool(radius < 1.0))
+    return InverseCondition(z, radius, bool(radius < 1.0 - UNIT_CIRCLE_TOL))
 
 
 def controller_inverse_condition(
