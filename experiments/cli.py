@@ -38,6 +38,11 @@ auto|N``): with ``P > 1`` this process becomes process 0 of ``P`` joined by ``ja
 localhost, each pinned to its own core, the samples split between them (:mod:`experiments.launch`);
 a resume may use another process count (``execution`` is left out of the ``--resume`` comparison).
 
+Compilation: ``run``, ``tune``, ``sweep`` and ``bench`` add XLA's ``--xla_cpu_use_fusion_emitters=false``
+to ``XLA_FLAGS`` before JAX starts (:func:`experiments.execution.use_fast_compile`: ~1.5x faster
+compiles of the arm's rollouts, the same run time; only for the jaxlib versions known to have the
+flag; ``NPGMV_XLA_FAST_COMPILE=0`` leaves XLA's defaults). Workers inherit it.
+
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue
 is printed, and the exit status is 130 (SIGINT) or 143 (SIGTERM). A second signal while it stops
@@ -526,6 +531,10 @@ def _dispatch(args) -> tuple[int | None, int]:
     user-facing error."""
     from experiments.config import ConfigError
 
+    if args.func in (_cmd_run, _cmd_tune, _cmd_sweep, _cmd_bench):
+        from experiments.execution import use_fast_compile
+
+        use_fast_compile()  # before JAX starts: XLA reads its flags once
     try:
         return args.func(args), 0
     except ConfigError as e:

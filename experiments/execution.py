@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 from typing import Any
 
 import numpy as np
@@ -41,6 +42,49 @@ def without_device_count(flags: str) -> str:
     """``XLA_FLAGS`` without its forced host device count (kept: every other XLA flag), for a
     process that must choose its own device count (a worker process, a test's subprocess)."""
     return re.sub(rf"{_COUNT_FLAG}=\d+", "", flags).strip()
+
+
+FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+"""XLA flags the CLI sets for its own process and its workers (:func:`use_fast_compile`)."""
+FAST_COMPILE_JAXLIB = ((0, 6), (0, 11))
+"""jaxlib versions ``[low, high)`` that know :data:`FAST_COMPILE_FLAGS`. An unknown XLA flag
+aborts the process (``Unknown flags in XLA_FLAGS``): jaxlib 0.4.30 and 0.5.0 do not know this
+one, 0.6.0-0.10.2 do (checked), and XLA is retiring its legacy CPU emitters, so a newer jaxlib
+gets XLA's defaults until it is checked."""
+
+
+def use_fast_compile() -> list[str]:
+    """Add :data:`FAST_COMPILE_FLAGS` to ``XLA_FLAGS`` before JAX starts; returns the flags added.
+
+    ``--xla_cpu_use_fusion_emitters=false`` makes XLA:CPU emit this project's many small fusions
+    with its older emitters: the arm's rollouts compile ~1.5x faster with the same run time
+    (measured side by side: benchmarks/bench_compile_flags.py, README.md section Performance), and a study, tune or bench spends a large part
+    of its wall time compiling. Nothing is added when ``NPGMV_XLA_FAST_COMPILE=0``, when JAX's
+    backends already run (XLA has read its flags), when the jaxlib installed is outside
+    :data:`FAST_COMPILE_JAXLIB`, or for a flag ``XLA_FLAGS`` already sets (the user's choice).
+    Worker processes inherit ``XLA_FLAGS``."""
+    from importlib import metadata
+
+    if os.environ.get("NPGMV_XLA_FAST_COMPILE", "1") == "0":
+        return []
+    if "jax" in sys.modules:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            return []
+    try:
+        version = tuple(int(p) for p in metadata.version("jaxlib").split(".")[:2])
+    except (metadata.PackageNotFoundError, ValueError):
+        return []
+    low, high = FAST_COMPILE_JAXLIB
+    if not low <= version < high:
+        return []
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    names = {f.split("=")[0] for f in flags}
+    added = [f for f in FAST_COMPILE_FLAGS if f.split("=")[0] not in names]
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join(flags + added)
+    return added
 
 
 _USED: dict[str, int] = {}  # {"per_process": N} when host devices were started with spares

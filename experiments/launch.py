@@ -21,7 +21,7 @@ compiles (each process compiles its own programs), the tune's refinement gradien
 frozen-loop checks. Each process is pinned to its own core (``os.sched_setaffinity`` before JAX
 starts its thread pools), because XLA:CPU splits this project's small kernels over all cores and
 loses (one pinned process ran 1.4-2x faster than an unpinned one on 2 cores; two pinned processes
-with half the batch each reached 3.1x one unpinned process; see docs/performance.md).
+with half the batch each reached 3.1x one unpinned process; see README.md, section Performance).
 
 Why ``jax.distributed`` rather than a pool of independent workers: it worked here on CPU with
 jax 0.10.2 (the all-gather of the results costs little beside the rollouts, measured in

@@ -75,6 +75,13 @@ def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
+def _host(tree):
+    """The leaves as NumPy arrays: the evaluator gathers its batches on the host, because an
+    eager ``jnp`` gather compiles an XLA program for every new leaf shape (~40 of them in a tune,
+    measured 1.5 s of compile for the gathers alone)."""
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
 # ---------------------------------------------------------------------------------------------
 # Objective
 
@@ -244,10 +251,10 @@ class RolloutEvaluator:
 
         B = self.batch
         starts = list(range(0, n, B))
-        keys = jnp.asarray(keys)
+        weights, theta, keys = _host(weights), _host(theta), np.asarray(keys)
 
         def batch(j: int) -> dict[str, np.ndarray]:
-            idx = jnp.asarray(np.minimum(np.arange(starts[j], starts[j] + B), n - 1))
+            idx = np.minimum(np.arange(starts[j], starts[j] + B), n - 1)
             res = self._f(_take(weights, idx), _take(theta, idx), keys[idx])
             return {name: np.asarray(v) for name, v in res.items()}
 
@@ -264,15 +271,17 @@ class RolloutEvaluator:
     def grid(self, weights, samples) -> dict[str, np.ndarray]:
         C = int(jax.tree_util.tree_leaves(weights)[0].shape[0])
         S = int(samples.noise_key.shape[0])
-        ci = jnp.repeat(jnp.arange(C), S)
-        si = jnp.tile(jnp.arange(S), C)
-        res = self.pairs(_take(weights, ci), _take(samples.theta, si), samples.noise_key[si])
+        ci, si = np.repeat(np.arange(C), S), np.tile(np.arange(S), C)
+        res = self.pairs(
+            _take(_host(weights), ci), _take(_host(samples.theta), si),
+            np.asarray(samples.noise_key)[si],
+        )  # fmt: skip
         return {k: v.reshape(C, S, *v.shape[1:]) for k, v in res.items()}
 
     def on(self, w, samples) -> dict[str, np.ndarray]:
         """One candidate ``w`` (no leading axis) on every sample: ``{metric: (1, S, ...)}``."""
         S = int(samples.noise_key.shape[0])
-        ws = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a))), w)
+        ws = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (S, *np.shape(a))), _host(w))
         res = self.pairs(ws, samples.theta, samples.noise_key)
         return {k: v[None] for k, v in res.items()}
 
@@ -366,7 +375,7 @@ def spectral_radii(problem, w, thetas) -> np.ndarray:
     (reachable modes, :func:`npgmv_jax.stability.spectral_radius`; NaN where it fails)."""
     from npgmv_jax.stability import spectral_radius
 
-    loops = _linearise(problem, "frozen_loop")(w, thetas)
+    loops = _host(_linearise(problem, "frozen_loop")(w, thetas))
     P = int(jax.tree_util.tree_leaves(thetas)[0].shape[0])
     out = np.full(P, np.nan)
     for p in range(P):
@@ -386,8 +395,9 @@ def stability_screen(problem, chunk: int = 16) -> dict[str, np.ndarray]:
     theta1 = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], problem.theta_true)
     C = len(problem.candidates)
     rho, sg = np.full(C, np.nan), np.full(C, np.nan)
+    weights = _host(problem.weights)
     for i in range(C):
-        li = _take(f(_take(problem.weights, i), theta1), 0)
+        li = _take(_host(f(_take(weights, i), theta1)), 0)
         try:
             rho[i] = spectral_radius(li)
             sg[i] = small_gain_margin(li)

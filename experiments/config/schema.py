@@ -445,7 +445,7 @@ class ExecutionConfig(Model):
         "auto",
         description="local worker processes of `npgmv run/sweep/tune`, each pinned to its own "
         "core, the samples split between them (jax.distributed on localhost); 'auto': one per "
-        "core when the run is large enough to repay their start, else 1 (docs/performance.md)",
+        "core when the run is large enough to repay their start, else 1 (README.md, section Performance)",
     )
     pin: choice("auto", True, False) = Field(
         "auto",
