@@ -134,8 +134,8 @@ def main(argv=None) -> dict:
     tmp = out / "compile_flags.json.tmp"
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(out / "compile_flags.json")
-    print(f"| program | compile s default | compile s flag | ratio | run s default | run s flag "
-          f"| ratio (per round) |\n|---|---|---|---|---|---|---|")  # fmt: skip
+    print("| program | compile s default | compile s flag | ratio | run s default | run s flag "
+          "| ratio (per round) |\n|---|---|---|---|---|---|---|")  # fmt: skip
     for prog, r in table.items():
         per = ", ".join(f"{x:.2f}" for x in r["run_ratio_per_round"])
         print(f"| {prog} | {r['default_compile_s']:.2f} | {r['flag_compile_s']:.2f} | "

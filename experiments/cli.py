@@ -41,7 +41,11 @@ a resume may use another process count (``execution`` is left out of the ``--res
 Compilation: ``run``, ``tune``, ``sweep`` and ``bench`` add XLA's ``--xla_cpu_use_fusion_emitters=false``
 to ``XLA_FLAGS`` before JAX starts (:func:`experiments.execution.use_fast_compile`: ~1.5x faster
 compiles of the arm's rollouts, the same run time; only for the jaxlib versions known to have the
-flag; ``NPGMV_XLA_FAST_COMPILE=0`` leaves XLA's defaults). Workers inherit it.
+flag; ``NPGMV_XLA_FAST_COMPILE=0`` leaves XLA's defaults). Workers inherit it. ``run``, ``tune``
+and ``sweep`` also turn on JAX's persistent compilation cache
+(:func:`experiments.execution.use_compilation_cache`: ``JAX_COMPILATION_CACHE_DIR`` or
+``~/.cache/npgmv-jax/xla``; ``NPGMV_COMPILATION_CACHE=0`` turns it off), so a repeated run loads
+its compiled programs.
 
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue
@@ -532,9 +536,11 @@ def _dispatch(args) -> tuple[int | None, int]:
     from experiments.config import ConfigError
 
     if args.func in (_cmd_run, _cmd_tune, _cmd_sweep, _cmd_bench):
-        from experiments.execution import use_fast_compile
+        from experiments.execution import use_compilation_cache, use_fast_compile
 
         use_fast_compile()  # before JAX starts: XLA reads its flags once
+        if args.func is not _cmd_bench:  # the bench measures compiles: its own cache only
+            use_compilation_cache()
     try:
         return args.func(args), 0
     except ConfigError as e:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import re
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -85,6 +86,77 @@ def use_fast_compile() -> list[str]:
     if added:
         os.environ["XLA_FLAGS"] = " ".join(flags + added)
     return added
+
+
+CACHE_MAX_BYTES = 2 * 1024**3
+"""Size limit of the CLI's compilation cache (JAX evicts the least recently used entries; a size
+limit also makes JAX lock the cache, so concurrent worker processes never read a partial entry)."""
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/npgmv-jax/xla`` (``~/.cache/npgmv-jax/xla`` without it)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join("~", ".cache")
+    return Path(base).expanduser() / "npgmv-jax" / "xla"
+
+
+def repair_compilation_cache(folder) -> int:
+    """Give every entry of JAX's persistent compilation cache in ``folder`` its access-time file;
+    returns how many were missing. A process killed between JAX writing an entry and its
+    ``-atime`` file (an interrupted run) leaves an entry that makes every later write to the cache
+    fail (JAX's eviction scan reads each entry's atime), so later runs would compile everything."""
+    import time
+
+    n = 0
+    for entry in Path(folder).glob("*-cache"):
+        atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
+        if not atime.exists():
+            try:
+                atime.write_bytes(time.time_ns().to_bytes(8, "little"))
+                n += 1
+            except OSError:
+                pass
+    return n
+
+
+def use_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for this process and its workers; returns the
+    folder (None: off).
+
+    A repeated ``npgmv run`` / ``tune`` / ``sweep`` of the same controllers then loads the programs
+    XLA compiled before instead of compiling them again (a hit gives the same executable: results
+    do not change). The folder is ``JAX_COMPILATION_CACHE_DIR`` when set (the user's), else
+    :func:`default_cache_dir`; off with ``NPGMV_COMPILATION_CACHE=0`` or where the folder cannot
+    be written. Programs that compile in under a second are not stored."""
+    if os.environ.get("NPGMV_COMPILATION_CACHE", "1") == "0":
+        return None
+    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    path = Path(folder) if folder else default_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if not os.access(path, os.W_OK | os.X_OK):
+        return None
+    repair_compilation_cache(path)
+    settings = {
+        "JAX_COMPILATION_CACHE_DIR": str(path),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1.0",
+        "JAX_COMPILATION_CACHE_MAX_SIZE": str(CACHE_MAX_BYTES),
+    }
+    for name, value in settings.items():
+        os.environ.setdefault(name, value)  # before JAX is imported: its config reads them
+    if "jax" in sys.modules:  # imported already (an embedding program): set its config too
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update(
+            "jax_persistent_cache_min_compile_time_secs",
+            float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+        )
+        jax.config.update(
+            "jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"])
+        )
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 _USED: dict[str, int] = {}  # {"per_process": N} when host devices were started with spares

@@ -21,7 +21,6 @@ benchmarks (``npgmv bench``) always do.
 """
 
 import os
-import time
 from pathlib import Path
 
 if os.environ.get("NPGMV_TEST_JAX_CACHE", "1") != "0":
@@ -32,6 +31,8 @@ if os.environ.get("NPGMV_TEST_JAX_CACHE", "1") != "0":
     # a size limit turns on JAX's file lock around every read and write of the cache, so the
     # test workers and their subprocesses never read an entry another one is still writing
     os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 1024**3))
+else:  # nor the CLI's default cache (experiments.execution.use_compilation_cache) in ~/.cache
+    os.environ.setdefault("NPGMV_COMPILATION_CACHE", "0")
 
 _FAST_COMPILE = (
     "--xla_backend_optimization_level=0",
@@ -51,20 +52,13 @@ jax.config.update("jax_enable_x64", True)
 
 
 def _repair_compilation_cache() -> None:
-    """Give every cache entry its access-time file. A process killed between JAX writing an
-    entry and its ``-atime`` file (the SIGINT / SIGTERM tests kill their subprocesses) leaves an
-    entry that makes every later write to the cache fail (JAX's eviction scan reads each entry's
-    atime), so the rest of the run would compile everything again."""
+    """Give every cache entry its access-time file (the SIGINT / SIGTERM tests kill their
+    subprocesses; :func:`experiments.execution.repair_compilation_cache` says why it matters)."""
+    from experiments.execution import repair_compilation_cache
+
     d = os.environ.get("JAX_COMPILATION_CACHE_DIR")
-    if not d or not os.path.isdir(d):
-        return
-    for entry in Path(d).glob("*-cache"):
-        atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
-        if not atime.exists():
-            try:
-                atime.write_bytes(time.time_ns().to_bytes(8, "little"))
-            except OSError:
-                pass
+    if d and os.path.isdir(d):
+        repair_compilation_cache(d)
 
 
 _repair_compilation_cache()
