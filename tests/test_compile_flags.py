@@ -70,31 +70,34 @@ def test_opt_out_and_too_late(fresh):
     assert "XLA_FLAGS" not in os.environ
 
 
-def test_the_cli_sets_it_for_the_work_commands_only(tmp_path):
-    """In a fresh process: `npgmv check` leaves XLA_FLAGS alone, a study command adds the flag
-    before JAX starts (the child reports what its XLA was started with)."""
+@pytest.mark.parametrize("command", ["check", "tune"])
+def test_the_cli_sets_it_for_the_work_commands_only(command):
+    """In a fresh process: `npgmv check` leaves XLA_FLAGS alone; `npgmv tune` (its work replaced
+    by a stub that starts JAX) adds the flag before JAX starts, where the jaxlib knows it."""
     code = (
         "import os, sys\n"
         "os.environ.pop('XLA_FLAGS', None); os.environ.pop('NPGMV_XLA_FAST_COMPILE', None)\n"
+        "os.environ['NPGMV_COMPILATION_CACHE'] = '0'\n"
         "from experiments import cli\n"
         "def fake(args):\n"
         "    import jax, jax.numpy as jnp\n"
         "    jnp.ones(2).block_until_ready()\n"
-        "    print('FLAGS=' + os.environ.get('XLA_FLAGS', ''))\n"
         "    return 0\n"
         "cli._cmd_tune.__code__ = fake.__code__\n"
         "cli.main(sys.argv[1:], hard_exit=False)\n"
+        "print('FLAGS=' + os.environ.get('XLA_FLAGS', ''))\n"
     )
     p = subprocess.run(
-        [sys.executable, "-c", code, "tune", "configs/tune_robot_arm.yaml"],
+        [sys.executable, "-c", code, command, "configs/tune_robot_arm.yaml"],
         capture_output=True, text=True, check=False,
         cwd=execution.__file__.rsplit("/experiments/", 1)[0],
     )  # fmt: skip
     installed = metadata.version("jaxlib")
     low, high = execution.FAST_COMPILE_JAXLIB
-    expect = low <= tuple(int(x) for x in installed.split(".")[:2]) < high
+    known = low <= tuple(int(x) for x in installed.split(".")[:2]) < high
     assert p.returncode == 0, p.stderr[-2000:]
-    assert (f"FLAGS={FLAG}" in p.stdout) == expect, p.stdout
+    flags = [ln for ln in p.stdout.splitlines() if ln.startswith("FLAGS=")]
+    assert flags == [f"FLAGS={FLAG}" if (known and command == "tune") else "FLAGS="], p.stdout
 
 
 # ---------------------------------------------------------------------------------------------
