@@ -47,6 +47,7 @@ restarts from its first step.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -237,23 +238,31 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
         f"(+ start) x {config.search.n_train} train samples ({config.search.n_heldout} held "
         f"out, {config.validation.n} validation), {problem.steps} steps per rollout"
     )
-    t0 = time.perf_counter()
-    res = search(problem, out / "search", resume, progress=progress)
-    rows, order = _rank(problem, res)
-    order, search_choice = validated_order(problem, res, order, out / "validate_top", resume)
-    if search_choice:
-        _log(
-            f"search best by held-out and validation among the train top "
-            f"{config.search.validate_top} and the start: candidate {order[0]}"
-        )
-    lap("search_s", t0)
-    t0 = time.perf_counter()
-    nominal = nominal_runs(problem)
-    cblock = candidates_block(problem, nominal)
-    lap("nominal_runs_s", t0)
-    t0 = time.perf_counter()
-    stab = _stability(problem, out, resume)
-    lap("stability_s", t0)
+    # The frozen-loop screen needs nothing from the search: it runs in a thread beside it, so its
+    # compile and NumPy work overlap the search's rollouts (the thread is not waited for when the
+    # search is interrupted). ``stability_s`` is the time waited for it after the search.
+    pool = ThreadPoolExecutor(1, thread_name_prefix="npgmv-stability")
+    try:
+        stab_job = pool.submit(_stability, problem, out, resume)
+        t0 = time.perf_counter()
+        res = search(problem, out / "search", resume, progress=progress)
+        rows, order = _rank(problem, res)
+        order, search_choice = validated_order(problem, res, order, out / "validate_top", resume)
+        if search_choice:
+            _log(
+                f"search best by held-out and validation among the train top "
+                f"{config.search.validate_top} and the start: candidate {order[0]}"
+            )
+        lap("search_s", t0)
+        t0 = time.perf_counter()
+        nominal = nominal_runs(problem)
+        cblock = candidates_block(problem, nominal)
+        lap("nominal_runs_s", t0)
+        t0 = time.perf_counter()
+        stab = stab_job.result()
+        lap("stability_s", t0)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
     t0 = time.perf_counter()
     refined = refine_top(problem, order, out / "refine", resume)
     lap("refine_s", t0)
