@@ -38,14 +38,8 @@ auto|N``): with ``P > 1`` this process becomes process 0 of ``P`` joined by ``ja
 localhost, each pinned to its own core, the samples split between them (:mod:`experiments.launch`);
 a resume may use another process count (``execution`` is left out of the ``--resume`` comparison).
 
-Compilation: ``run``, ``tune``, ``sweep`` and ``bench`` add XLA's ``--xla_cpu_use_fusion_emitters=false``
-to ``XLA_FLAGS`` before JAX starts (:func:`experiments.execution.use_fast_compile`: ~1.5x faster
-compiles of the arm's rollouts, the same run time; only for the jaxlib versions known to have the
-flag; ``NPGMV_XLA_FAST_COMPILE=0`` leaves XLA's defaults). Workers inherit it. ``run``, ``tune``
-and ``sweep`` also turn on JAX's persistent compilation cache
-(:func:`experiments.execution.use_compilation_cache`: ``JAX_COMPILATION_CACHE_DIR`` or
-``~/.cache/npgmv-jax/xla``; ``NPGMV_COMPILATION_CACHE=0`` turns it off), so a repeated run loads
-its compiled programs.
+Compilation: ``run/tune/sweep/bench`` set XLA's faster-compiling flag, all but ``bench`` JAX's
+persistent cache (:func:`experiments.execution.use_fast_compile`, ``use_compilation_cache``).
 
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue

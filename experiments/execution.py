@@ -80,11 +80,18 @@ def use_fast_compile() -> list[str]:
     low, high = FAST_COMPILE_JAXLIB
     if not low <= version < high:
         return []
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    names = {f.split("=")[0] for f in flags}
-    added = [f for f in FAST_COMPILE_FLAGS if f.split("=")[0] not in names]
+    return add_xla_flags(FAST_COMPILE_FLAGS)
+
+
+def add_xla_flags(flags) -> list[str]:
+    """Append each of ``flags`` (``--name=value``) to ``XLA_FLAGS`` unless ``XLA_FLAGS`` already
+    sets that name (with any value: the user's choice wins); returns the flags added. Effective
+    only before JAX starts its backends (XLA reads its flags once)."""
+    have = os.environ.get("XLA_FLAGS", "").split()
+    names = {f.split("=")[0] for f in have}
+    added = [f for f in flags if f.split("=")[0] not in names]
     if added:
-        os.environ["XLA_FLAGS"] = " ".join(flags + added)
+        os.environ["XLA_FLAGS"] = " ".join(have + added)
     return added
 
 

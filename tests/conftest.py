@@ -40,10 +40,9 @@ _FAST_COMPILE = (
     "--xla_cpu_use_fusion_emitters=false",
 )
 if os.environ.get("NPGMV_TEST_XLA_FAST_COMPILE", "1") != "0":
-    _flags = os.environ.get("XLA_FLAGS", "").split()
-    _names = {f.split("=")[0] for f in _flags}
-    _flags += [f for f in _FAST_COMPILE if f.split("=")[0] not in _names]
-    os.environ["XLA_FLAGS"] = " ".join(_flags)  # before jax starts XLA; subprocesses inherit it
+    from experiments.execution import add_xla_flags  # noqa: E402 (imports jax; XLA not started)
+
+    add_xla_flags(_FAST_COMPILE)  # before jax starts XLA; subprocesses inherit it
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -198,6 +198,9 @@ def test_a_cli_run_fills_the_cache_and_a_repeat_hits_it(tmp_path):
     env = {k: v for k, v in subprocess_env().items() if not k.startswith("JAX_")}
     env.pop("NPGMV_COMPILATION_CACHE", None)
     env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    # the tiny program compiles in about a second with the tests' cheap XLA settings: store it
+    # whatever its compile time (a setting of the user's wins over the CLI's 1 s)
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     cache = tmp_path / "xdg" / "npgmv-jax" / "xla"
     outs = []
     for i in range(2):
