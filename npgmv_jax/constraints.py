@@ -290,6 +290,7 @@ def constraint_rows(
     *,
     blocks: Sequence[str] = HARD_BLOCKS,
     dedupe: bool = True,
+    gy_moves: bool = False,
 ) -> tuple[Rows, SoftRows | None]:
     """QP rows in the move vector ``V`` from the limits (docs/algorithm.md §7).
 
@@ -301,6 +302,8 @@ def constraint_rows(
       m: number of inputs (static).
       y_free: optional (N+1, r) free response of the controlled outputs y(t+k+i|t), i = 0..N.
       Gy: optional ((N+1) r, (N+1) m) dynamic matrix, ``y = y_free + Gy ΔU0`` with ``ΔU0 = T_u V``.
+      gy_moves: static; True when ``Gy`` is already ``Gy T_u`` ((N+1) r, nV: the prediction
+        taken in the moves, ``predict_horizon(..., moves=T_u)``).
       blocks: hard blocks to build, a subset of ``("u", "du", "v")`` (static; see ``limit_blocks``).
       dedupe: when ``T_u`` is concrete, merge repeated rows (across blocks too) into one row with
         the intersected bounds, and drop all-zero rows (e.g. the rate inside a held move). Rows of
@@ -316,7 +319,9 @@ def constraint_rows(
       ``solve_constrained`` can recognise simple bounds on ``V`` (``qp.bounds_rows``: e.g. the
       rate rows of an incremental plan, ``G = I``) and skip the products with ``G`` in the QP.
     """
-    hard, soft, _ = _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, relax=False)
+    hard, soft, _ = _rows(
+        limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, relax=False, gy_moves=gy_moves
+    )
     return hard, soft
 
 
@@ -330,6 +335,7 @@ def constraint_rows_relaxed(
     Gy=None,
     *,
     blocks: Sequence[str] = HARD_BLOCKS,
+    gy_moves: bool = False,
 ) -> tuple[Rows, SoftRows | None, jax.Array]:
     """``constraint_rows`` with infeasible merged rows relaxed to the nearest feasible box.
 
@@ -349,10 +355,12 @@ def constraint_rows_relaxed(
       ``(hard, soft, relaxed)``: as ``constraint_rows``, and ``relaxed`` a () bool, True when a
       row was relaxed (pass it to ``solve_constrained(relaxed=...)``: status ``RELAXED``).
     """
-    return _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, True, relax=True)
+    return _rows(
+        limits, T_u, beta, u_prev, m, y_free, Gy, blocks, True, relax=True, gy_moves=gy_moves
+    )
 
 
-def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax):
+def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax, gy_moves=False):
     T_np = _static(T_u)
     nV = (T_np if T_np is not None else T_u).shape[1]
     if nV % m:
@@ -427,12 +435,15 @@ def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax):
     if y_free is not None:
         y_free = jnp.asarray(y_free, dtype)
         r = y_free.shape[1]
-        if y_free.shape != (n1, r) or Gy.shape != (n1 * r, n1 * m):
+        cols = nV if gy_moves else n1 * m
+        if y_free.shape != (n1, r) or Gy.shape != (n1 * r, cols):
             raise ValueError(
-                f"y_free, Gy: expected shapes ({n1}, r) and ({n1} r, {n1 * m}), got "
+                f"y_free, Gy: expected shapes ({n1}, r) and ({n1} r, {cols}), got "
                 f"{y_free.shape} and {Gy.shape}"
             )
-        Gsoft = jnp.asarray(Gy, dtype) @ jnp.asarray(T_u, dtype)
+        Gsoft = jnp.asarray(Gy, dtype)
+        if not gy_moves:
+            Gsoft = Gsoft @ jnp.asarray(T_u, dtype)
         yf = y_free.reshape(-1)
         soft = SoftRows(
             Gsoft,

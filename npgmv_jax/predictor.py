@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .model import AugMatrices, StateDependentModel, aug_offsets, augment
 
@@ -161,7 +162,15 @@ def horizon_offsets(params, sz: Sizes, sig_h: Signals, dtype):
 
 
 def predict_horizon(
-    model, params, sz: Sizes, beta: int, x_tk, du0_bar, sig_h: Signals, frozen_u0_du=None
+    model,
+    params,
+    sz: Sizes,
+    beta: int,
+    x_tk,
+    du0_bar,
+    sig_h: Signals,
+    frozen_u0_du=None,
+    moves=None,
 ) -> Prediction:
     """Free response and ``Y_P`` over the horizon ``t+k .. t+k+N``.
 
@@ -172,10 +181,23 @@ def predict_horizon(
       sig_h: signals with N+1 rows from time ``t+k``.
       frozen_u0_du: if given, an (m,) ``Δu0`` value: every horizon matrix is evaluated once at
         ``(x_tk, frozen_u0_du)`` (``frozen`` scheduling).
+      moves: optional static (NumPy) connection matrix ``T_u`` ((N+1) m, nV) of
+        ``ΔU0 = T_u V`` (move blocking, eq (16)): the sensitivities are then taken with respect
+        to the moves, ``YP = Y_P T_u`` and ``Gy = Gy T_u`` ((N+1) re, nV), by the same
+        recursion with ``B_i T_i`` (``T_i`` the rows of step i) in place of ``B_i``: nV + 2
+        columns per step instead of (N+1) m + 2, and no product with ``T_u`` afterwards.
     """
     N1, m = du0_bar.shape
     n, re = sz.n, sz.re
-    nV = N1 * m
+    T_rows = None
+    if moves is not None:
+        T_np = np.asarray(moves)
+        if T_np.ndim != 2 or T_np.shape[0] != N1 * m:
+            raise ValueError(
+                f"moves: expected a ({N1 * m}, nV) connection matrix, got shape {T_np.shape}"
+            )
+        T_rows = jnp.asarray(T_np.reshape(N1, m, T_np.shape[1]), x_tk.dtype)
+    nV = N1 * m if T_rows is None else T_rows.shape[2]
     frozen = None
     if frozen_u0_du is not None:
         frozen = eval_aug(model, params, sz, beta, x_tk, frozen_u0_du, sig_h.p[0])
@@ -185,18 +207,26 @@ def predict_horizon(
     # The column block i of X is zero before step i, so writing B_i (Epa_i, E_i) into it equals
     # the kron(e_i, B_i) addition of the recursion.
     def body(Z, inp):
-        i, du0, p_t, r_t, d_t, d0_t = inp
+        i, du0, p_t, r_t, d_t, d0_t, T_i = inp
         xb = Z[:, nV + 1]
         aug = frozen if frozen is not None else eval_aug(model, params, sz, beta, xb, du0, p_t)
         dx, dp = aug_offsets(aug, sz.n0, sz.nd, sz.ni, r_t, d_t, d0_t)
         W = _small_matmul(jnp.concatenate([aug.A, aug.Cpa, aug.C], axis=0), Z)
-        col = i * m
-        zero = jnp.zeros((), i.dtype)
-        yp_row = jax.lax.dynamic_update_slice(W[n : n + re, :nV], aug.Epa, (zero, col))
-        gy_row = jax.lax.dynamic_update_slice(W[n + re :, :nV], aug.E, (zero, col))
+        if T_i is None:
+            col = i * m
+            zero = jnp.zeros((), i.dtype)
+            yp_row = jax.lax.dynamic_update_slice(W[n : n + re, :nV], aug.Epa, (zero, col))
+            gy_row = jax.lax.dynamic_update_slice(W[n + re :, :nV], aug.E, (zero, col))
+            X_next = jax.lax.dynamic_update_slice(W[:n, :nV], aug.B, (zero, col))
+        else:  # the input enters through the moves acting at step i: [B; Epa; E] T_i
+            BT = jnp.concatenate([aug.B, aug.Epa, aug.E], axis=0) @ T_i
+            X_next, yp_row, gy_row = (
+                W[:n, :nV] + BT[:n],
+                W[n : n + re, :nV] + BT[n : n + re],
+                W[n + re :, :nV] + BT[n + re :],
+            )
         ep_free = dp + W[n : n + re, nV]
         y_free = d_t + W[n + re :, nV]
-        X_next = jax.lax.dynamic_update_slice(W[:n, :nV], aug.B, (zero, col))
         xf_next = W[:n, nV] + dx
         xb_next = W[:n, nV + 1] + _small_matmul(aug.B, du0[:, None])[:, 0] + dx
         Z_next = jnp.concatenate([X_next, xf_next[:, None], xb_next[:, None]], axis=1)
@@ -205,11 +235,9 @@ def predict_horizon(
     Z0 = jnp.concatenate([jnp.zeros((n, nV), x_tk.dtype), x_tk[:, None], x_tk[:, None]], axis=1)
     idx = jnp.arange(N1, dtype=jnp.int32)
     _, (Dt, YP, y_free, Gy, xbar) = jax.lax.scan(
-        body, Z0, (idx, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0)
+        body, Z0, (idx, du0_bar, sig_h.p, sig_h.r, sig_h.d, sig_h.d0, T_rows)
     )
-    return Prediction(
-        Dt, YP.reshape(N1 * sz.re, N1 * m), y_free, Gy.reshape(N1 * sz.r, N1 * m), xbar
-    )
+    return Prediction(Dt, YP.reshape(N1 * sz.re, nV), y_free, Gy.reshape(N1 * sz.r, nV), xbar)
 
 
 class HorizonMatrices(NamedTuple):

@@ -260,6 +260,12 @@ def test_output_rows_reproduce_prediction():
     np.testing.assert_allclose(
         np.asarray(soft.hi - soft.G @ V), np.tile(lim.y_max, n1) - y, atol=1e-12
     )
+    # the same rows from Gy already in the moves (gy_moves: the step's moves-basis prediction)
+    _, soft_mv = constraint_rows(lim, T, beta, np.zeros(m), m, y_free, Y @ T, gy_moves=True)
+    for a, b in zip(soft_mv[:3], soft[:3], strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+    with pytest.raises(ValueError, match=r"y_free, Gy: expected shapes"):
+        constraint_rows(lim, T, beta, np.zeros(m), m, y_free, Y, gy_moves=True)
 
 
 def test_shape_errors():

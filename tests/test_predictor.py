@@ -158,6 +158,45 @@ def test_time_varying_prediction_equals_jacobian_of_independent_simulation(beta)
     assert tree_max_abs_diff(pred.YP, pred_f.YP) > 1e-3
 
 
+_horizon_moves = jax.jit(predict_horizon, static_argnums=(0, 2, 3), static_argnames="moves")
+
+
+class _Static:
+    """A NumPy connection matrix as a hashable static argument (by identity)."""
+
+    def __init__(self, a):
+        self.a = a
+
+    def __array__(self, dtype=None, copy=None):
+        return self.a if dtype is None else self.a.astype(dtype)
+
+
+@pytest.mark.parametrize("beta", [0, 1])
+@pytest.mark.parametrize("kind", ["profile", "random"])
+def test_prediction_in_the_moves_equals_the_full_prediction_times_T(beta, kind):
+    """``predict_horizon(..., moves=T_u)`` (the sensitivities taken in the moves, used by the
+    dense solvers with move blocking) = ``Y_P T_u``, ``Gy T_u`` of the full prediction, and the
+    same free responses, atol 1e-12: for a control profile's ``T_u`` (beta 0: held moves, beta 1:
+    increments; 0/1 entries) and for a dense random ``T`` (any connection matrix)."""
+    from npgmv_jax.profiles import connection_matrix
+
+    params, sz, sig, x_tk, du0_bar = _setup(beta, seed=3)
+    sig_h = Signals(*(s[1 : 1 + N1] for s in sig))
+    if kind == "profile":
+        T = connection_matrix([[1, 2], [3, 1]], M, incremental=bool(beta), horizon=N)
+    else:
+        T = np.random.default_rng(4).standard_normal((N1 * M, 3 * M))
+    full = _horizon(MODEL, params, sz, beta, x_tk, du0_bar, sig_h, None)
+    mv = _horizon_moves(MODEL, params, sz, beta, x_tk, du0_bar, sig_h, None, moves=_Static(T))
+    assert mv.YP.shape == (N1 * R, T.shape[1]) and mv.Gy.shape == (N1 * R, T.shape[1])
+    assert tree_allclose(mv.YP, full.YP @ T, atol=1e-12), tree_max_abs_diff(mv.YP, full.YP @ T)
+    assert tree_allclose(mv.Gy, full.Gy @ T, atol=1e-12), tree_max_abs_diff(mv.Gy, full.Gy @ T)
+    assert tree_allclose((mv.Dt, mv.y_free, mv.x_bar), (full.Dt, full.y_free, full.x_bar), atol=0)
+    assert float(jnp.max(jnp.abs(mv.YP))) > 0.1  # not trivially zero
+    with pytest.raises(ValueError, match="moves: expected a"):
+        predict_horizon(MODEL, params, sz, beta, x_tk, du0_bar, sig_h, None, moves=T[:-1])
+
+
 @pytest.mark.parametrize("beta", [0, 1])
 def test_frozen_prediction_uses_one_set_of_matrices(beta):
     """Frozen scheduling: every horizon matrix evaluated once at ``(x(t+k), u0, p(t+k))``; equals

@@ -50,6 +50,16 @@ def _problem(ctrl, Fc, seed=0):
     return params, state, S.Problem(pred, TF, f_free, V_warm, None, None, None)
 
 
+def _for(spec, prob):
+    """``prob`` (full-basis ``Y_P``) as the step gives it to ``spec``'s solver: in the moves
+    (``Y_P T_u``, ``Gy T_u``) where ``solvers.moves_basis(spec)`` (the dense linear forms with
+    move blocking), unchanged otherwise (Newton)."""
+    if not S.moves_basis(spec):
+        return prob
+    T = jnp.asarray(spec.T_u, prob.pred.YP.dtype)
+    return prob._replace(pred=prob.pred._replace(YP=prob.pred.YP @ T, Gy=prob.pred.Gy @ T))
+
+
 def _phi(ctrl, params, prob, V):
     """Stationarity of the special form, in NumPy: ``T'(Y'(Dt + Y T V) + f + TF T V) + Λ² V``."""
     T = ctrl.T_u
@@ -79,7 +89,9 @@ def test_special_lu_solves_phi():
     reported residual is ``||M V + b||`` (< 1e-10)."""
     ctrl = _ctrl("special")
     params, state, prob = _problem(ctrl, FC)
-    sol = jax.jit(S.solve_special_lu, static_argnums=0)(ctrl.spec, params, state, prob)
+    sol = jax.jit(S.solve_special_lu, static_argnums=0)(
+        ctrl.spec, params, state, _for(ctrl.spec, prob)
+    )
     V = np.asarray(sol.V)
     assert np.linalg.norm(_phi(ctrl, params, prob, V)) < 1e-10 * max(1.0, np.linalg.norm(V))
     np.testing.assert_allclose(np.asarray(sol.dU).reshape(-1), ctrl.T_u @ V, atol=1e-14)
@@ -90,8 +102,8 @@ def test_cholesky_equals_lu_for_static_symmetric_f0():
     """``solve_cholesky`` = ``solve_special_lu`` for a static symmetric PSD ``F0`` (1e-12)."""
     ctrl = _ctrl("cholesky")
     params, state, prob = _problem(ctrl, FC0)
-    v_ch = S.solve_cholesky(ctrl.spec, params, state, prob).V
-    v_lu = S.solve_special_lu(ctrl.spec, params, state, prob).V
+    v_ch = S.solve_cholesky(ctrl.spec, params, state, _for(ctrl.spec, prob)).V
+    v_lu = S.solve_special_lu(ctrl.spec, params, state, _for(ctrl.spec, prob)).V
     np.testing.assert_allclose(np.asarray(v_ch), np.asarray(v_lu), rtol=0, atol=1e-12)
     assert np.linalg.norm(_phi(ctrl, params, prob, np.asarray(v_ch))) < 1e-10
 
@@ -100,7 +112,7 @@ def test_gpc_equals_least_squares():
     """``solve_gpc`` (Fc = 0) = ``lstsq([Y T; Λ] V + [Dt; 0])`` (1e-10)."""
     ctrl = make_npgmv(MODEL, horizon=N, delay=1, beta=1, profile=PROFILE, solver="gpc")
     params, state, prob = _problem(ctrl, control_weighting_static(np.zeros((M, M))))
-    V = np.asarray(S.solve_gpc(ctrl.spec, params, state, prob).V)
+    V = np.asarray(S.solve_gpc(ctrl.spec, params, state, _for(ctrl.spec, prob)).V)
     Y, Dt = np.asarray(prob.pred.YP), np.asarray(prob.pred.Dt).reshape(-1)
     lam = np.asarray(params.lam).reshape(-1)
     A = np.vstack([Y @ ctrl.T_u, np.diag(lam)])
@@ -114,7 +126,8 @@ def test_newton_with_identity_w1_equals_the_linear_solve():
     ctrl = _ctrl("newton")
     params, state, prob = _problem(ctrl, FC)
     sol = jax.jit(S.solve_newton, static_argnums=0)(ctrl.spec, params, state, prob)
-    v_lu = S.solve_special_lu(ctrl.spec, params, state, prob).V
+    lu_spec = _ctrl("special").spec
+    v_lu = S.solve_special_lu(lu_spec, params, state, _for(lu_spec, prob)).V
     np.testing.assert_allclose(np.asarray(sol.V), np.asarray(v_lu), rtol=0, atol=1e-10)
     assert float(sol.residual) < 1e-10 and int(sol.iterations) == ctrl.spec.newton_iters
 
@@ -124,12 +137,12 @@ def test_qp_with_inactive_limits_equals_unconstrained_and_active_limits_hold():
     tight move limit ``|v| <= 0.05`` the moves respect it (to 1e-8) and the status is 0."""
     far = _ctrl("special", constraints=make_limits(M, v_min=-1e3, v_max=1e3))
     params, state, prob = _problem(far, FC)
-    sol = S.solve_qp(far.spec, params, state, prob)
-    v_lu = S.solve_special_lu(far.spec, params, state, prob).V
+    sol = S.solve_qp(far.spec, params, state, _for(far.spec, prob))
+    v_lu = S.solve_special_lu(far.spec, params, state, _for(far.spec, prob)).V
     np.testing.assert_array_equal(np.asarray(sol.V), np.asarray(v_lu))
     tight = _ctrl("special", constraints=make_limits(M, v_min=-0.05, v_max=0.05))
     assert np.max(np.abs(np.asarray(v_lu))) > 0.1  # the limit is active
-    sol = S.solve_qp(tight.spec, params, state, prob)
+    sol = S.solve_qp(tight.spec, params, state, _for(tight.spec, prob))
     assert np.max(np.abs(np.asarray(sol.V))) <= 0.05 + 1e-8 and int(sol.qp_status) == 0
 
 

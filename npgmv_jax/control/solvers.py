@@ -31,6 +31,11 @@ per-step :class:`~npgmv_jax.predictor.HorizonMatrices` instead of ``Y_P`` and ta
 a blocked recursion (:func:`_solve_riccati`). With limits they run the dense QP like
 ``special``. ``solver="auto"`` is :func:`auto_solver` (the measured crossover in N).
 
+With move blocking (``T_u != I``) the built-in dense entries declare ``moves_basis=True``: the
+step then takes the prediction in the moves (``prob.pred.YP = Y_P T_u``, ``Gy T_u``;
+:func:`moves_basis` is the rule), which their linear forms need instead of ``Y_P``. An entry
+without it (the default, e.g. ``newton``) gets the full ``Y_P``.
+
 With limits (``make_npgmv(constraints=...)``) the step calls :func:`solve_qp` instead, which builds
 the entry's normal equations (its ``normal`` function) and solves the QP with the entry's
 ``qp_objective`` (``"signal"``: ``min ||M V + b||²``; ``"cost"``: the GPC cost).
@@ -114,6 +119,8 @@ class SolverEntry:
     check_params: Callable | None = None  # (spec, params) -> None, ValueError naming the field
     predictor: str = "dense"  # "dense": prob.pred is a Prediction (Y_P); "matrices": the
     # per-step HorizonMatrices (predictor.predict_matrices), prob.TF / prob.f_free None
+    moves_basis: bool = False  # True: with move blocking (T_u != I) the dense prediction is
+    # taken in the moves, prob.pred.YP = Y_P T_u and .Gy = Gy T_u (see moves_basis below)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -167,9 +174,26 @@ def w1_horizon(spec: Spec, theta, s_w, u_prev, u0_prev, dU):
 # Linear forms
 
 
+def moves_basis(spec: Spec) -> bool:
+    """Whether the step's dense prediction is taken with respect to the moves ``V``
+    (``predict_horizon(..., moves=T_u)``: ``YP = Y_P T_u``, ``Gy = Gy T_u``, ((N+1) re, nV)).
+
+    The one rule: move blocking (``T_u != I``), a dense prediction (a constrained step, or an
+    entry with ``predictor="dense"``) and an entry that declares ``moves_basis`` (its solve
+    only needs ``Y_P T_u``: the linear forms, ``W1 = I``, ``ΔU0 = T_u V``). It saves the
+    (N+1) m - nV columns of the sensitivity recursion and the product with ``T_u``
+    (the study's N = 40, 14 moves: 84 -> 30 columns per horizon step)."""
+    return (
+        not spec.T_identity
+        and SOLVERS[spec.solver].moves_basis
+        and (spec.limits is not None or SOLVERS[spec.solver].predictor == "dense")
+    )
+
+
 def _moves_matrix(spec: Spec, prob: Problem):
     T = jnp.asarray(spec.T_u, prob.pred.YP.dtype)
-    YT = prob.pred.YP if spec.T_identity else prob.pred.YP @ T  # ((N+1) re, nV)
+    in_moves = spec.T_identity or moves_basis(spec)
+    YT = prob.pred.YP if in_moves else prob.pred.YP @ T  # ((N+1) re, nV)
     return T, YT
 
 
@@ -247,11 +271,12 @@ def solve_qp(spec: Spec, params, state, prob: Problem) -> Solution:
         pred.y_free if spec.cons_soft else None,
         pred.Gy if spec.cons_soft else None,
     )
+    kw = dict(blocks=spec.cons_blocks, gy_moves=moves_basis(spec))
     relaxed = None
     if spec.qp_relax:
-        hard, soft, relaxed = constraint_rows_relaxed(*row_args, blocks=spec.cons_blocks)
+        hard, soft, relaxed = constraint_rows_relaxed(*row_args, **kw)
     else:
-        hard, soft = constraint_rows(*row_args, blocks=spec.cons_blocks)
+        hard, soft = constraint_rows(*row_args, **kw)
     y_warm = prob.y_warm if spec.qp_warm_multipliers else None
     V, ci = solve_constrained(
         M,
@@ -294,6 +319,7 @@ def _solve_riccati(spec: Spec, params, state, prob: Problem, symmetric: bool) ->
         TF = markov_toeplitz(params.Fc, spec.N1, spec.m)
         f_free = free_fc(params.Fc, state.xf, spec.N1).reshape(-1)
         dense = prob._replace(pred=pred, TF=TF, f_free=f_free)
+        # full-basis Y_P here: moves_basis(spec) is False for a "matrices" entry without limits
         sol = (solve_cholesky if symmetric else solve_special_lu)(spec, params, state, dense)
         dU0 = sol.dU0.reshape(-1)
         ep = pred.Dt + (pred.YP @ dU0).reshape(spec.N1, -1)
@@ -424,15 +450,23 @@ def check_static_psd_fc(spec: Spec, p) -> None:
 # The table
 
 SOLVERS: dict[str, SolverEntry] = {
-    "special": SolverEntry(solve_special_lu, True, "signal", normal_special),
-    "cholesky": SolverEntry(solve_cholesky, True, "signal", normal_special, check_static_psd_fc),
-    "gpc": SolverEntry(solve_gpc, True, "cost", normal_gpc, check_zero_fc),
+    "special": SolverEntry(solve_special_lu, True, "signal", normal_special, moves_basis=True),
+    "cholesky": SolverEntry(
+        solve_cholesky, True, "signal", normal_special, check_static_psd_fc, moves_basis=True
+    ),
+    "gpc": SolverEntry(solve_gpc, True, "cost", normal_gpc, check_zero_fc, moves_basis=True),
     "newton": SolverEntry(solve_newton, needs_identity_w1=False),
     "riccati": SolverEntry(
-        solve_riccati, True, "signal", normal_special, check_static_psd_fc, predictor="matrices"
+        solve_riccati,
+        True,
+        "signal",
+        normal_special,
+        check_static_psd_fc,
+        predictor="matrices",
+        moves_basis=True,
     ),
     "riccati_lu": SolverEntry(
-        solve_riccati_lu, True, "signal", normal_special, predictor="matrices"
+        solve_riccati_lu, True, "signal", normal_special, predictor="matrices", moves_basis=True
     ),
 }
 

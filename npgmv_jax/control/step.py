@@ -10,6 +10,7 @@ documented in :mod:`npgmv_jax.control`.
 
 from __future__ import annotations
 
+import functools
 import weakref
 
 import jax
@@ -30,7 +31,14 @@ from ..warm_start import multiplier_shift
 from . import health as H
 from .options import Spec
 from .params import check_model_shapes, check_param_shapes, evaluate_model
-from .solvers import Problem, free_fc, markov_toeplitz, select_solver, uses_matrices
+from .solvers import (
+    Problem,
+    free_fc,
+    markov_toeplitz,
+    moves_basis,
+    select_solver,
+    uses_matrices,
+)
 from .types import Diagnostics, NPGMVParams, NPGMVState
 
 # ------------------------------------------------------------------------------------------------
@@ -219,6 +227,8 @@ def _plan(spec: Spec, params, state, x_tk, sig_h, sz):
     if spec.scheduling == "frozen":
         frozen_du = jnp.zeros(m, dt) if beta else state.u0_prev
     solve = select_solver(spec)
+    if moves_basis(spec):  # Y_P T_u directly (nV columns instead of (N+1) m)
+        predict = functools.partial(predict_horizon, moves=spec.T_u)
     pred = predict(model, params, sz, beta, x_tk, shifted, sig_h, frozen_du)
     sol = solve(spec, params, state, Problem(pred, TF, f_free, V_warm, x_tk, sig_h, sz, y_warm))
     for _ in range(spec.n_iter):
@@ -237,8 +247,8 @@ def _diagnostics(spec: Spec, pred, sol, sz, v, du0, x_tk, innov, status) -> Diag
     if spec.diagnostics == "full":
         if sol.ep_pred is not None:
             ep_pred, y_pred = sol.ep_pred, sol.y_pred
-        else:
-            dU0 = sol.dU0.reshape(-1)
+        else:  # in the moves basis ΔU0 = T_u V (W1 = I)
+            dU0 = sol.V if moves_basis(spec) else sol.dU0.reshape(-1)
             ep_pred = pred.Dt + (pred.YP @ dU0).reshape(spec.N1, sz.re)
             y_pred = pred.y_free + (pred.Gy @ dU0).reshape(spec.N1, spec.model.r)
     qp_status = sol.qp_status
