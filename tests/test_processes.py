@@ -185,3 +185,19 @@ def test_auto_picks_one_process_for_small_runs(tmp_path):
     d["execution"] = {"processes": 2, "distributed": None, "pin": "maybe"}
     with pytest.raises(ConfigError, match="execution.pin"):
         validate_config(d, "run")
+
+
+@pytest.mark.slow
+def test_study_benchmark_splits_the_samples_over_pinned_workers(tmp_path):
+    """``benchmarks/bench_study.py`` (the study controllers' throughput, 1 vs P processes): the
+    two pinned workers together roll out exactly the samples of the one-process measurement (the
+    same Monte-Carlo arms and noise keys as ``npgmv run``: mean RMS equal to 1e-12), finite."""
+    from benchmarks import bench_study
+
+    cfg = str(_tiny_run(tmp_path, samples=4))
+    one = bench_study.measure(ROOT, cfg, "npgmv", samples=4, processes=1, pinned=False, repeats=1)
+    two = bench_study.measure(ROOT, cfg, "npgmv", samples=4, processes=2, pinned=True, repeats=1)
+    assert one["api"] == two["api"] == "current" and one["finite"] and two["finite"]
+    assert one["steps"] == two["steps"] == 30 and one["sps"] > 0 and two["sps"] > 0
+    np.testing.assert_allclose(two["mean_rms_rad"], one["mean_rms_rad"], rtol=1e-12, atol=0)
+    assert min(one["mean_rms_rad"]) > 0

@@ -517,7 +517,10 @@ def auto_solver(
 
     (the symmetric ``riccati``: 0.98 / 0.76, 1.24 / 1.21, 3.73 / 2.67, 4.88 / 4.78 at batch 64).
     The batch-1 figures were the noisiest (N = 60 timed faster than N = 40); the earlier quiet
-    measurement put the batch-1 crossover at N ≈ 60, kept as ``"single"``.
+    measurement put the batch-1 crossover at N ≈ 60, kept as ``"single"``. With move blocking
+    the dense step now takes its prediction in the moves (:func:`moves_basis`): at the study
+    profile (N = 40, 14 moves, batch 32, one pinned process) ``special`` went from 22.3k to
+    28.5k sample-steps/s, ``riccati_lu`` ran 36k in the same hour, so the rule stands.
     """
     if not w1_identity:
         return "newton"
