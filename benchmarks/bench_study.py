@@ -122,6 +122,8 @@ def _worker(spec: dict) -> dict:
     t0 = time.perf_counter()
     out = run()
     compile_s = time.perf_counter() - t0
+    # barrier and timing as in benchmarks/scaleout.py's worker, written out here: this worker may
+    # run against another checkout's packages, where that module is missing or different
     folder = Path(spec["folder"])
     (folder / f"ready-{spec['rank']}").write_text("1")
     while len(list(folder.glob("ready-*"))) < spec["n"]:
@@ -146,6 +148,8 @@ def measure(checkout: Path, config: str, controller: str, samples: int, processe
             pinned: bool, repeats: int = 3, timeout: float = 900.0) -> dict:  # fmt: skip
     """Throughput (sample-steps/s) of ``controller``'s rollout over ``samples`` arms in
     ``processes`` fresh workers run from ``checkout`` (its own packages first on the path)."""
+    from benchmarks.scaleout import collect  # here: a worker runs in the other checkout
+
     cores = sorted(os.sched_getaffinity(0))
     cuts = [samples * i // processes for i in range(processes + 1)]
     env = dict(os.environ, PYTHONPATH=str(checkout), JAX_PLATFORMS="cpu")
@@ -168,18 +172,7 @@ def measure(checkout: Path, config: str, controller: str, samples: int, processe
                     text=True,
                 )  # fmt: skip
             )
-        workers = []
-        try:
-            for p in procs:
-                out, err = p.communicate(timeout=timeout)
-                lines = [ln for ln in out.splitlines() if ln.startswith("STUDY ")]
-                if p.returncode != 0 or not lines:
-                    raise RuntimeError(f"bench_study worker failed ({p.returncode}): {err[-3000:]}")
-                workers.append(json.loads(lines[-1][len("STUDY ") :]))
-        finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
+        workers = collect(procs, "STUDY", timeout)
     wall = max(w["wall_s"] for w in workers)
     steps = workers[0]["steps"]
     n = sum(w["samples"] for w in workers)

@@ -107,6 +107,25 @@ def _worker(spec: dict) -> dict:
     }
 
 
+def collect(procs, tag: str, timeout: float) -> list[dict]:
+    """The JSON each worker process printed on its last ``"<tag> "`` line, in order; a worker
+    that failed or printed none raises (its stderr's tail); every worker is killed on the way
+    out."""
+    workers = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=timeout)
+            lines = [ln for ln in out.splitlines() if ln.startswith(tag + " ")]
+            if p.returncode != 0 or not lines:
+                raise RuntimeError(f"{tag.lower()} worker failed ({p.returncode}): {err[-3000:]}")
+            workers.append(json.loads(lines[-1][len(tag) + 1 :]))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return workers
+
+
 def measure(
     N: int,
     dtype: str,
@@ -164,18 +183,7 @@ def measure(
                     text=True,
                 )
             )
-        workers = []
-        try:
-            for p in procs:
-                out, err = p.communicate(timeout=timeout)
-                lines = [ln for ln in out.splitlines() if ln.startswith("SCALEOUT ")]
-                if p.returncode != 0 or not lines:
-                    raise RuntimeError(f"scale-out worker failed ({p.returncode}): {err[-2000:]}")
-                workers.append(json.loads(lines[-1][len("SCALEOUT ") :]))
-        finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
+        workers = collect(procs, "SCALEOUT", timeout)
     wall = max(w["wall_s"] for w in workers)
     return {
         "N": N,
