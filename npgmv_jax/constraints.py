@@ -302,8 +302,7 @@ def constraint_rows(
       m: number of inputs (static).
       y_free: optional (N+1, r) free response of the controlled outputs y(t+k+i|t), i = 0..N.
       Gy: optional ((N+1) r, (N+1) m) dynamic matrix, ``y = y_free + Gy ΔU0`` with ``ΔU0 = T_u V``.
-      gy_moves: static; True when ``Gy`` is already ``Gy T_u`` ((N+1) r, nV: the prediction
-        taken in the moves, ``predict_horizon(..., moves=T_u)``).
+      gy_moves: static; ``Gy`` is already ``Gy T_u`` ((N+1) r, nV: ``predict_horizon(moves=)``).
       blocks: hard blocks to build, a subset of ``("u", "du", "v")`` (static; see ``limit_blocks``).
       dedupe: when ``T_u`` is concrete, merge repeated rows (across blocks too) into one row with
         the intersected bounds, and drop all-zero rows (e.g. the rate inside a held move). Rows of
@@ -441,9 +440,8 @@ def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax, gy
                 f"y_free, Gy: expected shapes ({n1}, r) and ({n1} r, {cols}), got "
                 f"{y_free.shape} and {Gy.shape}"
             )
-        Gsoft = jnp.asarray(Gy, dtype)
-        if not gy_moves:
-            Gsoft = Gsoft @ jnp.asarray(T_u, dtype)
+        Gy = jnp.asarray(Gy, dtype)
+        Gsoft = Gy if gy_moves else Gy @ jnp.asarray(T_u, dtype)
         yf = y_free.reshape(-1)
         soft = SoftRows(
             Gsoft,

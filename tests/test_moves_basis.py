@@ -50,9 +50,8 @@ def _fc(kind):
 
 def _loop(case, beta, basis: bool, steps=8):
     """Controls, final state and diagnostics of a short loop with moves_basis on or off."""
-    entry = SV.SOLVERS[case["solver"]]
     saved = SV.SOLVERS[case["solver"]]
-    SV.SOLVERS[case["solver"]] = dataclasses.replace(entry, moves_basis=basis)
+    SV.SOLVERS[case["solver"]] = dataclasses.replace(saved, moves_basis=basis)
     try:
         ctrl = make_npgmv(
             MODEL, horizon=N, delay=1, beta=beta, profile=PROFILE, estimator="state",
