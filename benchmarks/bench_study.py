@@ -18,9 +18,11 @@ one, so the ratio is side by side. The worker knows the current API and the two-
 the earlier rounds (``experiments.robot_arm``, up to commit e69bf80).
 
     python -m benchmarks.bench_study [--config configs/robot_arm_smooth.yaml] [--samples 64]
-        [--base ../base] [--rounds 2] [--out bench_study]
+        [--base ../base] [--rounds 2] [--out bench_study] [--resume]
 
-Prints a table and writes ``bench_study.json`` and ``bench_study.md`` into ``--out``.
+Prints a line per measurement and a table; writes ``bench_study.json`` (after every measurement,
+atomically: ``--resume`` keeps the rows of an interrupted run with the same settings) and
+``bench_study.md`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -213,7 +215,8 @@ def _render(rows: list[dict], base: bool) -> str:
     return "\n".join(md) + "\n"
 
 
-def main(argv=None) -> dict:
+def _args(argv):
+    """The command line, checked: one clear error naming the option (argparse exits 2)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="configs/robot_arm_smooth.yaml")
     ap.add_argument("--base-config", default=None, help="the config for --base (default: --config)")
@@ -224,33 +227,67 @@ def main(argv=None) -> dict:
     ap.add_argument("--base", type=Path, default=None, help="another checkout, timed alternately")
     ap.add_argument("--layouts", default="0,1,2", help="indices into the layouts (see docstring)")
     ap.add_argument("--out", type=Path, default=Path("bench_study"))
+    ap.add_argument("--resume", action="store_true", help="keep the rows already in --out")
     args = ap.parse_args(argv)
     from experiments.execution import cpu_count
-    from experiments.io import write_json, write_text
 
-    P = max(1, cpu_count())
+    args.P = max(1, cpu_count())
+    for name in ("samples", "repeats", "rounds"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name}: expected an int >= 1, got {getattr(args, name)}")
+    if args.samples < args.P:
+        ap.error(f"--samples: expected >= {args.P} (one per process), got {args.samples}")
+    if not all(i.strip() in ("0", "1", "2") for i in args.layouts.split(",")):
+        ap.error(f"--layouts: expected indices 0, 1, 2 separated by commas, got {args.layouts!r}")
+    if args.base is not None and not (args.base / "npgmv_jax").is_dir():
+        ap.error(f"--base: expected a checkout of this project (with npgmv_jax/), got {args.base}")
+    for opt, cfg in (("--config", args.config), ("--base-config", args.base_config)):
+        root = args.base if opt == "--base-config" else ROOT
+        if cfg is not None and not (root / cfg).is_file() and not Path(cfg).is_file():
+            ap.error(f"{opt}: expected a study config file, got {cfg!r}")
+    return args
+
+
+def main(argv=None) -> dict:
+    """Measure every (round, controller, layout, code); the rows are written after each one
+    (atomically) so an interrupted run keeps them, and ``--resume`` skips the rows present."""
+    from experiments.io import read_json, write_json, write_text
+
+    args = _args(argv)
+    P = args.P
     codes = [("this", ROOT, args.config)]
     if args.base is not None:
         codes.append(("base", args.base.resolve(), args.base_config or args.config))
     layouts = [LAYOUTS[int(i)] for i in args.layouts.split(",")]
-    rows = []
+    path = args.out / "bench_study.json"
+    res = {"config": args.config, "samples": args.samples, "processes": P, "rows": [],
+           "base": str(args.base) if args.base else None}  # fmt: skip
+    if args.resume and path.is_file():
+        old = read_json(path)
+        if {k: old.get(k) for k in ("config", "samples", "processes", "base")} == {
+            k: res[k] for k in ("config", "samples", "processes", "base")
+        }:
+            res["rows"] = old["rows"]
+    rows = res["rows"]
+    done = {(r["round"], r["controller"], r["layout"], r["code"]) for r in rows}
+    args.out.mkdir(parents=True, exist_ok=True)
     for rnd in range(args.rounds):
         for c in args.controllers.split(","):
             for label, procs, pinned in layouts:
-                for code, path, cfg in codes if rnd % 2 == 0 else codes[::-1]:
+                for code, root, cfg in codes if rnd % 2 == 0 else codes[::-1]:
+                    if (rnd, c, label, code) in done:
+                        continue
                     n = P if procs == "P" else 1
-                    r = measure(path, cfg, c, args.samples, n, pinned, args.repeats)
+                    r = measure(root, cfg, c, args.samples, n, pinned, args.repeats)
                     r.update(controller=c, layout=label, code=code, processes=n, round=rnd)
                     rows.append(r)
+                    write_json(path, res)
                     print(f"round {rnd} {c:20s} {label:22s} {code:5s} {r['sps']:>10,.0f} sps "
                           f"(compile {r['compile_s']:.1f} s, RMS {r['mean_rms_rad']})",
                           flush=True)  # fmt: skip
     md = _render(rows, args.base is not None)
     print(md)
-    args.out.mkdir(parents=True, exist_ok=True)
-    res = {"config": args.config, "samples": args.samples, "processes": P, "rows": rows,
-           "base": str(args.base) if args.base else None}  # fmt: skip
-    write_json(args.out / "bench_study.json", res)
+    write_json(path, res)
     write_text(args.out / "bench_study.md", md)
     return res
 

@@ -64,3 +64,50 @@ def test_interrupted_bench_resumes_from_finished_sections(fake_sections, tmp_pat
     calls.clear()
     br.main(tmp_path, quick=False, resume=True)
     assert calls[0] == "peak" and len(calls) == 9
+
+
+def test_study_benchmark_checks_its_options_and_resumes(tmp_path, monkeypatch, capsys):
+    """``benchmarks/bench_study.py``: a bad option exits 2 naming it (no traceback); the rows are
+    written after every measurement, and ``--resume`` measures only the rows not yet there."""
+    from benchmarks import bench_study
+
+    for argv, name in (
+        (["--samples", "0"], "--samples"),
+        (["--layouts", "0,7"], "--layouts"),
+        (["--base", str(tmp_path)], "--base"),
+        (["--config", "nope.yaml"], "--config"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            bench_study.main(argv + ["--out", str(tmp_path / "o")])
+        assert e.value.code == 2 and name in capsys.readouterr().err
+    calls = []
+
+    def row(sps):
+        return {"sps": sps, "wall_s": 1.0, "compile_s": 0.1, "steps": 800,
+                "mean_rms_rad": [0.01, 0.02], "finite": True, "api": "current"}  # fmt: skip
+
+    def interrupted(root, cfg, controller, samples, processes, pinned, repeats=3):
+        calls.append(pinned)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # interrupted after one finished measurement
+        return row(1000.0)
+
+    monkeypatch.setattr(bench_study, "measure", interrupted)
+    argv = ["--controllers", "npgmv", "--layouts", "0,1", "--samples", "4", "--out", str(tmp_path)]
+    with pytest.raises(KeyboardInterrupt):
+        bench_study.main(argv)
+    kept = json.loads((tmp_path / "bench_study.json").read_text())["rows"]
+    assert [(r["layout"], r["sps"]) for r in kept] == [("1 process, unpinned", 1000.0)]
+    resumed = []
+
+    def rest(root, cfg, controller, samples, processes, pinned, repeats=3):
+        resumed.append(pinned)
+        return row(5.0)
+
+    monkeypatch.setattr(bench_study, "measure", rest)
+    res = bench_study.main(argv + ["--resume"])
+    assert resumed == [True]  # only the pinned layout was measured again
+    assert [(r["layout"], r["sps"]) for r in res["rows"]] == [
+        ("1 process, unpinned", 1000.0),
+        ("1 process, pinned", 5.0),
+    ]
