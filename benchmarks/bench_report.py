@@ -108,9 +108,10 @@ def render_markdown(res: dict) -> str:
     load = res["latency"][0].get("loadavg") if res["latency"] else None
     md += [
         "",
-        "Timed inside a closed loop driven from Python (the compiled step, then a jitted RK4 "
-        "plant sample), both steps called in turn at every sample, first unpinned, then with "
-        "every thread of the process pinned to one core. `full`: "
+        "Timed inside closed loops driven from Python (the compiled step, then a jitted RK4 "
+        "plant sample), one loop per step, the two advanced in turn in blocks of 50 samples; "
+        "unpinned in the bench's process, pinned in a fresh process pinned to one core before "
+        "JAX starts (`benchmarks/latency.py` says why). `full`: "
         "`jax.jit(ctrl.step).lower(...).compile()` with the full pytrees; `lean`: "
         "`npgmv_jax.control.lean.compile_step` (packed params and state, only u, the state and "
         "the health status out; same controls, checked). The dispatch floor is a compiled "

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -215,7 +216,8 @@ class Workers:
             time.sleep(0.2)
 
     def finish(self, timeout: float = 120.0) -> None:
-        """Wait for the workers after the work is done; a worker still running is ended."""
+        """Wait for the workers after the work is done; a worker still running is ended. The
+        logs' folder is removed when every worker exited cleanly (kept, and named, otherwise)."""
         t0 = time.monotonic()
         for p in self.procs:
             try:
@@ -223,6 +225,10 @@ class Workers:
             except subprocess.TimeoutExpired:
                 pass
         self.stop()
+        if all(p.returncode == 0 for p in self.procs):
+            shutil.rmtree(self.logs, ignore_errors=True)
+        else:
+            print(f"npgmv: the workers' logs are kept in {self.logs}", file=sys.stderr)
 
     def stop(self) -> None:
         self._done.set()

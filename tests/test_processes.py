@@ -50,10 +50,13 @@ def _tiny_run(tmp_path: Path, samples: int = 3) -> Path:
     return path
 
 
-def _npgmv(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def _npgmv(*argv: str, timeout: float = 300, tmpdir: Path | None = None):
     env = subprocess_env()
     env["PYTHONPATH"] = str(ROOT)
     env["JAX_PLATFORMS"] = "cpu"
+    if tmpdir is not None:  # the temporary folders the command makes (the workers' logs)
+        tmpdir.mkdir(exist_ok=True)
+        env["TMPDIR"] = str(tmpdir)
     return subprocess.run(
         [PY, "-m", "experiments.cli", *argv],
         cwd=ROOT,
@@ -129,9 +132,11 @@ def test_sweep_two_processes_equal_one(tmp_path):
     cfg.write_text(yaml.safe_dump(d, sort_keys=False))
     outs = {}
     for procs in ("1", "2"):
-        out = tmp_path / f"p{procs}"
-        r = _npgmv("sweep", str(cfg), "--out", str(out), "--processes", procs)
+        out, tmp = tmp_path / f"p{procs}", tmp_path / f"tmp{procs}"
+        r = _npgmv("sweep", str(cfg), "--out", str(out), "--processes", procs, tmpdir=tmp)
         assert r.returncode == 0, r.stderr[-3000:]
+        # a clean launch removes its workers' log folder (kept only when a worker failed)
+        assert not [p.name for p in tmp.glob("npgmv-workers-*")], procs
         outs[procs] = json.loads((out / "metrics.json").read_text())
     a, b = outs["1"]["points"], outs["2"]["points"]
     assert len(a) == len(b) == 4
