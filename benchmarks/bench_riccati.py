@@ -29,6 +29,11 @@ Every case is timed side by side in one process, in two CPU affinity settings sw
 (``os.sched_setaffinity`` on every thread of the process: pinned to one core, then the original
 mask): each repeat runs every case once in turn (a short case back to back for about 20 ms);
 median over repeats, wall and process CPU time. The two solutions are checked equal (``CHECK_TOL`` relative) on every case.
+The "pinned" figures are those of a running JAX process whose threads were pinned afterwards:
+at batch 1 that measured slower than not pinning (``benchmarks/latency.py``: XLA sized its CPU
+thread pools for every core when it started), so read them as a side-by-side comparison of
+the solvers under one condition, not as the latency of a pinned process (``npgmv bench``'s
+latency section measures that in a process pinned from its start).
 
     python -m benchmarks.bench_riccati [--out DIR] [--quick] [--horizons 5,10,20]
 

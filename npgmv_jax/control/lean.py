@@ -24,6 +24,13 @@ Usage::
     u, s, status = fast(s, zm, r_preview)       # s: the packed state
     state = fast.unpack(s)                       # back to NPGMVState when needed
     fast.set_params(new_params)                  # same shapes: no recompilation
+
+For the lowest latency, run the real-time loop in a process pinned to one core *before* JAX
+starts (``taskset -c 1 python loop.py``, or ``os.sched_setaffinity(0, {1})`` as the program's
+first statement): XLA sizes its CPU thread pools from the cores the process may use when it
+starts. ``npgmv bench`` measured the arm's N = 10 lean step at 93 µs median in such a process
+against 128 µs unpinned; pinning the threads of a process whose JAX already runs was slower
+than not pinning (README, section Performance).
 """
 
 from __future__ import annotations
