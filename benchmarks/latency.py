@@ -182,25 +182,10 @@ def _pinned_worker(spec: dict) -> dict:
 
 def _run_pinned(N: int, dname: str, calls: int, lean: bool, core: int) -> dict:
     """The pinned half of a row, measured in a fresh worker process (module docstring)."""
-    import json
-    import subprocess
-    import sys
+    from benchmarks.scaleout import collect, spawn
 
-    from benchmarks.scaleout import ROOT, collect
-    from experiments.execution import without_device_count
-
-    env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("JAX_PLATFORMS", "cpu")
     spec = {"N": N, "dtype": dname, "calls": calls, "lean": lean, "core": core}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "benchmarks.latency", json.dumps(spec)],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = spawn("benchmarks.latency", spec)
     return collect([proc], "LATENCY", timeout=600.0)[0]
 
 

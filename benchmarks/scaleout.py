@@ -107,6 +107,23 @@ def _worker(spec: dict) -> dict:
     }
 
 
+def spawn(module: str, spec: dict) -> subprocess.Popen:
+    """``python -m module JSON(spec)`` in this checkout (a fresh process: its core and JAX's
+    start are its own), the XLA flags without a forced host device count, CPU only; its output
+    piped (read it with :func:`collect`)."""
+    env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    return subprocess.Popen(
+        [sys.executable, "-m", module, json.dumps(spec)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def collect(procs, tag: str, timeout: float) -> list[dict]:
     """The JSON each worker process printed on its last ``"<tag> "`` line, in order; a worker
     that failed or printed none raises (its stderr's tail); every worker is killed on the way
@@ -149,9 +166,6 @@ def measure(
         raise ValueError(f"processes: expected <= {cpu_count()} (the cores here), got {processes}")
     cuts = [batch * i // processes for i in range(processes + 1)]
     coord = f"127.0.0.1:{_free_port()}" if distributed else None
-    env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("JAX_PLATFORMS", "cpu")
     with tempfile.TemporaryDirectory(prefix="npgmv-scaleout-") as folder:
         procs = []
         for r in range(processes):
@@ -173,16 +187,7 @@ def measure(
                     else None
                 ),
             }
-            procs.append(
-                subprocess.Popen(
-                    [sys.executable, "-m", "benchmarks.scaleout", json.dumps(spec)],
-                    cwd=ROOT,
-                    env=env,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                )
-            )
+            procs.append(spawn("benchmarks.scaleout", spec))
         workers = collect(procs, "SCALEOUT", timeout)
     wall = max(w["wall_s"] for w in workers)
     return {

@@ -1,12 +1,14 @@
-"""``npgmv bench``'s latency section (benchmarks/latency.py): the full and the lean step each in
-its own closed loop, advanced in turn in blocks, unpinned here and pinned in a fresh worker
-process pinned before JAX starts.
+"""``npgmv bench``'s worker processes (``benchmarks.scaleout.spawn``): the latency section and the
+scale-out measurement.
 
-One short row (N = 4, 60 samples: more than one block of each loop) checks the bookkeeping that
+The latency section (benchmarks/latency.py) times the full and the lean step each in its own
+closed loop, advanced in turn in blocks, unpinned here and pinned in a fresh worker process
+pinned before JAX starts. One short row (N = 4, 60 samples: more than one block of each loop) checks the bookkeeping that
 a figure depends on: the worker really ran on the one core asked for, both loops ran every
 sample (the lean step's controls equal the full step's at the same sample, in both processes;
 the worker's loop ends with the same tracking error as this process's), and every figure of the
-table is there and positive.
+table is there and positive. The scale-out measurement (benchmarks/scaleout.py) with two pinned
+workers gives each its own core and half the batch.
 """
 
 from __future__ import annotations
@@ -40,3 +42,17 @@ def test_latency_row_pins_its_worker_and_compares_the_same_loop():
         assert row[k] > 0.0, k
     # the profile section starts from the unpinned loop's final state
     assert (4, "float64") in latency._STATES
+
+
+@pytest.mark.slow
+def test_scaleout_workers_split_the_batch_over_their_own_cores():
+    from benchmarks.scaleout import measure
+    from experiments.execution import cpu_count
+
+    if cpu_count() < 2:
+        pytest.skip("needs two cores")
+    r = measure(4, "float64", 9, 5, processes=2, pinned=True, repeats=1)
+    cores = [w["cores"] for w in r["workers"]]
+    assert all(len(c) == 1 for c in cores) and cores[0] != cores[1]
+    assert [w["samples"] for w in r["workers"]] == [4, 5]  # batch * i // P cuts
+    assert all(w["finite"] for w in r["workers"]) and r["sps"] > 0
