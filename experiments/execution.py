@@ -26,6 +26,7 @@ hang on a 2-core machine with one device (the arm's rollouts do not).
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import sys
@@ -133,8 +134,13 @@ def use_compilation_cache() -> str | None:
     XLA compiled before instead of compiling them again (a hit gives the same executable: results
     do not change). The folder is ``JAX_COMPILATION_CACHE_DIR`` when set (the user's), else
     :func:`default_cache_dir`; off with ``NPGMV_COMPILATION_CACHE=0`` or where the folder cannot
-    be written. Programs that compile in under a second are not stored."""
+    be written, and off where the ``filelock`` package is missing (JAX locks a size-limited cache
+    with it). Programs that compile in under a second are not stored."""
     if os.environ.get("NPGMV_COMPILATION_CACHE", "1") == "0":
+        return None
+    if importlib.util.find_spec("filelock") is None:
+        # JAX needs it to lock a size-limited cache; without it every read and write of the
+        # cache fails with a warning (a dependency of this package: only a broken install)
         return None
     folder = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     path = Path(folder) if folder else default_cache_dir()

@@ -216,3 +216,24 @@ def test_a_cli_run_fills_the_cache_and_a_repeat_hits_it(tmp_path):
     assert outs[0][0], "the first run stored no compiled program"
     assert not outs[1][0], f"the repeat compiled again: {sorted(p.name for p in outs[1][0])}"
     assert outs[0][1]["controllers"] == outs[1][1]["controllers"]
+
+
+def test_cache_is_off_without_filelock(cache_env, tmp_path):
+    """JAX locks a size-limited cache with ``filelock``; without it every cache read and write
+    fails with a warning, so the CLI leaves the cache off instead (a broken install: filelock is
+    a dependency)."""
+    import importlib.util
+    import os
+
+    from experiments import execution
+
+    real = importlib.util.find_spec
+    cache_env.setattr(
+        execution.importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "filelock" else real(name, *a),
+    )
+    assert execution.use_compilation_cache() is None
+    assert "JAX_COMPILATION_CACHE_DIR" not in os.environ
+    cache_env.undo()
+    assert importlib.util.find_spec("filelock") is not None  # installed with the package
