@@ -292,11 +292,17 @@ class ScaleOut:
         exe = config.execution
         P = resolve_processes(exe, work)
         if P > 1 and jax_started():
+            why = (
+                "workers join through jax.distributed before JAX starts; in the command line "
+                "JAX starts this early only when something computed with it while the config "
+                "was validated, e.g. a python plant factory that computes when it is built"
+            )
             if exe.processes != "auto":
                 raise CLIError(
                     f"execution.processes: expected 1 when JAX already runs in this process "
-                    f"(workers join through jax.distributed before JAX starts), got {P}"
+                    f"({why}), got {P}"
                 )
+            print(f"{PROG}: execution.processes auto: 1 process ({why})", file=sys.stderr)
             P = 1
         self.config, self.workers, self.P = config, None, P
         self.affinity = None

@@ -213,6 +213,43 @@ def test_python_factory_from_a_file(tmp_path, capsys):
     assert plant_of(config).m == 1 and config.plant.params["a"] == 2.0
 
 
+def test_python_factory_file_is_found_wherever_the_config_is_validated_again(tmp_path, monkeypatch):
+    """A factory file named relative to its config is stored as an absolute path once found, so
+    the configs the commands validate again without the source file (a tune's ``best.yaml``, a
+    run's ``config.yaml``, a local worker process, ``--processes`` and other overrides, sweep
+    points) name the same file from any working directory (they looked in the working
+    directory and failed: ``npgmv tune`` of examples/own_plant from another folder ended with
+    "plant.factory: no such file 'plant.py'" after its refinement)."""
+    import yaml
+
+    from experiments.config import apply_overrides, resolve
+
+    home = tmp_path / "project"
+    home.mkdir()
+    _factory_file(
+        home,
+        """
+        import sys
+        sys.path.insert(0, %r)
+        from test_plant_registry import PlantSpec, TinyParams, _build
+
+        def make():
+            return PlantSpec("user_tiny", TinyParams, _build, "a user plant")
+        """  # noqa: UP031
+        % str(Path(__file__).parent),
+    )
+    cfg = _python_config(home, "userplant.py:make")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    config = validate_config(yaml.safe_load(Path(cfg).read_text()), source=cfg)
+    assert config.plant.factory == f"{(home / 'userplant.py').resolve()}:make"
+    again = validate_config(resolve(config), "run")  # no source: as best.yaml, workers
+    assert again == config and plant_of(again).m == 1
+    over = apply_overrides(config, {"execution.processes": 1, "plant.params.a": 3.0})
+    assert over.plant.params["a"] == 3.0 and over.plant.factory == config.plant.factory
+
+
 @pytest.mark.parametrize(
     "factory, body, message",
     [

@@ -130,6 +130,18 @@ def _from_factory(factory: str, base_dir: Path | None) -> PlantSpec:
     return spec
 
 
+def absolute_factory(factory: str, base_dir: Path | None) -> str:
+    """``factory`` with a file reference made absolute (``path/plant.py:fn`` found against
+    ``base_dir``, then the working directory), so that the config means the same file wherever
+    it is validated again: the config written to a run's folder, a tune's ``best.yaml``, a local
+    worker process, an override or a sweep point. A module reference is returned unchanged.
+    Raises :class:`PlantLookupError` for a file that is not there."""
+    mod_ref, sep, fn_name = factory.rpartition(":")
+    if not sep or not _is_file_ref(mod_ref) or Path(mod_ref).is_absolute():
+        return factory
+    return f"{_file_of(mod_ref, base_dir)}:{fn_name}"
+
+
 def resolve_spec(kind: str, factory: str | None, base_dir: Path | None = None) -> PlantSpec:
     """The :class:`PlantSpec` a config's ``plant`` block names (raises :class:`PlantLookupError`)."""
     if kind == "python":

@@ -39,7 +39,7 @@ from .controllers import (
     Weights,
 )
 from .errors import Desc, cross, expected, join, num, problems_from, show
-from .plant import PlantLookupError, build_plant, resolve_spec
+from .plant import PlantLookupError, absolute_factory, build_plant, resolve_spec
 from .types import (
     Bool,
     Float,
@@ -306,6 +306,10 @@ class PlantConfig(Model):
         ctx = info.context or {}
         try:
             spec = resolve_spec(self.kind, self.factory, ctx.get("base_dir"))
+            if self.factory is not None:  # the file it names, wherever it is validated again
+                object.__setattr__(
+                    self, "factory", absolute_factory(self.factory, ctx.get("base_dir"))
+                )
         except PlantLookupError as e:
             raise cross([(e.field, e.message)]) from None
         self._spec = spec
