@@ -477,6 +477,7 @@ def plot_sweep(
     logx: bool = False,
     logy: bool | None = None,
     title: str | None = None,
+    diverged=None,
     formats: Sequence[str] | None = None,
     dpi: int = 150,
 ) -> list[Path]:
@@ -485,7 +486,8 @@ def plot_sweep(
 
     ``objective``: (P,) one value per parameter value, (P, S) samples per value (median and IQR
     band), or a mapping label -> either (one line per label, e.g. per controller). Non-numeric
-    parameter values (profiles, names) are placed evenly and labelled.
+    parameter values (profiles, names) are placed evenly and labelled. ``diverged``: the fraction
+    of diverged samples per point, like ``objective`` ((P,) per series): ringed in black.
     """
     vals = list(param_values)
     try:
@@ -506,6 +508,16 @@ def plot_sweep(
                 f"(one per parameter value), got shape {np.asarray(y).shape}"
             )
         _sweep_line(ax, x, y, colors.get(label, "tab:blue"), label)
+    ringed, div = False, diverged if isinstance(diverged, Mapping) else {"": diverged}
+    for label, y in series.items():
+        d = np.zeros(len(vals)) if div.get(label) is None else np.asarray(div[label], float)
+        hit = np.nanmax(d.reshape(len(vals), -1), axis=1) > 0
+        if hit.any():  # the (median) objective of those points, ringed
+            yv = np.asarray(y, float).reshape(len(vals), -1)[hit]
+            yv = [np.median(r[np.isfinite(r)]) if np.isfinite(r).any() else np.nan for r in yv]
+            ax.plot(x[hit], yv, "o", ms=10, mfc="none", mec="black", mew=1.5,
+                    label=None if ringed else "samples diverged (penalty included)")  # fmt: skip
+            ringed = True
     if not numeric:
         ax.set_xticks(x)
         ax.set_xticklabels([str(v) for v in vals], rotation=20, fontsize="small")
@@ -517,7 +529,7 @@ def plot_sweep(
     ax.set_xlabel(param_name)
     ax.set_ylabel(objective_name)
     ax.grid(alpha=0.3)
-    if any(series) or np.asarray(next(iter(series.values()))).ndim == 2:
+    if any(series) or np.asarray(next(iter(series.values()))).ndim == 2 or ringed:
         ax.legend(loc="best", fontsize="small")
     ax.set_title(title or f"{objective_name} vs {param_name}")
     return save_figure(fig, path, formats, dpi)

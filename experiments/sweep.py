@@ -401,20 +401,23 @@ def _figures(out: Path, config: SweepConfig, points, rows, controllers) -> None:
         xkeys = [_value_key(v) for v in xs]
         others = [q for q in paths if q != p] if config.mode == "product" else []
         series: dict[str, np.ndarray] = {}
+        diverged: dict[str, np.ndarray] = {}
         for key in controllers:
             combos = {}
             for i, pt in enumerate(points):
                 ok = tuple(_value_key(pt[q]) for q in others)
                 combos.setdefault(ok, {})
                 xk = _value_key(pt[p]) if config.mode == "product" else str(i)
-                combos[ok][xk] = by[(i, key)]["objective"]
+                combos[ok][xk] = (by[(i, key)]["objective"], by[(i, key)]["frac_diverged"])
             for ok, vals in combos.items():
                 parts = ([key] if len(controllers) > 1 else []) + [
                     f"{_short(q)}={json.loads(v)}" for q, v in zip(others, ok, strict=True)
                 ]
                 label = ", ".join(parts)
                 keys = xkeys if config.mode == "product" else [str(i) for i in range(len(xs))]
-                series[label] = np.array([vals.get(x, np.nan) for x in keys], float)
+                got = [vals.get(x, (np.nan, 0.0)) for x in keys]
+                series[label] = np.array([g[0] for g in got], float)
+                diverged[label] = np.array([g[1] for g in got], float)
         name = "sweep.png" if k == 0 else f"sweep_{_safe(p)}.png"
         try:
             logx = all(isinstance(v, (int, float)) and v > 0 for v in xs) and (
@@ -429,6 +432,7 @@ def _figures(out: Path, config: SweepConfig, points, rows, controllers) -> None:
             param_name=p,
             objective_name=f"objective ({config.objective.kind})",
             logx=logx,
+            diverged=diverged if any(series) else next(iter(diverged.values())),
             formats=fmt,
             dpi=dpi,
         )

@@ -687,6 +687,33 @@ def test_log_axis_choice_for_ranking_sweep_and_refinement_plots(tmp_path):
     assert all(is_png(p) for p in out)
 
 
+def test_sweep_plot_rings_the_points_with_diverged_samples(monkeypatch, tmp_path):
+    """A point whose objective carries the divergence penalty is ringed and named in the legend
+    (per series; a (P, S) objective at its median); the other points are not."""
+    figs = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, *a, **k: figs.append(fig) or [])
+    plots.plot_sweep(
+        [5, 10, 20],
+        {"a": [1000.0, 5.0, 4.0], "b": [1000.0, 1000.0, 6.0]},
+        tmp_path / "s.png",
+        diverged={"a": [1.0, 0.0, 0.0], "b": [0.5, 0.25, 0.0]},
+    )
+    objective = np.array([[3.0, 5.0, np.inf], [2.0, 4.0, 6.0]])  # (P, S), one sample diverged
+    plots.plot_sweep([1, 2], objective, tmp_path / "t.png", diverged=[1 / 3, 0.0])
+    plots.plot_sweep([1, 2], [1.0, 2.0], tmp_path / "u.png")  # no divergence data: no ring
+    rings = []
+    for fig in figs:
+        ax = fig.axes[0]
+        rings.append([ln for ln in ax.lines if ln.get_marker() == "o" and ln.get_mfc() == "none"])
+        labels = [t.get_text() for t in ax.get_legend().get_texts()] if ax.get_legend() else []
+        assert ("samples diverged (penalty included)" in labels) == bool(rings[-1])
+    assert [ln.get_xdata().tolist() for ln in rings[0]] == [[5], [5, 10]]
+    assert rings[0][1].get_ydata().tolist() == [1000.0, 1000.0]
+    assert [ln.get_xdata().tolist() for ln in rings[1]] == [[1]]
+    assert rings[1][0].get_ydata().tolist() == [4.0]  # the median of the finite samples
+    assert rings[2] == []
+
+
 def test_generated_schema_reference_is_up_to_date():
     """docs/config.md is generated from the models (``npgmv schema``), never written by hand."""
     from experiments.config.docs import schema_markdown
