@@ -472,6 +472,7 @@ def refinement_figure(path, r: dict, ylabel: str, formats, dpi) -> None:
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     from experiments.plots import save_figure
 
@@ -509,6 +510,7 @@ def refinement_figure(path, r: dict, ylabel: str, formats, dpi) -> None:
     if finite.size and finite.max() / finite.min() > 30:
         ax.set_yscale("log")
     ax.set_xlabel("refinement step")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # steps are whole
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
