@@ -229,13 +229,14 @@ def _cmd_run(args) -> int:
         name=config.name,
     )
     _started("run", out)
+    # refused before any worker process starts (a refusal then left them to be stopped)
+    _check_size(config, out, created=not existed and not args.resume)
     from experiments import launch
 
     scale = launch.ScaleOut("run", config, out, args.resume, launch.run_work(config))
     ok = False
     try:
         _precision(scale.config)
-        _check_size(config, out, created=not existed and not args.resume)
         write_config(out, config)
         print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
         extra = {"resume": True} if args.resume else {}

@@ -215,8 +215,17 @@ def test_huge_sample_count_is_refused_before_anything_runs(tmp_path, capsys, fak
     the same study with fewer samples runs (with the work size said)."""
     monkeypatch.setattr(execution, "available_memory", lambda: 16 * execution.GIB)
     out = tmp_path / "big"
-    argv = ["run", str(CONFIGS / "robot_arm_mc.yaml"), "--out", str(out)]
+    # one process: with auto the count depends on whether JAX already ran in this test process
+    argv = ["run", str(CONFIGS / "robot_arm_mc.yaml"), "--out", str(out), "--processes", "1"]
+    from experiments import launch
+
+    started = []
+    real_scale_out = launch.ScaleOut
+    monkeypatch.setattr(
+        launch, "ScaleOut", lambda *a, **k: started.append(a) or real_scale_out(*a, **k)
+    )
     code, _, err = run_cli([*argv, "--samples", "10000000"], capsys)
+    assert started == []  # refused before any worker process could start
     line = one_error_line(err)
     assert code == 2 and "10000000 samples need about" in line and "16.0 GiB available" in line
     assert "samples.csv" in line and not out.exists() and fake_run == []

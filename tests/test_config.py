@@ -257,6 +257,10 @@ def test_uncertainty_specs(base):
 
 def test_kind_mismatch_and_top_level(base):
     bad(base, "kind: expected 'tune', got 'run' (a run config: use `npgmv run`)", kind="tune")
+    # another command's config gives that one problem, not the other schema's "unknown key"s
+    tune = yaml.safe_load((ROOT / "configs" / "tune_robot_arm.yaml").read_text())
+    err = bad(tune, "kind: expected 'sweep', got 'tune' (a tune config: use `npgmv tune`)", "sweep")
+    assert [p.path for p in err.problems] == ["kind"]
     with pytest.raises(ConfigError, match="expected a mapping of settings at the top level"):
         validate_config([1, 2])
 

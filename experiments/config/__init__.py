@@ -50,6 +50,7 @@ from .schema import (
     TFWeight,
     Weights,
     base_dir_of,
+    kind_message,
 )
 from .studies import (
     AXES,
@@ -199,6 +200,11 @@ def validate_config(
         kind = data.get("kind", "run") if data.get("kind") in _CLASSES else "run"
     if kind not in _CLASSES:
         raise ValueError(f"kind: expected one of {', '.join(_CLASSES)}, got {kind!r}")
+    given = data.get("kind")
+    if isinstance(given, str) and given in _CLASSES and given != kind:
+        # another command's config: its other fields would only add "unknown key" noise
+        problem = Problem(("kind",), kind_message(kind, given))
+        raise ConfigError(with_lines([problem], positions), source)
     ctx = _context(data, base_dir_of(source))
     try:
         return _validate(_CLASSES[kind], data, ctx)

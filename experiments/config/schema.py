@@ -478,15 +478,18 @@ class ExecutionConfig(Model):
 # The study
 
 
+def kind_message(kind: str, v) -> str:
+    """The problem of a config whose ``kind`` is ``v`` read as a ``kind`` config."""
+    hint = f" (a {v} config: use `npgmv {v}`)" if v in ("run", "tune", "sweep") else ""
+    return f"expected {kind!r}, got {show(v)}{hint}"
+
+
 def _kind_type(kind: str):
     def validate(v):
         if v == kind:
             return v
-        hint = f" (a {v} config: use `npgmv {v}`)" if v in ("run", "tune", "sweep") else ""
         raise PydanticCustomError(
-            "config_message",
-            "{message}",
-            {"message": f"expected {kind!r}, got {show(v)}{hint}", "relpath": ""},
+            "config_message", "{message}", {"message": kind_message(kind, v), "relpath": ""}
         )
 
     return Annotated[str, PlainValidator(validate), WithJsonSchema({"const": kind})]
