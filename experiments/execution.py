@@ -343,10 +343,10 @@ def available_memory() -> int | None:
 def _theta_size(plant, params: dict) -> int:
     """Numbers in one sample's model-unit ``theta`` (abstract evaluation, nothing compiled)."""
     import jax
-    import jax.numpy as jnp
 
-    try:
-        vals = {k: jnp.asarray(v, float) for k, v in params.items()}
+    try:  # abstract inputs: no array is made, so JAX's backend does not start (the local
+        # worker processes must join before it does)
+        vals = {k: jax.ShapeDtypeStruct(np.shape(v), np.float32) for k, v in params.items()}
         shapes = jax.eval_shape(plant.theta, vals)
         return sum(int(np.prod(s.shape)) for s in jax.tree_util.tree_leaves(shapes))
     except Exception:  # noqa: BLE001 - an estimate: fall back to one number per parameter

@@ -317,8 +317,12 @@ class ScaleOut:
             _LAUNCHED["execution"] = exe
             self.workers = Workers(command, config, out, P, resume)
             self.config = distributed_execution(config, self.workers.coordinator, P, 0)
+            n = len(cores())
             print(
-                f"{PROG}: {P} processes, each pinned to its own core (execution.processes)",
+                f"{PROG}: {P} processes, each pinned to its own core (execution.processes)"
+                if P <= n
+                else f"{PROG}: warning: {P} processes on {n} cores (execution.processes): "
+                "some share a core, which is slower than one process per core",
                 file=sys.stderr,
             )
 

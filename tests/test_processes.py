@@ -147,6 +147,43 @@ def test_sweep_two_processes_equal_one(tmp_path):
     assert len({round(x["objective"], 12) for x in a}) > 1
 
 
+def test_validating_the_shipped_configs_does_not_start_jax(tmp_path):
+    """``--processes N`` needs JAX not started in the command's process until the workers join:
+    loading every shipped config (configs/, examples/), the run's size estimate, and building
+    every registered plant (``lti`` with the README's matrices) leave JAX's backend unstarted.
+    (The quadruple tank's build and the own-plant example once made JAX arrays there, and
+    ``--processes 2`` was refused for them; the size estimate made one for every plant.)"""
+    script = r"""
+import json, sys
+from pathlib import Path
+from experiments.config import load_config
+from experiments.execution import estimate_run
+from experiments.launch import jax_started
+from npgmv_jax.plants import get_plant, plant_names
+started = []
+files = sorted(Path("configs").glob("*.yaml")) + sorted(Path("examples").glob("*/*.yaml"))
+for f in files:
+    c = load_config(f, "auto")
+    if c.kind == "run":
+        estimate_run(c)
+    if jax_started():
+        started.append(str(f))
+lti = {"A": [[0, 1], [-2, -0.5]], "B": [[0], [1]], "C": [[1, 0]], "continuous": True}
+for name in plant_names():
+    spec = get_plant(name)
+    spec.build(spec.params(**(lti if name == "lti" else {})))
+    if jax_started():
+        started.append(name)
+print("STARTED " + json.dumps([len(files), started]))
+"""
+    env = subprocess_env()
+    env["PYTHONPATH"] = str(ROOT)
+    r = subprocess.run([PY, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    n, started = json.loads(r.stdout.split("STARTED ")[-1])
+    assert n >= 10 and started == [], started
+
+
 def test_processes_validation_names_the_field(tmp_path, capsys):
     cfg = _tiny_run(tmp_path)
     for bad in ("0", "two", "-1"):

@@ -67,8 +67,7 @@ def operating_point(p: TwoTankParams):
 
 
 def build(p: TwoTankParams) -> Plant:
-    h0, u0 = operating_point(p)
-    theta_nom = theta_of(p.model_dump())
+    h0, u0 = operating_point(p)  # NumPy: building must not start JAX (see PlantSpec)
 
     def true_rhs(x, u, w, th):  # deviation state, pump saturated to 0..10 V
         return rhs(h0 + x, jnp.clip(u0 + u + w, 0.0, 10.0), th)
@@ -77,7 +76,7 @@ def build(p: TwoTankParams) -> Plant:
         model = from_ode(
             rhs, h0, u0, Ts=Ts, output=np.array([[0.0, 1.0]]), discretisation=discretisation
         )
-        return ControllerModel(model, None, model_relative_degree(model, theta_nom))
+        return ControllerModel(model, None, model_relative_degree(model, theta_of(p.model_dump())))
 
     return Plant(
         name="two_tanks",

@@ -267,7 +267,11 @@ class PlantSpec:
       params: pydantic model of the physical parameters in config units. Its field constraints
         (``Field(gt=0)``, ...) are the parameters' supports: the config refuses an uncertainty
         distribution that can leave them (e.g. a normal distribution on a mass).
-      build: ``params (an instance of `params`) -> Plant``.
+      build: ``params (an instance of `params`) -> Plant``. Validating a config builds its
+        plant, so ``build`` should compute with NumPy (operating points, offsets) and leave JAX
+        to the functions it returns: a ``build`` that makes JAX arrays starts JAX's backend
+        before ``npgmv``'s local worker processes can join, and the plant then runs in one
+        process (``--processes N > 1`` is refused).
       description: one line for ``npgmv run --help``.
     """
 

@@ -120,17 +120,17 @@ class TankParams(NamedTuple):
 _KEYS = ("A1", "A2", "A3", "A4", "a1", "a2", "a3", "a4", "k1", "k2", "gamma1", "gamma2", "g")
 
 
-def tank_theta(values) -> TankParams:
+def tank_theta(values, xp=jnp) -> TankParams:
     """Config-unit values (keys ``A1..A4, a1..a4, k1, k2, gamma1, gamma2, g``) -> :class:`TankParams`
-    (jnp, vmappable)."""
+    (jnp, vmappable; ``xp=np``: NumPy arrays, which do not start JAX's backend)."""
     d = dict(values)
-    v = lambda *ks: jnp.stack([jnp.asarray(d[k]) for k in ks])
+    v = lambda *ks: xp.stack([xp.asarray(d[k]) for k in ks])
     return TankParams(
         A=v("A1", "A2", "A3", "A4"),
         a=v("a1", "a2", "a3", "a4"),
         k=v("k1", "k2"),
         gamma=v("gamma1", "gamma2"),
-        g=jnp.asarray(d["g"]),
+        g=xp.asarray(d["g"]),
     )
 
 
@@ -150,14 +150,15 @@ def tank_rhs(h, v, theta: TankParams):
     return (inflow - q) / theta.A
 
 
-def equilibrium_levels(v, theta: TankParams):
-    """The levels (4,) at rest under constant voltages ``v`` (2,) (closed form; jnp)."""
-    s = theta.a * jnp.sqrt(2.0 * theta.g)
+def equilibrium_levels(v, theta: TankParams, xp=jnp):
+    """The levels (4,) at rest under constant voltages ``v`` (2,) (closed form; jnp, or NumPy
+    with ``xp=np``)."""
+    s = theta.a * xp.sqrt(2.0 * theta.g)
     g1, g2 = theta.gamma[0], theta.gamma[1]
     p1, p2 = theta.k[0] * v[0], theta.k[1] * v[1]
     r3, r4 = (1.0 - g2) * p2 / s[2], (1.0 - g1) * p1 / s[3]  # sqrt(h3), sqrt(h4)
     r1, r2 = (g1 * p1 + (1.0 - g2) * p2) / s[0], (g2 * p2 + (1.0 - g1) * p1) / s[1]
-    return jnp.stack([r1, r2, r3, r4]) ** 2
+    return xp.stack([r1, r2, r3, r4]) ** 2
 
 
 def equilibrium_voltages(h12, theta: TankParams):
@@ -316,9 +317,11 @@ def build_quadruple_tank(params: QuadrupleTankConfigParams) -> Plant:
     if not params.v_min < params.v_max:
         raise ValueError(f"v_max: expected > v_min = {params.v_min}, got {params.v_max}")
     nominal = {k: float(d[k]) for k in _KEYS}
-    theta_nom = tank_theta(nominal)
+    # NumPy while building: a config's validation builds the plant, and JAX must not start
+    # then (local worker processes join through jax.distributed before it does)
+    theta_nom = tank_theta(nominal, np)
     v0 = np.array([d["v1"], d["v2"]])
-    h0 = np.asarray(equilibrium_levels(jnp.asarray(v0), theta_nom), float)
+    h0 = equilibrium_levels(v0, theta_nom, np)
     v_min, v_max = params.v_min, params.v_max
 
     def rhs(x, u, w, theta):
@@ -344,7 +347,7 @@ def build_quadruple_tank(params: QuadrupleTankConfigParams) -> Plant:
     def initial_state(y0):
         """At rest with the lower levels ``h0[:2] + y0`` (the voltages that hold them)."""
         v = equilibrium_voltages(h0[:2] + np.asarray(y0, float), theta_nom)
-        return np.asarray(equilibrium_levels(jnp.asarray(v), theta_nom), float) - h0
+        return equilibrium_levels(v, theta_nom, np) - h0
 
     return Plant(
         name="quadruple_tank",
