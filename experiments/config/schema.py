@@ -503,7 +503,10 @@ class StudyConfig(Model):
     description: Str = Field("", description="free text, copied into the report")
     seed: NonNegInt = Field(0, description="seed of every random draw (jax.random)")
     precision: choice("float64", "float32") = Field(
-        "float64", description="floating-point precision of the whole study"
+        "float64",
+        description="floating-point precision of the whole study (the noise differs: JAX draws "
+        "other samples from the same key in float32; compare precisions without noise or over "
+        "Monte-Carlo statistics)",
     )
     scenario: Scenario = Field(default_factory=Scenario, description="the simulated experiment")
     plant: PlantConfig = Field(default_factory=PlantConfig, description="the plant")
