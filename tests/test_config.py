@@ -349,6 +349,10 @@ def test_overrides_return_a_new_validated_config():
         apply_overrides(config, {"scenario.Ts.x": 1})
     with pytest.raises(ConfigError, match=re.escape("controllers.pd.kp[5]: index out of range")):
         apply_overrides(config, {"controllers.pd.kp[5]": 1.0})
+    with pytest.raises(
+        ConfigError, match=re.escape("controllers: cannot index it with [0]: it is a mapping")
+    ):  # (it reached pydantic as an int key: "keys should be strings")
+        apply_overrides(config, {"controllers[0].horizon": 3})
     # cross-field checks run again: a profile no longer covers the new horizon
     profiled = apply_overrides(
         config,

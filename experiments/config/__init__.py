@@ -258,6 +258,9 @@ def _set_path(data: dict, loc: tuple, value: Any) -> None:
     for i, key in enumerate(loc):
         last = i == len(loc) - 1
         here = format_path(loc[:i]) or "<top>"
+        if isinstance(cur, dict) and isinstance(key, int):
+            msg = f"cannot index it with [{key}]: it is a mapping of settings, not a list"
+            raise ConfigError([Problem(loc[:i], msg)])
         if isinstance(cur, dict):
             if last:
                 cur[key] = value
