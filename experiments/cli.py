@@ -236,13 +236,19 @@ def _cmd_run(args) -> int:
     scale = launch.ScaleOut("run", config, out, args.resume, launch.run_work(config))
     ok = False
     try:
-        _precision(scale.config)
+        if not scale.delegated:  # (delegated: the workers join, this process computes nothing)
+            _precision(scale.config)
         write_config(out, config)
         print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
         extra = {"resume": True} if args.resume else {}
-        rc = _rc(
-            run_study(scale.config, out, samples=config.scenario.samples, seed=config.seed, **extra)
-        )
+        if scale.delegated:  # every rank in a worker process (experiments.launch.ScaleOut)
+            rc = scale.wait()
+        else:
+            rc = _rc(
+                run_study(
+                    scale.config, out, samples=config.scenario.samples, seed=config.seed, **extra
+                )
+            )
         ok = True
         return rc
     finally:
@@ -269,10 +275,11 @@ def _cmd_study(args, command: str, module: str, attr: str) -> int:
     scale = launch.ScaleOut(command, config, out, args.resume, work(config))
     ok = False
     try:
-        _precision(scale.config)
+        if not scale.delegated:  # (delegated: the workers join, this process computes nothing)
+            _precision(scale.config)
         write_config(out, config)
         print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
-        rc = _rc(fn(scale.config, out, args.resume))
+        rc = scale.wait() if scale.delegated else _rc(fn(scale.config, out, args.resume))
         ok = True
         return rc
     finally:

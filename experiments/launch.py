@@ -5,7 +5,10 @@ worker processes beside the command's own (process 0) and join them with ``jax.d
 localhost (coordinator ``127.0.0.1:<free port>``, one CPU device per process, ``gloo``
 collectives): the same code path as a multi-host run (``execution.distributed``), so a cluster is
 a launch option. Every process builds the same study from the same resolved config and seed and
-draws the same samples (the same keys per sample).
+draws the same samples (the same keys per sample). Where JAX already runs in the command's
+process (a plant factory made JAX arrays while the config was validated, or a program calls the
+CLI), it can no longer join: then all ``P`` ranks are worker processes, rank 0's output on the
+command's terminal, and the command waits for them (:attr:`ScaleOut.delegated`).
 
 The one rule for splitting work: whole items of the single process's shape per process,
 all-gathered. ``npgmv run`` gives each process whole Monte-Carlo chunks (the r-th of every P
@@ -57,7 +60,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from experiments.execution import without_device_count
-from experiments.outdir import PROG, CLIError
+from experiments.outdir import PROG
 
 if TYPE_CHECKING:
     from experiments.config import StudyConfig
@@ -149,7 +152,9 @@ def _free_port() -> int:
 
 
 class Workers:
-    """Processes ``1 .. P-1`` of a local launch (this process is 0), watched by a thread.
+    """Processes ``1 .. P-1`` of a local launch (this process is 0), watched by a thread; with
+    ``first=0`` processes ``0 .. P-1`` (a delegated launch: process 0 a worker too, its output
+    on this terminal, in its own session so that Ctrl-C reaches only this process).
 
     ``Workers(command, config, out, P, resume)`` starts them (each ``python -m
     experiments.launch SPEC``, its output to a log file) and sets :attr:`coordinator`;
@@ -157,7 +162,9 @@ class Workers:
     :meth:`stop` ends them (idempotent). A worker that fails ends this process (status 1).
     """
 
-    def __init__(self, command: str, config, out: Path, processes: int, resume: bool):
+    def __init__(
+        self, command: str, config, out: Path, processes: int, resume: bool, first: int = 1
+    ):
         from experiments.config import resolve
         from experiments.io import to_jsonable
 
@@ -168,7 +175,8 @@ class Workers:
         data = to_jsonable(resolve(config), "keep")
         env = dict(os.environ, XLA_FLAGS=without_device_count(os.environ.get("XLA_FLAGS", "")))
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        for r in range(1, processes):
+        self.first = first
+        for r in range(first, processes):
             spec = {
                 "command": command,
                 "config": data,
@@ -177,8 +185,11 @@ class Workers:
                 "coordinator": self.coordinator,
                 "num_processes": processes,
                 "process_id": r,
+                "progress": r == 0,
             }
-            log = open(self.logs / f"worker-{r}.log", "w", encoding="utf-8")  # noqa: SIM115
+            log = None
+            if r:
+                log = open(self.logs / f"worker-{r}.log", "w", encoding="utf-8")  # noqa: SIM115
             self.procs.append(
                 subprocess.Popen(
                     [sys.executable, "-m", "experiments.launch", json.dumps(spec)],
@@ -186,10 +197,12 @@ class Workers:
                     env=env,
                     stdin=subprocess.DEVNULL,
                     stdout=log,
-                    stderr=subprocess.STDOUT,
+                    stderr=subprocess.STDOUT if log else None,
+                    start_new_session=r == 0,
                 )
             )
-            log.close()
+            if log:
+                log.close()
         threading.Thread(target=self._watch, daemon=True).start()
 
     def _tail(self, r: int) -> str:
@@ -201,7 +214,7 @@ class Workers:
 
     def _watch(self) -> None:
         while not self._done.is_set():
-            for r, p in enumerate(self.procs, start=1):
+            for r, p in enumerate(self.procs, start=self.first):
                 rc = p.poll()
                 if rc not in (None, 0) and not self._done.is_set():
                     self.stop()
@@ -214,6 +227,11 @@ class Workers:
                     sys.stdout.flush()
                     os._exit(1)
             time.sleep(0.2)
+
+    def wait(self) -> None:
+        """Wait for every worker (a delegated launch: the work is theirs)."""
+        for p in self.procs:
+            p.wait()
 
     def finish(self, timeout: float = 120.0) -> None:
         """Wait for the workers after the work is done; a worker still running is ended. The
@@ -231,21 +249,29 @@ class Workers:
             print(f"npgmv: the workers' logs are kept in {self.logs}", file=sys.stderr)
 
     def stop(self) -> None:
+        # SIGTERM, then SIGKILL after 2 s: JAX's distributed runtime catches SIGTERM (its
+        # preemption notice) and the worker goes on; what it finished is written atomically
         self._done.set()
         for p in self.procs:
             if p.poll() is None:
                 p.terminate()
+        t0 = time.monotonic()
         for p in self.procs:
             try:
-                p.wait(timeout=10)
+                p.wait(timeout=max(0.1, 2.0 - (time.monotonic() - t0)))
             except subprocess.TimeoutExpired:
                 p.kill()
+                p.wait()
 
 
 def _worker(spec: dict[str, Any]) -> int:
     """Process ``spec["process_id"]`` of a local launch: pin, join, run the command's work."""
     rank = int(spec["process_id"])
     pin(rank)
+    from npgmv_jax.sharding import initialize_distributed
+
+    # joined first: validating the config builds its plant, which may start JAX
+    initialize_distributed(spec["coordinator"], int(spec["num_processes"]), rank)
     from experiments.config import validate_config
     from experiments.execution import start, use_precision
 
@@ -255,19 +281,19 @@ def _worker(spec: dict[str, Any]) -> int:
     config = distributed_execution(config, spec["coordinator"], spec["num_processes"], rank)
     start(config.execution)
     use_precision(config.precision)
-    out = Path(spec["out"])
+    out, progress = Path(spec["out"]), bool(spec.get("progress", False))
     if kind == "run":
         from experiments.run import run_study
 
-        run_study(config, out, progress=False, resume=spec["resume"])
+        run_study(config, out, progress=progress, resume=spec["resume"])
     elif kind == "sweep":
         from experiments.sweep import run_sweep
 
-        run_sweep(config, out, resume=spec["resume"], progress=False)
+        run_sweep(config, out, resume=spec["resume"], progress=progress)
     elif kind == "tune":
         from experiments.tune import run_tune
 
-        run_tune(config, out, resume=spec["resume"], progress=False)
+        run_tune(config, out, resume=spec["resume"], progress=progress)
     else:
         raise ValueError(f"command: expected 'run', 'sweep' or 'tune', got {kind!r}")
     import jax
@@ -291,19 +317,11 @@ class ScaleOut:
     def __init__(self, command: str, config: StudyConfig, out: Path, resume: bool, work: int):
         exe = config.execution
         P = resolve_processes(exe, work)
-        if P > 1 and jax_started():
-            why = (
-                "workers join through jax.distributed before JAX starts; in the command line "
-                "JAX starts this early only when something computed with it while the config "
-                "was validated, e.g. a python plant factory that computes when it is built"
-            )
-            if exe.processes != "auto":
-                raise CLIError(
-                    f"execution.processes: expected 1 when JAX already runs in this process "
-                    f"({why}), got {P}"
-                )
-            print(f"{PROG}: execution.processes auto: 1 process ({why})", file=sys.stderr)
-            P = 1
+        # JAX already runs here (something computed with it while the config was validated, e.g.
+        # a plant factory that makes JAX arrays when it is built; or a program that calls the
+        # CLI): this process cannot join jax.distributed any more, so every rank, 0 included,
+        # runs as a worker process and this one waits for them (delegated)
+        self.delegated = P > 1 and jax_started()
         self.config, self.workers, self.P = config, None, P
         self.affinity = None
         want_pin = (P > 1) if exe.pin == "auto" else bool(exe.pin)
@@ -315,7 +333,9 @@ class ScaleOut:
             pin(0)
         if P > 1:
             _LAUNCHED["execution"] = exe
-            self.workers = Workers(command, config, out, P, resume)
+            self.workers = Workers(
+                command, config, out, P, resume, first=0 if self.delegated else 1
+            )
             self.config = distributed_execution(config, self.workers.coordinator, P, 0)
             n = len(cores())
             print(
@@ -326,12 +346,19 @@ class ScaleOut:
                 file=sys.stderr,
             )
 
+    def wait(self) -> int:
+        """A delegated launch (:attr:`delegated`): wait for the workers to do the work; 0 when
+        every one succeeded (a failed one ends this process with status 1, its log named)."""
+        self.workers.wait()
+        return 0
+
     def close(self, ok: bool) -> None:
         if self.workers is not None:
             if ok:
-                import jax
+                if not self.delegated:
+                    import jax
 
-                jax.distributed.shutdown()
+                    jax.distributed.shutdown()
                 self.workers.finish()
             else:
                 self.workers.stop()

@@ -200,16 +200,25 @@ def test_processes_validation_names_the_field(tmp_path, capsys):
     assert "execution.processes" in capsys.readouterr().err
 
 
-def test_processes_2_refused_once_jax_runs_in_this_process(tmp_path, capsys):
-    """In-process (JAX already started by the test session) the workers cannot join."""
+@pytest.mark.slow
+def test_processes_2_once_jax_runs_here_delegates_every_rank(tmp_path, capfd):
+    """With JAX already running in the command's process (here: the test session; on the command
+    line: a plant factory that makes JAX arrays when the config is validated), this process can
+    no longer join ``jax.distributed``: every rank, 0 included, runs as a worker process and
+    this one waits (``ScaleOut.delegated``). The results equal the one-process run's to 1e-12;
+    rank 0's summary reaches this process's terminal. (It used to be refused.)"""
     import jax
 
     jax.devices()
     cfg = _tiny_run(tmp_path)
-    with pytest.raises(SystemExit) as e:
-        cli.main(["run", str(cfg), "--out", str(tmp_path / "o"), "--processes", "2"])
-    assert e.value.code == 2
-    assert "execution.processes: expected 1 when JAX already runs" in capsys.readouterr().err
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert cli.main(["run", str(cfg), "--out", str(one), "--processes", "1"]) == 0
+    capfd.readouterr()
+    assert cli.main(["run", str(cfg), "--out", str(two), "--processes", "2"]) == 0
+    out, err = capfd.readouterr()  # file descriptors: the rank-0 worker writes to them too
+    assert "2 processes" in err and f"results in {two}" in out, (out, err)
+    assert json.loads((two / "metrics.json").read_text())["execution"]["processes"] == 2
+    assert _max_diff(_chunks(one), _chunks(two)) <= 1e-12
 
 
 def test_auto_picks_one_process_for_small_runs(tmp_path):

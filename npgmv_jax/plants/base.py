@@ -269,9 +269,9 @@ class PlantSpec:
         distribution that can leave them (e.g. a normal distribution on a mass).
       build: ``params (an instance of `params`) -> Plant``. Validating a config builds its
         plant, so ``build`` should compute with NumPy (operating points, offsets) and leave JAX
-        to the functions it returns: a ``build`` that makes JAX arrays starts JAX's backend
-        before ``npgmv``'s local worker processes can join, and the plant then runs in one
-        process (``--processes N > 1`` is refused).
+        to the functions it returns: a ``build`` that makes JAX arrays starts JAX's backend in
+        the command's process, which then cannot join ``npgmv``'s local worker processes; with
+        ``--processes N`` every rank then runs as a worker (one more process start).
       description: one line for ``npgmv run --help``.
     """
 
