@@ -143,11 +143,13 @@ def _load(path: str, kind: str, overrides: dict[str, Any]) -> StudyConfig:
     return config
 
 
-def _precision(config: StudyConfig) -> None:
+def _precision(scale) -> None:
     from experiments.execution import start, use_precision
 
-    start(config.execution)  # devices / hosts first: before JAX starts its backends
-    use_precision(config.precision)
+    if scale.delegated:  # the worker processes do the work (experiments.launch.ScaleOut)
+        return
+    start(scale.config.execution)  # devices / hosts first: before JAX starts its backends
+    use_precision(scale.config.precision)
 
 
 def _processes_override(text: str | None) -> dict[str, Any]:
@@ -229,26 +231,17 @@ def _cmd_run(args) -> int:
         name=config.name,
     )
     _started("run", out)
-    # refused before any worker process starts (a refusal then left them to be stopped)
-    _check_size(config, out, created=not existed and not args.resume)
+    _check_size(config, out, created=not existed and not args.resume)  # before workers start
     from experiments import launch
 
     scale = launch.ScaleOut("run", config, out, args.resume, launch.run_work(config))
     ok = False
     try:
-        if not scale.delegated:  # (delegated: the workers join, this process computes nothing)
-            _precision(scale.config)
+        _precision(scale)
         write_config(out, config)
         print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
-        extra = {"resume": True} if args.resume else {}
-        if scale.delegated:  # every rank in a worker process (experiments.launch.ScaleOut)
-            rc = scale.wait()
-        else:
-            rc = _rc(
-                run_study(
-                    scale.config, out, samples=config.scenario.samples, seed=config.seed, **extra
-                )
-            )
+        kw = {"samples": config.scenario.samples, "seed": config.seed, "resume": args.resume}
+        rc = scale.wait() if scale.delegated else _rc(run_study(scale.config, out, **kw))
         ok = True
         return rc
     finally:
@@ -275,8 +268,7 @@ def _cmd_study(args, command: str, module: str, attr: str) -> int:
     scale = launch.ScaleOut(command, config, out, args.resume, work(config))
     ok = False
     try:
-        if not scale.delegated:  # (delegated: the workers join, this process computes nothing)
-            _precision(scale.config)
+        _precision(scale)
         write_config(out, config)
         print(f"{PROG}: {command} {config.name!r}: results in {out}", file=sys.stderr)
         rc = scale.wait() if scale.delegated else _rc(fn(scale.config, out, args.resume))

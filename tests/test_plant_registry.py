@@ -179,6 +179,22 @@ def _factory_file(tmp_path: Path, body: str) -> Path:
     return path
 
 
+def _tiny_factory(folder: Path) -> Path:
+    """``userplant.py:make`` in ``folder``: the tiny plant of this file as a user factory."""
+    return _factory_file(
+        folder,
+        """
+        import sys
+        sys.path.insert(0, %r)
+        from test_plant_registry import PlantSpec, TinyParams, _build
+
+        def make():
+            return PlantSpec("user_tiny", TinyParams, _build, "a user plant")
+        """  # noqa: UP031
+        % str(Path(__file__).parent),
+    )
+
+
 def _python_config(tmp_path: Path, factory: str) -> str:
     data = tiny_study()
     data["plant"] = {"kind": "python", "factory": factory, "params": {"a": 2.0}}
@@ -194,18 +210,7 @@ def _run_check(argv, capsys):
 
 
 def test_python_factory_from_a_file(tmp_path, capsys):
-    _factory_file(
-        tmp_path,
-        """
-        import sys
-        sys.path.insert(0, %r)
-        from test_plant_registry import PlantSpec, TinyParams, _build
-
-        def make():
-            return PlantSpec("user_tiny", TinyParams, _build, "a user plant")
-        """  # noqa: UP031
-        % str(Path(__file__).parent),
-    )
+    _tiny_factory(tmp_path)
     cfg = _python_config(tmp_path, "userplant.py:make")
     code, err = _run_check(["check", cfg], capsys)
     assert code == 0, err
@@ -226,18 +231,7 @@ def test_python_factory_file_is_found_wherever_the_config_is_validated_again(tmp
 
     home = tmp_path / "project"
     home.mkdir()
-    _factory_file(
-        home,
-        """
-        import sys
-        sys.path.insert(0, %r)
-        from test_plant_registry import PlantSpec, TinyParams, _build
-
-        def make():
-            return PlantSpec("user_tiny", TinyParams, _build, "a user plant")
-        """  # noqa: UP031
-        % str(Path(__file__).parent),
-    )
+    _tiny_factory(home)
     cfg = _python_config(home, "userplant.py:make")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
