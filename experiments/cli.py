@@ -35,11 +35,10 @@ and refuses what cannot fit; a long run says its measured time left once chunks 
 
 Local processes (``run``, ``tune`` and ``sweep``; ``execution.processes``, ``--processes
 auto|N``): with ``P > 1`` this process becomes process 0 of ``P`` joined by ``jax.distributed`` on
-localhost, each pinned to its own core, the samples split between them (:mod:`experiments.launch`);
-a resume may use another process count (``execution`` is left out of the ``--resume`` comparison).
-
-Compilation: ``run/tune/sweep/bench`` set XLA's faster-compiling flag, all but ``bench`` JAX's
-persistent cache (:func:`experiments.execution.use_fast_compile`, ``use_compilation_cache``).
+localhost (or only waits for ``P`` worker processes, where JAX already runs in it), each pinned to
+its own core, the samples split between them (:mod:`experiments.launch`); a resume may use another
+process count (``execution`` is left out of the ``--resume`` comparison). Compilation: XLA's
+faster-compiling flag, and but for ``bench`` JAX's persistent cache (``experiments.execution``).
 
 Interruption: SIGINT (Ctrl-C) and SIGTERM stop the work at once; everything finished is already
 on disk (every result file, chunk and checkpoint is written atomically), the command to continue
@@ -240,7 +239,8 @@ def _cmd_run(args) -> int:
         _precision(scale)
         write_config(out, config)
         print(f"{PROG}: run {config.name!r}: results in {out}", file=sys.stderr)
-        kw = {"samples": config.scenario.samples, "seed": config.seed, "resume": args.resume}
+        kw = {"samples": config.scenario.samples, "seed": config.seed}
+        kw.update({"resume": True} if args.resume else {})  # (as before: only when resuming)
         rc = scale.wait() if scale.delegated else _rc(run_study(scale.config, out, **kw))
         ok = True
         return rc
