@@ -360,8 +360,9 @@ class ScaleOut:
 
                     jax.distributed.shutdown()
                 self.workers.finish()
-            else:
-                self.workers.stop()
+            else:  # this process failed or was interrupted: the workers' logs tell nothing
+                self.workers.stop()  # (a worker that failed itself ends this process, log kept)
+                shutil.rmtree(self.workers.logs, ignore_errors=True)
             self.workers = None
             _LAUNCHED.pop("execution", None)
         if self.affinity is not None:

@@ -27,6 +27,8 @@ results (``multihost_utils.process_allgather``).
 
 from __future__ import annotations
 
+import signal
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -74,12 +76,19 @@ def initialize_distributed(
         raise ValueError(f"process_id: expected int in [0, {num_processes}), got {process_id!r}")
     if cpu_collectives is not None:
         jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
+    # JAX's distributed runtime takes SIGTERM over (its preemption notice: the signal is logged
+    # and the process goes on), so a multi-process `npgmv run` ignored SIGTERM; the handler the
+    # program had (the CLI's, or the default: end the process) is put back
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.getsignal(signal.SIGTERM) if main else None
     jax.distributed.initialize(
         coordinator_address=coordinator,
         num_processes=int(num_processes),
         process_id=int(process_id),
         local_device_ids=local_device_ids,
     )
+    if old is not None:
+        signal.signal(signal.SIGTERM, old)
 
 
 def sample_mesh(devices: Sequence[Any] | None = None, axis_name: str = SAMPLE_AXIS) -> Mesh:

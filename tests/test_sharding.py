@@ -221,3 +221,31 @@ def test_single_device_mesh_matches_vmap():
         np.testing.assert_allclose(got[k], np.asarray(want[k]), rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="share one sample count"):
         sharded_batched(f, (0, 0), sample_mesh())(a, np.zeros(4))
+
+
+def test_sigterm_handler_survives_jax_distributed():
+    """``initialize_distributed`` puts the program's SIGTERM handler back: JAX's distributed
+    runtime takes SIGTERM over (it logs a "preemption" notice and the process goes on), so a
+    multi-process ``npgmv run`` ignored SIGTERM until this (measured: still rolling out 20 s
+    after it)."""
+    script = textwrap.dedent(
+        """
+        import os, signal, socket, time
+        import jax
+        from npgmv_jax.sharding import initialize_distributed
+        got = []
+        signal.signal(signal.SIGTERM, lambda s, f: got.append(s))
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        initialize_distributed(f"127.0.0.1:{port}", 1, 0)
+        jax.numpy.ones(2).sum().block_until_ready()
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.3)
+        print("HANDLED", bool(got))
+        jax.distributed.shutdown()
+        """
+    )
+    env = subprocess_env(JAX_PLATFORMS="cpu", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert r.returncode == 0 and "HANDLED True" in r.stdout, r.stderr[-2000:]
