@@ -453,13 +453,14 @@ def _rows(limits, T_u, beta, u_prev, m, y_free, Gy, blocks, dedupe, *, relax, gy
     return hard, soft, relaxed
 
 
+# The QP cost (H, g) per objective: ||M V + b||^2 / 2 ("signal"), 1/2 V'MV + b'V ("cost")
+QP_COSTS = {"signal": lambda M, b: (M.T @ M, M.T @ b), "cost": lambda M, b: (0.5 * (M + M.T), b)}
+
+
 def _qp_data(M, b, G, lo, hi, soft: SoftRows | None, objective: str):
     """QP ``(H, g, Gq, loq, hiq)`` in ``x = [V; eps]`` (see ``solve_constrained``)."""
     nV = M.shape[0]
-    if objective == "signal":
-        H, g = M.T @ M, M.T @ b
-    else:  # "cost": symmetric M, cost 1/2 V'MV + b'V
-        H, g = 0.5 * (M + M.T), b
+    H, g = QP_COSTS[objective](M, b)
     if soft is None:
         return H, g, G, lo, hi
     ms = soft.G.shape[0]
@@ -544,17 +545,10 @@ def solve_constrained(
         feasible &= row_violation(soft.G, soft.lo, soft.hi, V_unc) <= 0
     Hq, gq, Gq, loq, hiq = _qp_data(M, b, G if G_qp is None else G_qp, lo, hi, soft, objective)
 
-    if warm is not None:
-        V_w, y_w = warm
-        V_w = jnp.asarray(V_w, dtype)
-        if soft is not None:
-            Gw = soft.G @ V_w
-            eps_w = jnp.maximum(jnp.maximum(soft.lo - Gw, Gw - soft.hi), 0.0)
-            x_w = jnp.concatenate([V_w, eps_w])
-        else:
-            x_w = V_w
-    else:
-        x_w, y_w = None, None
+    x_w, y_w = (None, None) if warm is None else (jnp.asarray(warm[0], dtype), warm[1])
+    if warm is not None and soft is not None:  # the slacks at their optimum given V_warm
+        Gw = soft.G @ x_w
+        x_w = jnp.concatenate([x_w, jnp.maximum(jnp.maximum(soft.lo - Gw, Gw - soft.hi), 0.0)])
     x_unc = jnp.concatenate([V_unc, jnp.zeros(ms, dtype)])
 
     def unconstrained(_):
@@ -563,16 +557,18 @@ def solve_constrained(
         return x_unc, QPInfo(jnp.int32(SOLVED), jnp.int32(0), zero, zero, zero, y0)
 
     def constrained(_):
-        return solve_qp(Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters, tol=tol)
+        return solve_qp(Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters, tol=tol, x_guess=x_unc)
 
     if compact is None:
         # lax.cond skips the QP when the special-form solution is feasible (under vmap both run
         # and the result is selected per sample).
         x, qinfo = jax.lax.cond(feasible, unconstrained, constrained, None)
-    else:  # under vmap: the QP on the infeasible lanes only, gathered
+    else:  # under vmap: the QP on the infeasible lanes only, gathered; without soft rows its
+        # cost (M'M for the signal) is formed for those lanes only
+        lazy = soft is None
         x, qinfo = solve_qp_lanes(
-            ~feasible, x_unc, Hq, gq, Gq, loq, hiq, x_w, y_w, iters=iters, tol=tol,
-            capacity=compact,
+            ~feasible, x_unc, *((M, b) if lazy else (Hq, gq)), Gq, loq, hiq, x_w, y_w,
+            iters=iters, tol=tol, capacity=compact, prepare=QP_COSTS[objective] if lazy else None,
         )  # fmt: skip
     status = qinfo.status
     if relaxed is not None:

@@ -14,9 +14,12 @@ are stacked so that each elementwise step is one operation). Each iteration form
 Cholesky-factors the ``n x n`` normal matrix ``H + G' W G``. The problem is scaled first (rows of
 ``G`` to unit infinity norm, the cost to unit mean diagonal). Simple bounds: when ``G`` is a
 NumPy array whose rows each hold one nonzero in distinct columns (:func:`bounds_rows`; e.g. the
-rate rows of an incremental move plan), the rows become bounds on ``x`` and every product with
-``G`` is skipped (the normal matrix is ``H`` plus a diagonal); the multipliers and residuals are
-returned for the rows as given. A ``lax.while_loop`` with a
+rate rows of an incremental move plan), the rows become bounds on ``x``, solved by the
+primal-dual active-set method of :mod:`npgmv_jax.qp_box` (exact, 1-8 linear solves; ``x_guess``
+seeds its first active set), with the interior-point method as its fallback, every product with
+``G`` skipped there (the normal matrix is ``H`` plus a diagonal); the multipliers and residuals
+are returned for the rows as given. ``QPInfo.iterations`` counts the active-set solves plus any
+interior-point iterations. A ``lax.while_loop`` with a
 small, fixed maximum number of iterations stops when all lanes of a batch have converged; converged
 lanes are frozen (no drift) while others finish.
 
@@ -36,14 +39,14 @@ those lanes into a compact sub-batch (``custom_vmap``) instead of running the QP
 from __future__ import annotations
 
 import functools
-import math
-from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from npgmv_jax.compaction import capacity_lanes, compact_map
+from npgmv_jax.qp_box import box_solver
 from npgmv_jax.qp_ipm import (  # noqa: F401 - the core's constants and active_set re-exported
     INFEASIBLE,
     MAX_ITER,
@@ -60,7 +63,7 @@ class QPInfo(NamedTuple):
     """Solver diagnostics (all scalars except ``y``); batched leading axes under ``vmap``."""
 
     status: jax.Array  # () int32: 0 solved, 1 max iterations, 2 infeasible / non-finite
-    iterations: jax.Array  # () int32: interior-point iterations taken
+    iterations: jax.Array  # () int32: interior-point iterations (box: active-set solves + those)
     primal_residual: jax.Array  # () max row violation max(lo - Gx, Gx - hi, 0), unscaled
     dual_residual: jax.Array  # () ||H x + g + G' y||_inf / (1 + ||g||_inf), unscaled
     objective: jax.Array  # () 1/2 x'Hx + g'x (differentiable)
@@ -83,6 +86,7 @@ def solve_qp(
     *,
     iters: int = 30,
     tol: float | None = None,
+    x_guess: jax.Array | None = None,
 ) -> tuple[jax.Array, QPInfo]:
     """Solve ``min 1/2 x'Hx + g'x  s.t.  lo <= G x <= hi`` (jittable, vmappable, differentiable).
 
@@ -96,9 +100,13 @@ def solve_qp(
       iters: static maximum number of interior-point iterations.
       tol: static relative tolerance on the scaled primal and dual residuals; the mean
         complementarity must fall below ``1e-3 tol`` (default ``default_tol(dtype)``).
+      x_guess: optional (n,) point whose broken bounds are the box path's first active set,
+        e.g. the unconstrained minimiser when the caller has it (saves a solve); by default the
+        box path computes the unconstrained minimiser. Unused by rows that are not a box.
 
     Returns:
-      ``x`` (n,) and ``QPInfo``. Gradients flow to ``H, g, G, lo, hi`` (not to the warm starts).
+      ``x`` (n,) and ``QPInfo``. Gradients flow to ``H, g, G, lo, hi`` (not to the warm starts
+      or the guess).
     """
     H = jnp.asarray(H)
     dtype = jnp.result_type(H, g, G, lo, hi)
@@ -119,8 +127,13 @@ def solve_qp(
     H = 0.5 * (H + H.T)
     ident = bounds is not None
 
+    guess = x_guess is not None
+    xg = jnp.zeros(n, dtype) if x_guess is None else jnp.asarray(x_guess, dtype)
+
     def solve(G_, lo_, hi_, yw_):
-        return _solve(H, g, G_, lo_, hi_, xw, yw_, int(iters), tol, warm_x, warm_y, ident)
+        return _solve(
+            H, g, G_, lo_, hi_, xw, yw_, xg, int(iters), tol, warm_x, warm_y, ident, guess
+        )
 
     x, y, stats = _rows_or_box(solve, bounds, G, lo, hi, yw)
     objective = 0.5 * x @ (H @ x) + g @ x
@@ -219,6 +232,7 @@ def solve_qp_lanes(
     iters: int = 30,
     tol: float | None = None,
     capacity: float | int | None = None,
+    prepare=None,
 ) -> tuple[jax.Array, QPInfo]:
     """``solve_qp`` where ``active``, ``x_default`` (no iterations, zero multipliers) elsewhere.
 
@@ -246,6 +260,10 @@ def solve_qp_lanes(
       x_default: (n,) returned where inactive (e.g. the unconstrained minimiser).
       H, g, G, lo, hi, x_warm, y_warm, iters, tol: as :func:`solve_qp`.
       capacity: static; None, an int >= 1 or a float in (0, 1].
+      prepare: optional static function ``(H, g) -> (H, g)`` that forms the cost from the data
+        given as ``H``, ``g`` (of any shapes it takes), e.g. ``(M, b) -> (M'M, M'b)``: it then
+        runs inside the QP pass, on the lanes that need the QP only (and on every lane for the
+        derivatives and ``QPInfo.objective``, when they are used).
 
     Returns:
       ``x`` (n,) and ``QPInfo`` (``iterations`` 0 and ``y`` zeros where inactive).
@@ -256,12 +274,15 @@ def solve_qp_lanes(
         dtype = jnp.result_type(float)
     bounds = bounds_rows(G)
     H, g, G, lo, hi, x_default = (jnp.asarray(a, dtype) for a in (H, g, G, lo, hi, x_default))
-    n, mc = g.shape[0], lo.shape[0]
-    if H.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
+    form = _symmetric_cost if prepare is None else _prepared(prepare)
+    Hs, gs = jax.eval_shape(form, H, g)
+    n, mc = gs.shape[0], lo.shape[0]
+    if Hs.shape != (n, n) or G.shape != (mc, n) or hi.shape != (mc,) or x_default.shape != (n,):
         raise ValueError(
             f"solve_qp_lanes: expected H (n, n), g (n,), G (mc, n), lo (mc,), hi (mc,), "
-            f"x_default (n,); got H {H.shape}, g {g.shape}, G {G.shape}, lo {lo.shape}, "
+            f"x_default (n,); got H {Hs.shape}, g {gs.shape}, G {G.shape}, lo {lo.shape}, "
             f"hi {hi.shape}, x_default {x_default.shape}"
+            + ("" if prepare is None else " (H and g from prepare)")
         )
     if capacity is not None:
         ok_int = isinstance(capacity, int) and not isinstance(capacity, bool) and capacity >= 1
@@ -274,51 +295,52 @@ def solve_qp_lanes(
     warm_x, warm_y = x_warm is not None, y_warm is not None
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
-    H = 0.5 * (H + H.T)
     active = jnp.asarray(active, bool)
-    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None)
+    fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None, form)
     x, y, stats = _rows_or_box(
         lambda G_, lo_, hi_, yw_: fn(active, x_default, H, g, G_, lo_, hi_, xw, yw_),
         bounds, G, lo, hi, yw, active,
     )  # fmt: skip
+    Hf, gf = form(H, g)  # for the objective only (not formed when it is not used)
     info = QPInfo(
         status=stats[0].astype(jnp.int32),
         iterations=stats[1].astype(jnp.int32),
         primal_residual=stats[2],
         dual_residual=stats[3],
-        objective=0.5 * x @ (H @ x) + g @ x,
+        objective=0.5 * x @ (Hf @ x) + gf @ x,
         y=y,
     )
     return x, info
 
 
-def _capacity_lanes(capacity, batch: int) -> int:
-    if capacity is None:
-        return batch
-    if isinstance(capacity, float):
-        return max(1, min(batch, math.ceil(capacity * batch)))
-    return max(1, min(batch, capacity))
-
-
-def _small_pass(C: int) -> int | None:
-    """Size of the smaller sub-batch (``ceil(3 C / 4)``) that the last pass takes when the lanes
-    left fit it (the Cholesky factorisations and triangular solves cost in proportion to the
-    lanes, padding included); None when it would not be smaller than ``C``."""
-    small = math.ceil(3 * C / 4)
-    return small if small < C else None
+def _symmetric_cost(H, g):
+    """The cost as given, ``H`` symmetrised (only its symmetric part is used)."""
+    return 0.5 * (H + H.T), g
 
 
 @functools.cache
-def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False):
-    """The custom_jvp(custom_vmap(...)) solver for one set of static options."""
+def _prepared(prepare):
+    """``prepare`` then :func:`_symmetric_cost` (one function per ``prepare``: a static key)."""
+    return lambda H, g: _symmetric_cost(*prepare(H, g))
 
-    def ipm(H, g, G, lo, hi, xw, yw):
+
+@functools.cache
+def _lane_solver(
+    iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, ident=False, form=None
+):
+    """The custom_jvp(custom_vmap(...)) solver for one set of static options; ``form(H, g)``
+    forms the cost from the data inside the pass (``_symmetric_cost`` or ``_prepared``)."""
+
+    def ipm(xg, H, g, G, lo, hi, xw, yw):
+        H, g = form(H, g)
+        if ident:  # the active-set method from the default's broken bounds; the IPM if it fails
+            return box_solver(iters, tol, warm_x, warm_y, True)(H, g, G, lo, hi, xw, yw, xg)
         return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
     @jax.custom_batching.custom_vmap
     def lanes(active, x_default, H, g, G, lo, hi, xw, yw):
         def solve(_):
-            return ipm(H, g, G, lo, hi, xw, yw)
+            return ipm(x_default, H, g, G, lo, hi, xw, yw)
 
         def skip(_):  # stats [SOLVED = 0, 0 iterations, 0, 0]
             return x_default, jnp.zeros(lo.shape, x_default.dtype), jnp.zeros(4, x_default.dtype)
@@ -334,15 +356,15 @@ def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, i
         )
         # the problem data keep their batching: data shared by all lanes (e.g. the rows G of a
         # controller's limits) stay unbatched, so their products are single matrix products
-        data, batched = args[2:], in_batched[2:]
+        data, batched = (x_default, *args[2:]), (True, *in_batched[2:])
         axes = tuple(0 if b else None for b in batched)
         solve = jax.vmap(ipm, in_axes=axes)
-        C = _capacity_lanes(capacity, B)
+        C = capacity_lanes(capacity, B)
         mc = args[5].shape[-1]
         y0 = jnp.zeros((B, mc), x_default.dtype)
         st0 = jnp.zeros((B, 4), x_default.dtype)  # SOLVED, 0 iterations, 0 residuals
-        if not any(batched):  # the same problem on every lane: solve it once
-            x, y, st = ipm(*data)
+        if not any(batched[1:]):  # the same problem on every lane: solve it once
+            x, y, st = ipm(x_default[0], *data[1:])
             x, y, st = (jnp.broadcast_to(v, (B,) + v.shape) for v in (x, y, st))
             a = active[:, None]
             out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
@@ -352,35 +374,8 @@ def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, i
             a = active[:, None]
             out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
             return out, (True, True, True)
-        rank = jnp.cumsum(active.astype(jnp.int32)) - 1
-        count = jnp.sum(active.astype(jnp.int32))
-        small = _small_pass(C)
-
-        def solve_pass(size, start, outs):
-            """The active lanes of rank start .. start + size - 1 as a sub-batch of ``size``."""
-            sel = active & (rank >= start) & (rank < start + size)
-            idx = jnp.nonzero(sel, size=size, fill_value=B)[0]
-            gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
-            sub = [a[gidx] if b else a for a, b in zip(data, batched, strict=True)]
-            res = solve(*sub)
-            return tuple(o.at[idx].set(r, mode="drop") for o, r in zip(outs, res, strict=True))
-
-        def one_pass(carry):
-            start, outs = carry
-            if small is None:
-                return start + C, solve_pass(C, start, outs)
-            fits = count - start <= small  # the lanes left fit the smaller sub-batch
-            outs = jax.lax.cond(
-                fits, partial(solve_pass, small), partial(solve_pass, C), start, outs
-            )
-            return start + jnp.where(fits, small, C).astype(jnp.int32), outs
-
-        def more(carry):
-            return carry[0] < count
-
-        carry = (jnp.zeros((), jnp.int32), (x_default, y0, st0))
-        _, (x, y, st) = jax.lax.while_loop(more, one_pass, carry)
-        return (x, y, st), (True, True, True)
+        out = compact_map(solve, active, (x_default, y0, st0), data, batched, C)
+        return out, (True, True, True)
 
     @jax.custom_jvp
     def solver(active, x_default, H, g, G, lo, hi, xw, yw):
@@ -391,6 +386,7 @@ def _lane_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, capacity, i
         active, x_default, H, g, G, lo, hi, xw, yw = primals
         _, dxd, dH, dg, dG, dlo, dhi, _, _ = tangents
         x, y, st = lanes(*primals)
+        (H, g), (dH, dg) = jax.jvp(form, (H, g), (dH, dg))
         dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
         dx = jnp.where(active, dx, dxd)
         dy = jnp.where(active, dy, 0.0)

@@ -58,7 +58,9 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
     eq = fin_l & fin_u & (lo == hi)  # equality rows: free multiplier (kept in z[1]), no slacks
     m2 = jnp.stack([fin_l & ~eq, fin_u & ~eq])  # (2, mc) inequality sides
     eq2 = jnp.stack([jnp.zeros_like(eq), eq])
-    sg = jnp.asarray([[-1.0], [1.0]], dtype)
+    # [-1; +1] built by operations, not a constant array: an array constant would be closed over
+    # by the box solver's custom_vmap, which a vmapped lax.cond around it cannot batch
+    sg = jnp.where(jnp.arange(2)[:, None] == 0, -1.0, 1.0).astype(dtype)
     lo0, hi0 = jnp.where(fin_l, lo, 0.0), jnp.where(fin_u, hi, 0.0)
 
     # --- scaling: rows of G to unit inf-norm, cost to unit mean diagonal
@@ -183,8 +185,15 @@ def _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
 # Implicit differentiation at the active set.
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10, 11))
-def _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident=False):
+@partial(jax.custom_jvp, nondiff_argnums=(8, 9, 10, 11, 12, 13))
+def _solve(H, g, G, lo, hi, xw, yw, xg, iters, tol, warm_x, warm_y, ident=False, guess=False):
+    """The primal solve: the interior-point method, or on a box (``ident``) the active-set
+    method of :mod:`npgmv_jax.qp_box` (first active set from ``xg`` when ``guess``) with the
+    interior-point method as its fallback."""
+    if ident:
+        from npgmv_jax.qp_box import box_solver  # imports this module
+
+        return box_solver(iters, tol, warm_x, warm_y, guess)(H, g, G, lo, hi, xw, yw, xg)
     return _ipm(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
 
 
@@ -227,9 +236,9 @@ def _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi):
 
 
 @_solve.defjvp
-def _solve_jvp(iters, tol, warm_x, warm_y, ident, primals, tangents):
-    H, g, G, lo, hi, xw, yw = primals
-    dH, dg, dG, dlo, dhi, _, _ = tangents
-    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, iters, tol, warm_x, warm_y, ident)
+def _solve_jvp(iters, tol, warm_x, warm_y, ident, guess, primals, tangents):
+    H, g, G, lo, hi, xw, yw, xg = primals
+    dH, dg, dG, dlo, dhi, _, _, _ = tangents
+    x, y, stats = _solve(H, g, G, lo, hi, xw, yw, xg, iters, tol, warm_x, warm_y, ident, guess)
     dx, dy = _kkt_tangent(H, G, lo, hi, x, y, dH, dg, dG, dlo, dhi)
     return (x, y, stats), (dx, dy, jnp.zeros_like(stats))

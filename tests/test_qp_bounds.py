@@ -1,5 +1,6 @@
 """Simple-bound rows (qp.bounds_rows): a NumPy ``G`` with one nonzero per row and distinct columns
-is solved as a box on ``x`` (no products with ``G``; Newton matrix ``H`` + a diagonal).
+is solved as a box on ``x``: the active-set method of qp_box, the interior-point method with no
+products with ``G`` (Newton matrix ``H`` + a diagonal) as its fallback.
 
 References: the same problems through the dense path (``G`` as a ``jax.Array``, which is never
 recognised) — itself tested against OSQP in test_qp.py — and the KKT conditions checked directly
@@ -15,7 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from npgmv_jax.qp import SOLVED, bounds_rows, row_violation, solve_qp, solve_qp_lanes
+from npgmv_jax.qp import SOLVED, _to_bounds, bounds_rows, row_violation, solve_qp, solve_qp_lanes
+from npgmv_jax.qp_box import ACTIVE_SET_ITERS
+from npgmv_jax.qp_ipm import _ipm
 
 
 def box_qp(rng, n, cols, scale, neq=0, inf_frac=0.2):
@@ -64,10 +67,11 @@ def test_bounds_path_equals_dense_path_and_kkt(case, neq):
         xd, i_d = solve_qp(H, g, jnp.asarray(G), lo, hi)  # the dense path
         xb, yb = np.asarray(xb), np.asarray(ib.y)
         assert int(ib.status) == int(i_d.status) == SOLVED
-        # the same iterates up to rounding: x to 1e-8, y to 1e-6, iterations within one
+        # the box path's active-set solution = the dense path's interior-point one: x to 1e-8,
+        # y to 1e-6, without the interior-point fallback (at most ACTIVE_SET_ITERS solves)
         np.testing.assert_allclose(xb, np.asarray(xd), rtol=0, atol=1e-8)
         np.testing.assert_allclose(yb, np.asarray(i_d.y), rtol=0, atol=1e-6)
-        assert abs(int(ib.iterations) - int(i_d.iterations)) <= 1
+        assert 1 <= int(ib.iterations) <= min(ACTIVE_SET_ITERS, int(i_d.iterations))
         # KKT conditions with the returned row multipliers (independent of either path)
         assert np.max(np.abs(H @ xb + g + G.T @ yb)) <= 1e-7
         assert float(row_violation(G, lo, hi, xb)) <= 1e-8
@@ -80,6 +84,28 @@ def test_bounds_path_equals_dense_path_and_kkt(case, neq):
             float(row_violation(G, lo, hi, xb)), abs=1e-14
         )
         assert float(ib.dual_residual) <= 1e-7
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_interior_point_box_path_equals_dense_path(case):
+    """The box path's fallback, the interior-point method on ``G = I`` with the products
+    skipped, takes the dense path's iterates (x to 1e-8, iterations within one)."""
+    n, cols, scale = CASES[case]
+    rng = np.random.default_rng(len(case))
+    for _ in range(3):
+        H, g, G, lo, hi = box_qp(rng, n, cols, scale, 1)
+        H, g, G, lo, hi = (jnp.asarray(a) for a in (H, g, G, lo, hi))
+        z = jnp.zeros(n)
+
+        def ipm(G_, lo_, hi_, ident, H=H, g=g, z=z):
+            return _ipm(H, g, G_, lo_, hi_, z, jnp.zeros(lo_.shape), 30, 1e-10, False, False, ident)
+
+        lo_x, hi_x, _ = _to_bounds(bounds_rows(np.asarray(G)), n, lo, hi, jnp.zeros(lo.shape))
+        xb, _, sb = ipm(jnp.eye(n), lo_x, hi_x, True)
+        xd, _, sd = ipm(G, lo, hi, False)
+        assert int(sb[0]) == int(sd[0]) == SOLVED
+        np.testing.assert_allclose(np.asarray(xb), np.asarray(xd), rtol=0, atol=1e-8)
+        assert abs(int(sb[1]) - int(sd[1])) <= 1
 
 
 def test_bounds_path_warm_start_and_derivatives():
@@ -126,10 +152,12 @@ def test_compacted_lanes_with_bounds_equal_dense_uncompacted(capacity):
 
     xb, yb, sb, kb = run(G, capacity)
     xd, yd, sd, kd = run(jnp.asarray(G), None)
+    xe, ye, se, ke = run(G, None)  # the box path on every lane
     np.testing.assert_allclose(np.asarray(xb), np.asarray(xd), rtol=0, atol=1e-8)
     np.testing.assert_allclose(np.asarray(yb), np.asarray(yd), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(sb), np.asarray(sd))
-    assert np.all(np.abs(np.asarray(kb) - np.asarray(kd)) <= 1)
+    np.testing.assert_allclose(np.asarray(xb), np.asarray(xe), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(kb), np.asarray(ke))  # the same solves per lane
     # inactive lanes: the default, no iterations, zero multipliers
     np.testing.assert_array_equal(np.asarray(xb)[~active], x_def[~active])
     assert np.all(np.asarray(kb)[~active] == 0) and np.all(np.asarray(yb)[~active] == 0)
@@ -150,7 +178,7 @@ def test_bounds_path_float32():
 
 
 def test_small_last_pass_sizes():
-    from npgmv_jax.qp import _small_pass
+    from npgmv_jax.compaction import small_pass as _small_pass
 
     assert [_small_pass(c) for c in (1, 2, 4, 8, 16, 256)] == [None, None, 3, 6, 12, 192]
 

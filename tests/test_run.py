@@ -127,7 +127,12 @@ def test_run_resumes_finished_chunks(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_the_earlier_arm_study_table_is_unchanged():
     """The generic builder reproduces the arm study of the previous round to the digits the
-    README printed (robot_arm_smooth.yaml, nominal arm, seed 0)."""
+    README printed (robot_arm_smooth.yaml, nominal arm, seed 0). The constrained row since the
+    box QP is solved by the active-set method (docs/algorithm.md §7): exact up to rounding where
+    the interior-point method at the study's tolerance 1e-8 left the first move of these
+    ill-conditioned problems (cond(M'M) ~ 4e13) 0.9 N m off in the median (up to 4.2 N m; 40
+    recorded problems against a 40-digit solve), which the loop integrates (was 0.64, 0.66,
+    22.55, 9.63)."""
     cfg = validate_config(
         yaml.safe_load((ROOT / "configs" / "robot_arm_smooth.yaml").read_text()), "run"
     )
@@ -135,7 +140,7 @@ def test_the_earlier_arm_study_table_is_unchanged():
     table = {
         "pd": (6.80, 7.24, 50.31, 54.13),
         "npgmv": (0.64, 0.66, 27.80, 11.21),
-        "npgmv_constrained": (0.64, 0.66, 22.55, 9.63),
+        "npgmv_constrained": (0.63, 0.66, 22.78, 9.72),
     }
     for key, want in table.items():
         c = rep["controllers"][key]
