@@ -92,10 +92,11 @@ QUICK = dict(
 EQ_TOL = 1e-10  # constrained == unconstrained where no limit is active [N m]
 COMPACT = 0.25  # QP capacity as a fraction of the batch (the compacted case)
 # compacted vs uncompacted constrained step: the QP objective ||M V + b|| to COMPACT_RTOL
-# relative. Not the controls to 1e-8: at the study's QP tolerance (1e-8) the QP of these N = 40
-# problems (cond(M'M) ~ 1e13) fixes the controls only to ~1e-3 .. 1e-2 N m, and its rounding, hence
-# its stopping point, depends on the batch it runs in (the unbatched and the batched steps differ
-# as much); measured and reported as compact_max_abs_u_diff.
+# relative. Not the controls to 1e-8: a lane that falls back to the interior-point method
+# (qp_box) stops at the study's tolerance (1e-8), which on these N = 40 problems (cond(M'M) ~ 4e13)
+# fixes the controls only to ~1e-3 .. 1 N m, at a point that depends on the rounding of the batch
+# it runs in. The active-set lanes agree to rounding (0.0 N m measured; 7.7e-3 N m when every lane
+# took the interior-point method); reported as compact_max_abs_u_diff.
 COMPACT_RTOL = 1e-3
 VIOL_TOL = 1e-8  # hard-row violation accepted at a QP solution [N m]
 

@@ -128,11 +128,10 @@ def test_run_resumes_finished_chunks(tmp_path, monkeypatch):
 def test_the_earlier_arm_study_table_is_unchanged():
     """The generic builder reproduces the arm study of the previous round to the digits the
     README printed (robot_arm_smooth.yaml, nominal arm, seed 0). The constrained row since the
-    box QP is solved by the active-set method (docs/algorithm.md §7): exact up to rounding where
-    the interior-point method at the study's tolerance 1e-8 left the first move of these
-    ill-conditioned problems (cond(M'M) ~ 4e13) 0.9 N m off in the median (up to 4.2 N m; 40
-    recorded problems against a 40-digit solve), which the loop integrates (was 0.64, 0.66,
-    22.55, 9.63)."""
+    box QP is solved by the active-set method (docs/algorithm.md §7): its first moves are 1.4e-3
+    N m from a 40-digit solve in the median where the interior-point method at the study's
+    tolerance 1e-8 left them 0.93 N m off (up to 4.2 N m; 40 recorded problems, cond(M'M) ~
+    4e13), which the loop integrates (was 0.64, 0.66, 22.55, 9.63)."""
     cfg = validate_config(
         yaml.safe_load((ROOT / "configs" / "robot_arm_smooth.yaml").read_text()), "run"
     )
