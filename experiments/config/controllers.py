@@ -345,7 +345,11 @@ class Limits(Model):
 class QPConfig(Model):
     """Settings of the constrained solver."""
 
-    iters: PosInt = Field(100, description="maximum QP iterations (fixed, jit-friendly)")
+    iters: PosInt = Field(
+        100,
+        description="maximum interior-point iterations (fixed, jit-friendly); limits that are a "
+        "box on the moves take up to 8 active-set solves first, this budget only where those fail",
+    )
     tol: PosFloat = Field(1e-8, description="QP convergence tolerance")
     compact: (
         Literal["auto"]
