@@ -11,12 +11,14 @@ variables (zero on the free ones, the OSQP sign convention ``H x + g + y = 0``),
     upper active  where  y_i + c (x_i - hi_i) > 0,      lower active  where  y_i + c (x_i - lo_i) < 0
 
 (``c`` the mean diagonal of ``H``, so that both terms have the units of ``H x``). The first guess
-comes from the starting point: the unconstrained minimiser (or the warm-start moves) and the
-warm-start multipliers. The method stops when the iterate satisfies the KKT conditions to ``tol``
-(free variables inside their bounds, multipliers of the right sign); the solution is then exact
-up to the rounding of one linear solve, not to an interior-point tolerance. Consecutive control
-steps mostly share their active set, so warm-started it takes 1-3 linear solves where the
-interior-point method takes ~10 iterations of a factorisation and two solves each.
+is the set of bounds that the unconstrained minimiser breaks (``x_guess`` of ``solve_qp``, the
+special-form solution in the constrained step; else computed), or one step from a warm start
+``(x, y)`` given without a guess. The method stops when the iterate satisfies the KKT conditions
+to ``tol`` (free variables inside their bounds, multipliers of the right sign); the solution is
+then exact up to the rounding of one Cholesky solve of ``H`` (with ``H = M'M``, the constrained
+step's signal form, at the conditioning of ``M`` squared), not to an interior-point tolerance. On the study's rate-limited arm it
+takes 1-7 linear solves (mean 2.9) where the interior-point method takes 10-12 iterations of a
+factorisation and two solves each.
 
 The method is not guaranteed to converge for every positive definite ``H`` (it may cycle), and
 it does not handle infeasible bounds: a lane that has not met the KKT conditions after
@@ -45,9 +47,9 @@ FALLBACK_SHARE = 0.25  # fallback sub-batch, a share of the batch (at least one 
 def _active_set(H, g, lo, hi, xw, yw, xg, tol, warm_x, warm_y, guess_given):
     """The primal-dual active-set iterations; ``(x, y, stats, converged)`` with ``stats`` as
     :func:`npgmv_jax.qp_ipm._ipm` returns them (``[status, solves, violation, dual residual]``).
-    The first active set: one active-set step from the warm start ``(xw, yw)`` when both are
-    given; else the bounds that ``xg`` breaks (``guess_given``; else those the unconstrained
-    minimiser breaks, one more solve), with the sides that ``yw`` pushes when ``warm_y``."""
+    The first active set: the bounds that ``xg`` breaks (``guess_given``); else one active-set
+    step from the warm start ``(xw, yw)`` when both are given; else the bounds that the
+    unconstrained minimiser breaks (one more solve). The warm start always seeds the fallback."""
     dtype = g.dtype
     n = g.shape[0]
     fin_l, fin_u = jnp.isfinite(lo), jnp.isfinite(hi)
@@ -86,11 +88,15 @@ def _active_set(H, g, lo, hi, xw, yw, xg, tol, warm_x, warm_y, guess_given):
             & (jnp.max(wrong, initial=0.0) <= tol * dscale)
         )
 
-    if warm_x and warm_y:  # an active-set step from the warm start (e.g. the last solution)
+    # The guess wins over the warm start: on the study's rate-limited arm the bounds that the
+    # unconstrained minimiser breaks took 2.9 solves in the mean, a step from the shifted last
+    # solution and multipliers 4.0 (175 recorded problems), their union 3.0.
+    from_warm = warm_x and warm_y and not guess_given
+    if from_warm:  # an active-set step from the warm start (e.g. the last solution)
         x0 = xw
     else:
         x0 = xg if guess_given else jsl.cho_solve(jsl.cho_factor(H), -g)
-    y0 = yw if warm_y else jnp.zeros(n, dtype)
+    y0 = yw if from_warm else jnp.zeros(n, dtype)
     finite = lambda v: jnp.where(jnp.isfinite(v), v, 0.0)  # noqa: E731
     low0, up0 = guess(finite(x0), finite(y0))
 

@@ -372,7 +372,7 @@ class QPConfig(Model):
     warm_multipliers: Bool = Field(
         False,
         description="warm-start each QP with the previous step's multipliers (shifted) as well "
-        "as its moves",
+        "as its moves (for limits that are a box on the moves: the interior-point fallback only)",
     )
 
 
