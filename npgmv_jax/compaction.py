@@ -63,7 +63,9 @@ def compact_map(fn, active, outs, data, batched, C: int):
         sel = active & (rank >= start) & (rank < start + size)
         idx = jnp.nonzero(sel, size=size, fill_value=B)[0]
         gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
-        sub = [a[gidx] if b else a for a, b in zip(data, batched, strict=True)]
+        # jnp.asarray: a batched input can arrive as a NumPy array (a constant closed over by a
+        # jitted function and vmapped), which a traced index cannot cut
+        sub = [jnp.asarray(a)[gidx] if b else a for a, b in zip(data, batched, strict=True)]
         res = fn(*sub)
         return tuple(o.at[idx].set(r, mode="drop") for o, r in zip(outs, res, strict=True))
 

@@ -143,3 +143,45 @@ def test_float32_ill_conditioned_falls_back_without_nan():
     assert x.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(x)))
     assert int(info.status) in (SOLVED, 1)
     assert float(info.primal_residual) <= 1e-5
+
+
+def _constrained_batch(rng, B=6, n=6):
+    """Constrained-step QPs ``min ||M V + b||^2`` with a box on V (a NumPy identity: the box
+    path); about half of the lanes need the QP."""
+    M = rng.standard_normal((B, n, n)) + 3 * np.eye(n)
+    b = 3 * rng.standard_normal((B, n))
+    b[::2] *= 0.05  # these lanes' unconstrained solution is feasible
+    return M, b, np.eye(n), -np.ones(n), np.ones(n)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_constrained_compacted_box_equals_every_lane_with_derivatives(dtype):
+    """``solve_constrained`` under ``vmap`` with ``compact`` (the cost ``M'M`` formed inside the
+    pass, ``solve_qp_lanes(prepare=...)``) = the QP on every lane: the moves (1e-10; float32
+    2e-4) and their derivative in ``b`` (forward mode, 1e-8; float32 2e-3)."""
+    from npgmv_jax.constraints import solve_constrained
+
+    M, b, G, lo, hi = (np.asarray(a, dtype) for a in _constrained_batch(np.random.default_rng(4)))
+
+    def run(compact):
+        def one(M, b):
+            return solve_constrained(M, b, G.astype(dtype), lo, hi, compact=compact)
+
+        def moves(b):
+            return jax.vmap(lambda M, b: one(M, b)[0])(M, b)
+
+        V, info = jax.jit(jax.vmap(one))(M, b)
+        _, dV = jax.jit(lambda b: jax.jvp(moves, (b,), (jnp.ones_like(b),)))(b)
+        return np.asarray(V), np.asarray(dV), info
+
+    Vc, dVc, ic = run(0.5)
+    Ve, dVe, ie = run(None)
+    assert Vc.dtype == dtype
+    need = ~np.asarray(ic.unconstrained)
+    assert 0 < need.sum() < len(need)
+    tol, dtol = (1e-10, 1e-8) if dtype == np.float64 else (2e-4, 2e-3)
+    np.testing.assert_allclose(Vc, Ve, rtol=0, atol=tol)
+    np.testing.assert_allclose(dVc, dVe, rtol=0, atol=dtol * (1 + np.abs(dVe).max()))
+    assert np.all(np.asarray(ic.status) == SOLVED) and np.all(np.isfinite(dVc))
+    assert np.all(np.asarray(ic.iterations)[need] >= 1)
+    assert np.max(np.abs(Vc)) <= 1 + 1e-6  # inside the box
