@@ -185,3 +185,20 @@ def test_constrained_compacted_box_equals_every_lane_with_derivatives(dtype):
     assert np.all(np.asarray(ic.status) == SOLVED) and np.all(np.isfinite(dVc))
     assert np.all(np.asarray(ic.iterations)[need] >= 1)
     assert np.max(np.abs(Vc)) <= 1 + 1e-6  # inside the box
+
+
+def test_constrained_compacted_box_reverse_mode():
+    """Reverse mode through the compacted box path (``prepare``'s tangent is linear) = through
+    the QP on every lane (1e-12)."""
+    from npgmv_jax.constraints import solve_constrained
+
+    M, b, G, lo, hi = _constrained_batch(np.random.default_rng(5))
+
+    def loss(b, compact):
+        V = jax.vmap(lambda M, b: solve_constrained(M, b, G, lo, hi, compact=compact)[0])(M, b)
+        return jnp.sum(V**2 * jnp.arange(V.shape[-1]))
+
+    gc = jax.jit(jax.grad(lambda b: loss(b, 0.5)))(b)
+    ge = jax.jit(jax.grad(lambda b: loss(b, None)))(b)
+    assert np.max(np.abs(np.asarray(ge))) > 1e-2
+    np.testing.assert_allclose(np.asarray(gc), np.asarray(ge), rtol=0, atol=1e-12)
