@@ -16,17 +16,19 @@ special-form solution in the constrained step; else computed), or one step from 
 ``(x, y)`` given without a guess. The method stops when the iterate satisfies the KKT conditions
 to ``tol`` (free variables inside their bounds, multipliers of the right sign); the solution is
 then exact up to the rounding of one Cholesky solve of ``H`` (with ``H = M'M``, the constrained
-step's signal form, at the conditioning of ``M`` squared), not to an interior-point tolerance. On the study's rate-limited arm it
-takes 1-7 linear solves (mean 2.9) where the interior-point method takes 10-12 iterations of a
-factorisation and two solves each.
+step's signal form, at the conditioning of ``M`` squared), not to an interior-point tolerance.
+On the study's rate-limited arm it takes 1-7 linear solves (mean 2.9) where the interior-point
+method takes 10-12 iterations of a factorisation and two solves each.
 
 The method is not guaranteed to converge for every positive definite ``H`` (it may cycle), and
 it does not handle infeasible bounds: a lane that has not met the KKT conditions after
 ``ACTIVE_SET_ITERS`` solves, or met a non-finite value or ``lo > hi``, is solved again from
 its original starting point by the interior-point method (its status and iterations are then the
-interior-point method's, the active-set solves added to the iterations). Under ``jax.vmap`` the
-fallback runs (on the whole batch, results kept for the failed lanes only) only when some lane
-needs it (``custom_vmap``: a ``lax.cond`` on the batch, not a select per lane).
+interior-point method's, the active-set solves added to the iterations). Under ``jax.vmap`` a
+``custom_vmap`` rule gathers the failed lanes into sub-batches of ``FALLBACK_SHARE`` of the batch
+(:func:`npgmv_jax.compaction.compact_map`): no fallback runs when no lane failed, and a lane's
+result does not depend on the other lanes. On the study's arm 3-5 % of the QP lanes cycle (large
+active sets alternating between the two joints' bounds).
 """
 
 from __future__ import annotations
