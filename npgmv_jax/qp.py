@@ -243,13 +243,15 @@ def solve_qp_lanes(
     scatters the results back, and repeats for the next ``C`` active lanes until none is left (a
     ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). The last
     pass runs in a sub-batch of ``ceil(3 C / 4)`` lanes when the lanes left fit it. Unused slots
-    of a pass repeat one of its lanes (no extra iterations) and are dropped at the scatter. ``capacity=None`` (or ``C >= batch``) solves every lane, as ``vmap`` of the cond does.
+    of a pass repeat one of its lanes (no extra iterations) and are dropped at the scatter
+    (:func:`npgmv_jax.compaction.compact_map`). ``capacity=None`` (or ``C >= batch``) solves
+    every lane, as ``vmap`` of the cond does.
     Problem data that are not batched (e.g. a controller's rows ``G``) stay shared by the
     sub-batch; a NumPy ``G`` of simple bounds takes the box path of :func:`solve_qp`
     (:func:`bounds_rows`).
 
-    Per lane the result equals the unbatched one (the interior-point iterates of a lane do not
-    depend on the other lanes; a converged lane is frozen).
+    Per lane the result equals the unbatched one (the iterates of a lane, active-set or
+    interior-point, do not depend on the other lanes; a converged lane is frozen).
 
     Derivatives: a ``custom_jvp`` outside the batching rule gives active lanes the implicit KKT
     derivative of ``solve_qp`` and inactive lanes the derivative of ``x_default``; forward and
