@@ -34,7 +34,7 @@ def small_pass(C: int) -> int | None:
     return small if small < C else None
 
 
-def compact_map(fn, active, outs, data, batched, C: int):
+def compact_map(fn, active, outs, data, batched, C: int, shrink: bool = True):
     """``fn`` on the lanes where ``active``, ``outs`` elsewhere, ``C`` lanes at a time.
 
     Args:
@@ -45,18 +45,21 @@ def compact_map(fn, active, outs, data, batched, C: int):
       outs: tuple of (B, ...) arrays, the results where inactive (and the shapes of ``fn``'s).
       data: sequence of arrays; ``batched``: the matching flags (leading axis B where True).
       C: static sub-batch size (``capacity_lanes``).
+      shrink: static; whether the last pass may take the smaller sub-batch (``small_pass``).
+        Each sub-batch size is a copy of ``fn`` in the compiled program: a rarely taken
+        ``fn`` (a fallback) is better compiled once.
 
     Returns:
       ``outs`` with the active lanes replaced by ``fn``'s results: a ``lax.while_loop`` of
       ``ceil(count / C)`` passes over the active lanes in order (none when no lane is active);
-      the last pass runs in ``small_pass(C)`` lanes when the lanes left fit it. Unused slots of a
+      with ``shrink`` the last pass runs in ``small_pass(C)`` lanes when the lanes left fit it. Unused slots of a
       pass repeat its first lane and are dropped at the scatter, so a lane's result does not
       depend on the other lanes beyond the rounding of the batched kernels.
     """
     B = active.shape[0]
     rank = jnp.cumsum(active.astype(jnp.int32)) - 1
     count = jnp.sum(active.astype(jnp.int32))
-    small = small_pass(C)
+    small = small_pass(C) if shrink else None
 
     def solve_pass(size, start, outs):
         """The active lanes of rank start .. start + size - 1 as a sub-batch of ``size``."""
