@@ -129,6 +129,7 @@ def solve_qp(
 
     guess = x_guess is not None
     xg = jnp.zeros(n, dtype) if x_guess is None else jnp.asarray(x_guess, dtype)
+    _check_start("solve_qp", n, mc, xw, yw, xg)
 
     def solve(G_, lo_, hi_, yw_):
         return _solve(
@@ -146,6 +147,13 @@ def solve_qp(
         y=y,
     )
     return x, info
+
+
+def _check_start(where: str, n: int, mc: int, xw, yw, xg=None):
+    """One clear error for a warm start or guess of the wrong shape (else a deep traceback)."""
+    for name, v, want in (("x_warm", xw, (n,)), ("y_warm", yw, (mc,)), ("x_guess", xg, (n,))):
+        if v is not None and v.shape != want:
+            raise ValueError(f"{where}: {name}: expected shape {want}, got shape {v.shape}")
 
 
 def row_violation(G: jax.Array, lo: jax.Array, hi: jax.Array, x: jax.Array) -> jax.Array:
@@ -259,7 +267,9 @@ def solve_qp_lanes(
 
     Args:
       active: () bool, whether to solve.
-      x_default: (n,) returned where inactive (e.g. the unconstrained minimiser).
+      x_default: (n,) returned where inactive (e.g. the unconstrained minimiser); on a box
+        its broken bounds are also the active-set method's first guess (``solve_qp``'s
+        ``x_guess``), so the unconstrained minimiser is the right default.
       H, g, G, lo, hi, x_warm, y_warm, iters, tol: as :func:`solve_qp`.
       capacity: static; None, an int >= 1 or a float in (0, 1].
       prepare: optional static function ``(H, g) -> (H, g)`` that forms the cost from the data
@@ -297,6 +307,7 @@ def solve_qp_lanes(
     warm_x, warm_y = x_warm is not None, y_warm is not None
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
+    _check_start("solve_qp_lanes", n, mc, xw, yw)
     active = jnp.asarray(active, bool)
     fn = _lane_solver(int(iters), tol, warm_x, warm_y, capacity, bounds is not None, form)
     x, y, stats = _rows_or_box(

@@ -202,3 +202,16 @@ def test_constrained_compacted_box_reverse_mode():
     ge = jax.jit(jax.grad(lambda b: loss(b, None)))(b)
     assert np.max(np.abs(np.asarray(ge))) > 1e-2
     np.testing.assert_allclose(np.asarray(gc), np.asarray(ge), rtol=0, atol=1e-12)
+
+
+def test_start_of_the_wrong_shape_is_one_clear_error():
+    H, g = 2.0 * np.eye(3), np.ones(3)
+    lo, hi = -np.ones(3), np.ones(3)
+    with pytest.raises(ValueError, match=r"solve_qp: x_guess: expected shape \(3,\), got shape"):
+        solve_qp(H, g, EYE3, lo, hi, x_guess=np.zeros(4))
+    with pytest.raises(ValueError, match=r"solve_qp: y_warm: expected shape \(3,\)"):
+        solve_qp(H, g, EYE3, lo, hi, np.zeros(3), np.zeros(2))
+    from npgmv_jax.qp import solve_qp_lanes
+
+    with pytest.raises(ValueError, match=r"solve_qp_lanes: x_warm: expected shape \(3,\)"):
+        solve_qp_lanes(True, np.zeros(3), H, g, EYE3, lo, hi, np.zeros(5))
