@@ -10,7 +10,6 @@ need it can instead be gathered into a compact sub-batch, solved, and scattered 
 from __future__ import annotations
 
 import math
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -26,15 +25,7 @@ def capacity_lanes(capacity, batch: int) -> int:
     return max(1, min(batch, capacity))
 
 
-def small_pass(C: int) -> int | None:
-    """Size of the smaller sub-batch (``ceil(3 C / 4)``) that the last pass takes when the lanes
-    left fit it (factorisations and triangular solves cost in proportion to the lanes, padding
-    included); None when it would not be smaller than ``C``."""
-    small = math.ceil(3 * C / 4)
-    return small if small < C else None
-
-
-def compact_map(fn, active, outs, data, batched, C: int, shrink: bool = True):
+def compact_map(fn, active, outs, data, batched, C: int):
     """``fn`` on the lanes where ``active``, ``outs`` elsewhere, ``C`` lanes at a time.
 
     Args:
@@ -44,41 +35,35 @@ def compact_map(fn, active, outs, data, batched, C: int, shrink: bool = True):
       active: (B,) bool.
       outs: tuple of (B, ...) arrays, the results where inactive (and the shapes of ``fn``'s).
       data: sequence of arrays; ``batched``: the matching flags (leading axis B where True).
-      C: static sub-batch size (``capacity_lanes``).
-      shrink: static; whether the last pass may take the smaller sub-batch (``small_pass``).
-        Each sub-batch size is a copy of ``fn`` in the compiled program: a rarely taken
-        ``fn`` (a fallback) is better compiled once.
+      C: static sub-batch size (``capacity_lanes``). One size only: each size would be another
+        copy of ``fn`` in the compiled program. A smaller last pass (3/4 of ``C`` when the lanes
+        left fit it) was measured no faster with the active-set QP (study arm, N = 40: compacted
+        / unconstrained 1.19-1.25 with it and 1.20-1.24 without at batch 64, 1.16-1.20 and
+        1.16-1.23 at batch 1024) and cost 1-3 s more compile of the constrained step.
 
     Returns:
       ``outs`` with the active lanes replaced by ``fn``'s results: a ``lax.while_loop`` of
-      ``ceil(count / C)`` passes over the active lanes in order (none when no lane is active);
-      with ``shrink`` the last pass runs in ``small_pass(C)`` lanes when the lanes left fit it. Unused slots of a
-      pass repeat its first lane and are dropped at the scatter, so a lane's result does not
-      depend on the other lanes beyond the rounding of the batched kernels.
+      ``ceil(count / C)`` passes over the active lanes in order (none when no lane is active).
+      Unused slots of a pass repeat its first lane and are dropped at the scatter, so a lane's
+      result does not depend on the other lanes beyond the rounding of the batched kernels.
     """
     B = active.shape[0]
     rank = jnp.cumsum(active.astype(jnp.int32)) - 1
     count = jnp.sum(active.astype(jnp.int32))
-    small = small_pass(C) if shrink else None
 
-    def solve_pass(size, start, outs):
-        """The active lanes of rank start .. start + size - 1 as a sub-batch of ``size``."""
-        sel = active & (rank >= start) & (rank < start + size)
-        idx = jnp.nonzero(sel, size=size, fill_value=B)[0]
+    def one_pass(carry):
+        """The active lanes of rank start .. start + C - 1 as a sub-batch of ``C``."""
+        start, outs = carry
+        sel = active & (rank >= start) & (rank < start + C)
+        idx = jnp.nonzero(sel, size=C, fill_value=B)[0]
         gidx = jnp.where(idx < B, idx, idx[0])  # pad with the pass's first lane
         # jnp.asarray: a batched input can arrive as a NumPy array (a constant closed over by a
         # jitted function and vmapped), which a traced index cannot cut
         sub = [jnp.asarray(a)[gidx] if b else a for a, b in zip(data, batched, strict=True)]
         res = fn(*sub)
-        return tuple(o.at[idx].set(r, mode="drop") for o, r in zip(outs, res, strict=True))
-
-    def one_pass(carry):
-        start, outs = carry
-        if small is None:
-            return start + C, solve_pass(C, start, outs)
-        fits = count - start <= small  # the lanes left fit the smaller sub-batch
-        outs = jax.lax.cond(fits, partial(solve_pass, small), partial(solve_pass, C), start, outs)
-        return start + jnp.where(fits, small, C).astype(jnp.int32), outs
+        return start + C, tuple(
+            o.at[idx].set(r, mode="drop") for o, r in zip(outs, res, strict=True)
+        )
 
     carry = (jnp.zeros((), jnp.int32), tuple(outs))
     _, outs = jax.lax.while_loop(lambda c: c[0] < count, one_pass, carry)

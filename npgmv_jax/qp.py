@@ -249,9 +249,8 @@ def solve_qp_lanes(
     (``jax.custom_batching.custom_vmap``) gathers the active lanes into a sub-batch of ``C`` lanes
     (``capacity`` lanes if an int, ``ceil(capacity * batch)`` if a float in (0, 1]), solves it,
     scatters the results back, and repeats for the next ``C`` active lanes until none is left (a
-    ``lax.while_loop`` of ``ceil(active / C)`` passes; no pass when no lane is active). The last
-    pass runs in a sub-batch of ``ceil(3 C / 4)`` lanes when the lanes left fit it. Unused slots
-    of a pass repeat one of its lanes (no extra iterations) and are dropped at the scatter
+    ``lax.while_loop`` of ``ceil(active / C)`` passes, all of ``C`` lanes; no pass when no lane is
+    active). Unused slots of a pass repeat one of its lanes (no extra iterations) and are dropped at the scatter
     (:func:`npgmv_jax.compaction.compact_map`). ``capacity=None`` (or ``C >= batch``) solves
     every lane, as ``vmap`` of the cond does.
     Problem data that are not batched (e.g. a controller's rows ``G``) stay shared by the

@@ -158,8 +158,7 @@ def box_solver(iters: int, tol: float, warm_x: bool, warm_y: bool, guess_given: 
         x, y, st, conv = jax.vmap(active, in_axes=axes, axis_size=axis_size)(*args)
         batch_ipm = jax.vmap(ipm, in_axes=axes)  # on sub-batches of the batched inputs
         C = capacity_lanes(FALLBACK_SHARE, axis_size)
-        # one sub-batch size: the fallback is rare, and each size is a copy of the IPM to compile
-        xi, yi, sti = compact_map(batch_ipm, ~conv, (x, y, st), args, in_batched, C, shrink=False)
+        xi, yi, sti = compact_map(batch_ipm, ~conv, (x, y, st), args, in_batched, C)
         sti = jnp.where(conv[:, None], st, after(sti, st))
         return (xi, yi, sti), (True, True, True)
 

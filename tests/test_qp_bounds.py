@@ -177,17 +177,11 @@ def test_bounds_path_float32():
     assert err <= 1e-3 * (1 + np.max(np.abs(np.asarray(xd))))
 
 
-def test_small_last_pass_sizes():
-    from npgmv_jax.compaction import small_pass as _small_pass
-
-    assert [_small_pass(c) for c in (1, 2, 4, 8, 16, 256)] == [None, None, 3, 6, 12, 192]
-
-
 @pytest.mark.parametrize("n_active", [5, 6, 7, 8, 9, 14, 15])
 def test_pass_boundaries_equal_uncompacted(n_active):
-    """Capacity 8 (a smaller last pass of 6 lanes): every active lane is solved once, whatever
-    the count left for the last pass (below, at and above 6 and 8), and equals the QP on every
-    lane; inactive lanes keep the default."""
+    """Capacity 8: every active lane is solved once, whatever the count left for the last pass
+    (below, at and above 8, a second pass partly padded), and equals the QP on every lane;
+    inactive lanes keep the default."""
     n, cols, scale = CASES["identity"]
     rng = np.random.default_rng(n_active)
     probs = [box_qp(rng, n, cols, scale, inf_frac=0.0) for _ in range(16)]
