@@ -12,6 +12,7 @@ from __future__ import annotations
 import io as _pyio
 import math
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,9 @@ def study_report(
         "table_rows": rows,
         "table_markdown": io.markdown_table(md_rows),
     }
+    warnings = solver_warnings(summaries, S * steps, config.precision)
+    if warnings:
+        report["warnings"] = warnings
     if pct_md is not None:
         report["percentile_markdown"] = pct_md
     if ref is not None:
@@ -160,6 +164,29 @@ def study_report(
             "rows": {k: dict(zip(ref["columns"], v, strict=True)) for k, v in ref["rows"].items()},
         }
     return report
+
+
+def solver_warnings(summaries: dict, sample_steps: int, precision: str) -> list[str]:
+    """One line per controller whose QP did not report success (status 0) at some steps: how
+    often, and what the loop applied there. Empty when every QP solved."""
+    out = []
+    for name, s in summaries.items():
+        n = int(s.get("qp_failures", 0))
+        if n <= 0:
+            continue
+        line = (
+            f"{name}: the QP did not report success at {n:,} of the {sample_steps:,} simulated "
+            f"steps ({100 * n / max(sample_steps, 1):.1f} %): there the move applied is not the QP's "
+            f"optimum (metrics.json: controllers.{name}.qp_failures; status codes in "
+            "docs/algorithm.md §7)"
+        )
+        if precision == "float32":
+            line += (
+                ". In float32 the QP's normal equations (the conditioning of M squared) lose the "
+                "first move of a long horizon: run this study with precision: float64"
+            )
+        out.append(line)
+    return out
 
 
 def _threshold():
@@ -222,7 +249,8 @@ def write_study(out: Path, config, report, results, trajectories, studies, drawn
         )
         + f"## Findings\n\nA Monte-Carlo finding holds when it holds on at least "
         f"{100 * report['finding_threshold']:.0f} % of the samples.\n\n"
-        f"{_findings_md(report['findings'], mc)}\n",
+        f"{_findings_md(report['findings'], mc)}\n"
+        + "".join(f"\n**Warning.** {w}.\n" for w in report.get("warnings", ())),
     )
     if mc and drawn_by_variant:
         io.write_csv(out / "samples.csv", _samples_rows(results, drawn_by_variant, plant))
@@ -253,4 +281,6 @@ def print_summary(report: dict, out: Path) -> None:
         for key, name in (("stability_s", "stability"), ("write_s", "files and figures"))
         if key in report
     )
+    for w in report.get("warnings", ()):
+        print(f"npgmv: warning: {w}", file=sys.stderr)
     print(f"rollouts {report['wall_time_s']:.1f} s{extra}; results in {out}")

@@ -203,12 +203,22 @@ def _write_best(out: Path, problem, final, cand, extra, label) -> dict:
 
 
 def _log_stages(summary, names, final, wall, out) -> None:
+    failed = []
     for n in names:
         parts = []
         for s, v in summary[n].items():
             if v is not None:
-                parts.append(f"{s} {v['objective']:.4g} ({v['n_diverged']} diverged)")
+                q = int(v.get("qp_failures", 0))
+                qp = f", QP not solved at {q:,} steps" if q else ""
+                parts.append(f"{s} {v['objective']:.4g} ({v['n_diverged']} diverged{qp})")
+                failed += [n] if q and n not in failed else []
         _log(f"{n}: " + ", ".join(parts))
+    if failed:
+        _log(
+            f"warning: the QP did not report success at some steps of {', '.join(failed)}: there "
+            "the move applied is not the QP's optimum (metrics.json: qp_failures of each stage's "
+            "sample sets; status codes in docs/algorithm.md §7)"
+        )
     _log(f"final: {final}; wall time {wall:.1f} s; results in {out}")
 
 

@@ -147,6 +147,8 @@ def candidate_summary(res: Mapping[str, np.ndarray], i: int, ocfg, M: int) -> di
         a = np.asarray(res[k][i], float)
         out[f"mean_{k}"] = a[ok].mean(axis=0).tolist() if ok.any() else [math.nan] * M
     out["mean_cost"] = float(np.asarray(res["cost"][i])[ok].mean()) if ok.any() else math.nan
+    if "qp_failures" in res:  # steps whose QP did not report success, summed over the samples
+        out["qp_failures"] = int(np.sum(np.asarray(res["qp_failures"][i])))
     return out
 
 

@@ -267,3 +267,29 @@ def test_precision_is_chosen_at_the_entry_point(tmp_path):
     d["precision"] = "float32"
     with pytest.raises(ValueError, match="precision: the config asks for float32 but JAX runs"):
         run_study(validate_config(d, "run"), None, progress=False)
+
+
+def test_qp_failures_are_reported_not_silent(tmp_path, capsys):
+    """A controller whose QP does not solve (amplitude limits, which take the interior-point
+    method, with one iteration) gets a warning naming it and the count, on stderr, in
+    metrics.json and in table.md; a run whose QPs all solve has none."""
+    from experiments.report import print_summary
+
+    _, d = _short_config(tmp_path, duration=0.6, horizon=5, drop=("pd", "npgmv"))
+    ok = run_study(validate_config(d, "run"), tmp_path / "ok", progress=False)
+    assert ok["controllers"]["npgmv_constrained"]["qp_failures"] == 0
+    assert "warnings" not in ok
+    c = d["controllers"]["npgmv_constrained"]
+    c["limits"].update(u_min=[-40.0, -40.0], u_max=[40.0, 40.0])
+    c["qp"] = {"iters": 1, "tol": 1e-8}
+    rep = run_study(validate_config(d, "run"), tmp_path / "bad", progress=False)
+    n = rep["controllers"]["npgmv_constrained"]["qp_failures"]
+    assert n > 0
+    (w,) = rep["warnings"]
+    assert w.startswith(f"npgmv_constrained: the QP did not report success at {n:,} of the 60 ")
+    assert "float32" not in w  # the hint is for float32 runs only
+    assert json.loads((tmp_path / "bad" / "metrics.json").read_text())["warnings"] == [w]
+    assert f"**Warning.** {w}." in (tmp_path / "bad" / "table.md").read_text()
+    capsys.readouterr()
+    print_summary(rep, tmp_path / "bad")
+    assert f"npgmv: warning: {w}" in capsys.readouterr().err

@@ -350,6 +350,7 @@ def test_cli_tune_end_to_end_and_resume(tmp_path, capsys):
         assert key in m, key
     for side in ("start", "search_best"):
         assert set(m[side]["train"]) >= {"objective", "n_diverged"} and m[side]["heldout"]
+        assert m[side]["train"]["qp_failures"] == 0  # counted (this controller has no QP)
     assert (m["n_candidates"], m["n_train"], m["n_heldout"]) == (5, 3, 3)
     hist = m["refined"][0]["history"]["train"]
     assert len(hist) == 3 and m["refined"][0]["status"] == "completed"
@@ -547,6 +548,29 @@ def test_cli_tune_pid_family_end_to_end(tmp_path):
     if m["final"].startswith("refined"):
         assert "refined weights" in best.description
     assert (out / "refinement.png").is_file()
+
+
+def test_stage_log_warns_of_qp_failures(capsys):
+    """A stage whose rollouts had QP failures says so on its line and in one warning naming
+    it; stages without (or summaries written before the count existed) do not."""
+    from experiments.tune import _log_stages
+
+    ok = {"objective": 1.0, "n_diverged": 0, "qp_failures": 0}
+    summary = {
+        "start": {"train": ok, "heldout": {"objective": 1.5, "n_diverged": 0}},
+        "refined_0": {
+            "train": ok,
+            "heldout": {"objective": 1.2, "n_diverged": 1, "qp_failures": 1234},
+        },
+    }
+    _log_stages(summary, ["start", "refined_0"], "start", 1.0, "out")
+    err = capsys.readouterr().err
+    assert "start: train 1 (0 diverged), heldout 1.5 (0 diverged)\n" in err
+    assert "heldout 1.2 (1 diverged, QP not solved at 1,234 steps)" in err
+    (warn,) = [ln for ln in err.splitlines() if "warning:" in ln]
+    assert "some steps of refined_0:" in warn
+    _log_stages({"start": {"train": ok}}, ["start"], "start", 1.0, "out")
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_final_choice_rule():
