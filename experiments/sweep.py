@@ -323,6 +323,7 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
                 for j, v in enumerate(s[f"mean_{k}"]):
                     row[f"mean_{k}[{j}]"] = v
             row["mean_cost"] = s["mean_cost"]
+            row["qp_failures"] = s.get("qp_failures", 0)  # steps whose QP did not solve
             rows.append(row)
     if jax.process_index() != 0:  # a worker process of a local launch: process 0 reports
         return {"points": rows}
@@ -384,6 +385,14 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
         _log(
             f"best {key}: point {b['point']} {b['overrides']}: objective {b['objective']:.4g} "
             f"({b['n_diverged']} diverged)"
+        )
+    failed = [r for r in rows if r["qp_failures"]]
+    if failed:
+        names = ", ".join(sorted({r["controller"] for r in failed}))
+        _log(
+            f"warning: the QP did not report success at some steps of {len(failed)} of the "
+            f"{len(rows)} point runs ({names}): there the move applied is not the QP's optimum "
+            "(results.csv: qp_failures; status codes in docs/algorithm.md §7)"
         )
     _log(f"wall time {wall:.1f} s; results in {out}")
     return metrics

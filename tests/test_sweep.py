@@ -147,3 +147,27 @@ def test_evaluate_names_existing_controllers():
     data["evaluate"] = ["npgmv", "nope"]
     with pytest.raises(ConfigError, match=r"evaluate\[1\]: expected one of the controllers"):
         validate_config(data, "sweep")
+
+
+def test_qp_failures_are_counted_per_point_and_warned(tmp_path, capsys):
+    """A point whose QP does not solve (amplitude limits, which take the interior-point method,
+    with one iteration) has its failed steps in results.csv and a warning naming the
+    controller; the same point with the default budget has none."""
+    import csv
+
+    data = tiny_data()
+    raw = yaml.safe_load((ROOT / "configs" / "sweep_robot_arm.yaml").read_text())
+    c = raw["controllers"]["npgmv_constrained"]
+    c.update(scheduling="frozen", discretisation="euler", horizon=2, profile=None)
+    c["limits"].update(u_min=[-30.0, -30.0], u_max=[30.0, 30.0])
+    data["controllers"] = {"npgmv_constrained": c}
+    data["scenario"]["actuator"]["apply_to"] = ["npgmv_constrained"]
+    data["grid"] = {"controllers.npgmv_constrained.qp.iters": [1, 30]}
+    data["evaluate"] = ["npgmv_constrained"]
+    out = tmp_path / "out"
+    run_sweep(validate_config(data, "sweep"), out, progress=False)
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    fails = {int(r["controllers.npgmv_constrained.qp.iters"]): int(r["qp_failures"]) for r in rows}
+    assert fails[1] > 0 and fails[30] == 0
+    (warn,) = [ln for ln in capsys.readouterr().err.splitlines() if "warning:" in ln]
+    assert "some steps of 1 of the 2 point runs (npgmv_constrained)" in warn
