@@ -171,6 +171,13 @@ def refined_weights(problem, index: int, params: Mapping[str, Any]) -> Weights:
 GRADIENT_QP_TOL = 1e-12
 
 
+def _tightened(problem) -> bool:
+    """Whether the gradient's rollouts run the QP to :data:`GRADIENT_QP_TOL` instead of the
+    configured (looser) ``qp.tol``: then their loss differs slightly from the evaluations'."""
+    qp = getattr(problem.config.controllers[problem.key], "qp", None)
+    return problem.ctrl.constraints is not None and qp is not None and qp.tol > GRADIENT_QP_TOL
+
+
 def _forward_loop(problem):
     """The problem's closed loop for forward-mode derivatives: without the safe-gradient wrapping
     (``ClosedLoop.safe_gradients``), which forward mode does not need (the freezing selects
@@ -181,7 +188,7 @@ def _forward_loop(problem):
     loop = dataclasses.replace(problem.loop, safe_gradients=False)
     ccfg = problem.config.controllers[problem.key]
     qp = getattr(ccfg, "qp", None)
-    if problem.ctrl.constraints is None or qp is None or qp.tol <= GRADIENT_QP_TOL:
+    if not _tightened(problem):
         return loop
     if "gradient_ctrl" not in problem.cache:
         from experiments.build import build_controller
@@ -483,6 +490,9 @@ def refine_top(problem, order, out_dir: Path, resume: bool) -> list[dict]:
         _log(f"refining candidate {idx} ({problem.candidates[idx].label}), {rcfg.steps} steps")
         r = refine_candidate(problem, idx, out_dir / f"refine_{rank:02d}.json", resume)
         tr = r["history"]["train"]
-        _log(f"  {r['message']}; train {tr[0]:.4g} -> {tr[r['selected_iteration']]:.4g}")
+        # the gradient's own loss on the train samples; with a tightened QP it differs slightly
+        # from the step evaluations' "train" (at the configured qp.tol) printed above
+        what = f"gradient loss (QP to {GRADIENT_QP_TOL:g})" if _tightened(problem) else "train"
+        _log(f"  {r['message']}; {what} {tr[0]:.4g} -> {tr[r['selected_iteration']]:.4g}")
         refined.append(r)
     return refined

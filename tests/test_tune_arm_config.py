@@ -112,7 +112,7 @@ def test_gradient_rollouts_solve_the_qp_tighter():
     GRADIENT_QP_TOL (its derivative is the KKT system's at the active set found; qp.tol 1e-8
     measured 1-54 % off central differences on this loop, 1e-12 within 1.3e-3); the values and
     the guard keep the configured tolerance and every other option."""
-    from experiments.tune_refine import GRADIENT_QP_TOL, _forward_loop
+    from experiments.tune_refine import GRADIENT_QP_TOL, _forward_loop, _tightened
 
     data = yaml.safe_load(TUNE.read_text())
     data["search"]["candidates"]["n"] = 1
@@ -125,3 +125,8 @@ def test_gradient_rollouts_solve_the_qp_tighter():
     assert tight.qp_options["iters"] == base.qp_options["iters"] == 30
     assert (tight.N, tight.profile, tight.qp_compact) == (base.N, base.profile, base.qp_compact)
     assert not fwd.safe_gradients and _forward_loop(problem).controller is fwd.controller
+    assert _tightened(problem)  # so the refinement's log calls its loss the gradient loss
+    loose = data["controllers"][data["tune"]]["qp"]
+    loose["tol"] = GRADIENT_QP_TOL
+    same = build_problem(validate_config(data, "tune"))
+    assert not _tightened(same) and _forward_loop(same).controller is same.loop.controller
