@@ -70,9 +70,23 @@ class QPInfo(NamedTuple):
     y: jax.Array  # (mc,) multipliers, OSQP convention H x + g + G' y = 0 (for warm starts)
 
 
+FLOAT32_MIN_TOL = 1e-6  # ~8 eps: float32 cannot meet a smaller relative KKT tolerance
+
+
 def default_tol(dtype) -> float:
     """Default relative KKT tolerance: 1e-10 in float64, 1e-6 in float32."""
-    return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-6
+    return 1e-10 if jnp.finfo(dtype).bits >= 64 else FLOAT32_MIN_TOL
+
+
+def resolve_tol(tol, dtype) -> float:
+    """The tolerance a solve uses: ``default_tol(dtype)`` for None; in float32 at least
+    ``FLOAT32_MIN_TOL``. A tolerance meant for float64 (e.g. a config's ``qp.tol: 1e-8`` run with
+    ``precision: float32``) is unreachable there: every active QP would spend its iteration
+    budget and report status 1 (measured on the quadruple tank at P+: 101 of 300 steps "failed"
+    at 1e-8 and none at 1e-6, with the same levels to 0.01 cm)."""
+    if tol is None:
+        return default_tol(dtype)
+    return float(tol) if jnp.finfo(dtype).bits >= 64 else max(float(tol), FLOAT32_MIN_TOL)
 
 
 def solve_qp(
@@ -99,7 +113,8 @@ def solve_qp(
       y_warm: optional (mc,) multiplier warm start (``QPInfo.y`` of a previous solve).
       iters: static maximum number of interior-point iterations.
       tol: static relative tolerance on the scaled primal and dual residuals; the mean
-        complementarity must fall below ``1e-3 tol`` (default ``default_tol(dtype)``).
+        complementarity must fall below ``1e-3 tol`` (default ``default_tol(dtype)``; in
+        float32 at least ``FLOAT32_MIN_TOL``, see :func:`resolve_tol`).
       x_guess: optional (n,) point whose broken bounds are the box path's first active set,
         e.g. the unconstrained minimiser when the caller has it (saves a solve); by default the
         box path computes the unconstrained minimiser. Unused by rows that are not a box.
@@ -120,7 +135,7 @@ def solve_qp(
             f"solve_qp: expected H (n, n), g (n,), G (mc, n), lo (mc,), hi (mc,); got H "
             f"{H.shape}, g {g.shape}, G {G.shape}, lo {lo.shape}, hi {hi.shape}"
         )
-    tol = default_tol(dtype) if tol is None else float(tol)
+    tol = resolve_tol(tol, dtype)
     warm_x, warm_y = x_warm is not None, y_warm is not None
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)
@@ -302,7 +317,7 @@ def solve_qp_lanes(
             raise ValueError(
                 f"capacity: expected None, an int >= 1 or a float in (0, 1], got {capacity!r}"
             )
-    tol = default_tol(dtype) if tol is None else float(tol)
+    tol = resolve_tol(tol, dtype)
     warm_x, warm_y = x_warm is not None, y_warm is not None
     xw = jnp.zeros(n, dtype) if x_warm is None else jnp.asarray(x_warm, dtype)
     yw = jnp.zeros(mc, dtype) if y_warm is None else jnp.asarray(y_warm, dtype)

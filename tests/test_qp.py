@@ -230,3 +230,22 @@ def test_second_call_does_not_recompile():
     n = step._cache_size()
     step(*p2)  # new numbers, same shapes and static options
     assert step._cache_size() == n == 1
+
+
+def test_float32_raises_a_float64_tolerance_to_what_it_can_reach():
+    """A tolerance below FLOAT32_MIN_TOL (a float64 config's qp.tol run in float32) is raised
+    to it: the solve reports success instead of spending its budget on an unreachable target,
+    at the same point as asking for FLOAT32_MIN_TOL itself; float64 keeps the tolerance."""
+    from npgmv_jax.qp import FLOAT32_MIN_TOL, resolve_tol
+
+    assert resolve_tol(1e-8, jnp.float32) == FLOAT32_MIN_TOL == resolve_tol(None, jnp.float32)
+    assert resolve_tol(1e-3, jnp.float32) == 1e-3 and resolve_tol(1e-13, jnp.float64) == 1e-13
+    H, g, G, lo, hi = random_qp(np.random.default_rng(11), 8, 6)
+    a32 = [np.asarray(a, np.float32) for a in (H, g, G, lo, hi)]
+    x, info = solve(*a32, iters=40, tol=1e-10)
+    x_min, info_min = solve(*a32, iters=40, tol=FLOAT32_MIN_TOL)
+    assert int(info.status) == SOLVED and int(info.iterations) < 40
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(x_min))
+    assert int(info.iterations) == int(info_min.iterations)
+    ref = osqp_solve(H, g, G, lo, hi)
+    assert np.max(np.abs(np.asarray(x, np.float64) - ref)) <= 1e-3 * (1 + np.max(np.abs(ref)))

@@ -350,7 +350,11 @@ class QPConfig(Model):
         description="maximum interior-point iterations (fixed, jit-friendly); limits that are a "
         "box on the moves take up to 8 active-set solves first, this budget only where those fail",
     )
-    tol: PosFloat = Field(1e-8, description="QP convergence tolerance")
+    tol: PosFloat = Field(
+        1e-8,
+        description="QP convergence tolerance (relative KKT residuals); with precision: float32 "
+        "at least 1e-6, a smaller one is raised to it (float32 cannot meet it)",
+    )
     compact: (
         Literal["auto"]
         | Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)]
