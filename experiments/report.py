@@ -166,26 +166,34 @@ def study_report(
     return report
 
 
+def qp_failure_tail(where: str, precision: str) -> str:
+    """The end of every QP-failure warning (run, tune, sweep): what a failed step means, where
+    its counts are (``where``), and in float32 the hint to use float64."""
+    tail = (
+        f"there the move applied is not the QP's optimum ({where}; status codes in "
+        "docs/algorithm.md §7)"
+    )
+    if precision == "float32":
+        tail += (
+            ". In float32 the QP's normal equations (the conditioning of M squared) lose the "
+            "first move of a long horizon: use precision: float64"
+        )
+    return tail
+
+
 def solver_warnings(summaries: dict, sample_steps: int, precision: str) -> list[str]:
     """One line per controller whose QP did not report success (status 0) at some steps: how
     often, and what the loop applied there. Empty when every QP solved."""
     out = []
     for name, s in summaries.items():
         n = int(s.get("qp_failures", 0))
-        if n <= 0:
-            continue
-        line = (
-            f"{name}: the QP did not report success at {n:,} of the {sample_steps:,} simulated "
-            f"steps ({100 * n / max(sample_steps, 1):.1f} %): there the move applied is not the QP's "
-            f"optimum (metrics.json: controllers.{name}.qp_failures; status codes in "
-            "docs/algorithm.md §7)"
-        )
-        if precision == "float32":
-            line += (
-                ". In float32 the QP's normal equations (the conditioning of M squared) lose the "
-                "first move of a long horizon: run this study with precision: float64"
+        if n > 0:
+            where = f"metrics.json: controllers.{name}.qp_failures"
+            out.append(
+                f"{name}: the QP did not report success at {n:,} of the {sample_steps:,} "
+                f"simulated steps ({100 * n / max(sample_steps, 1):.1f} %): "
+                + qp_failure_tail(where, precision)
             )
-        out.append(line)
     return out
 
 

@@ -389,10 +389,12 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
     failed = [r for r in rows if r["qp_failures"]]
     if failed:
         names = ", ".join(sorted({r["controller"] for r in failed}))
+        from experiments.report import qp_failure_tail
+
         _log(
             f"warning: the QP did not report success at some steps of {len(failed)} of the "
-            f"{len(rows)} point runs ({names}): there the move applied is not the QP's optimum "
-            "(results.csv: qp_failures; status codes in docs/algorithm.md §7)"
+            f"{len(rows)} point runs ({names}): "
+            + qp_failure_tail("results.csv: qp_failures", config.precision)
         )
     _log(f"wall time {wall:.1f} s; results in {out}")
     return metrics

@@ -202,7 +202,9 @@ def _write_best(out: Path, problem, final, cand, extra, label) -> dict:
     return resolve(best_cfg)["controllers"][problem.key]["weights"]  # as validated (normalised)
 
 
-def _log_stages(summary, names, final, wall, out) -> None:
+def _log_stages(summary, names, final, wall, out, precision: str) -> None:
+    from experiments.report import qp_failure_tail
+
     failed = []
     for n in names:
         parts = []
@@ -214,10 +216,10 @@ def _log_stages(summary, names, final, wall, out) -> None:
                 failed += [n] if q and n not in failed else []
         _log(f"{n}: " + ", ".join(parts))
     if failed:
+        where = "metrics.json: qp_failures of each stage's sample sets"
         _log(
-            f"warning: the QP did not report success at some steps of {', '.join(failed)}: there "
-            "the move applied is not the QP's optimum (metrics.json: qp_failures of each stage's "
-            "sample sets; status codes in docs/algorithm.md §7)"
+            f"warning: the QP did not report success at some steps of {', '.join(failed)}: "
+            + qp_failure_tail(where, precision)
         )
     _log(f"final: {final}; wall time {wall:.1f} s; results in {out}")
 
@@ -307,5 +309,5 @@ def run_tune(config: TuneConfig, out_dir, resume: bool = False, progress: bool =
     if config.output.figures:
         final_k = names.index(final) - 2 if final.startswith("refined_") else 0
         figures(out, problem, rows, refined, final_k)
-    _log_stages(summary, names, final, metrics["wall_time_s"], out)
+    _log_stages(summary, names, final, metrics["wall_time_s"], out, config.precision)
     return metrics

@@ -173,9 +173,16 @@ GRADIENT_QP_TOL = 1e-12
 
 def _tightened(problem) -> bool:
     """Whether the gradient's rollouts run the QP to :data:`GRADIENT_QP_TOL` instead of the
-    configured (looser) ``qp.tol``: then their loss differs slightly from the evaluations'."""
+    configured (looser) ``qp.tol``: then their loss differs slightly from the evaluations'.
+    Compared as the solver will use them (:func:`npgmv_jax.qp.resolve_tol`): in float32 both
+    are raised to the same floor, and the gradient keeps the evaluations' controller."""
+    from npgmv_jax.qp import resolve_tol
+
     qp = getattr(problem.config.controllers[problem.key], "qp", None)
-    return problem.ctrl.constraints is not None and qp is not None and qp.tol > GRADIENT_QP_TOL
+    if problem.ctrl.constraints is None or qp is None:
+        return False
+    dt = jnp.zeros(()).dtype  # the precision this process runs in
+    return resolve_tol(qp.tol, dt) > resolve_tol(GRADIENT_QP_TOL, dt)
 
 
 def _forward_loop(problem):

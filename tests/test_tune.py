@@ -563,13 +563,15 @@ def test_stage_log_warns_of_qp_failures(capsys):
             "heldout": {"objective": 1.2, "n_diverged": 1, "qp_failures": 1234},
         },
     }
-    _log_stages(summary, ["start", "refined_0"], "start", 1.0, "out")
+    _log_stages(summary, ["start", "refined_0"], "start", 1.0, "out", "float64")
     err = capsys.readouterr().err
     assert "start: train 1 (0 diverged), heldout 1.5 (0 diverged)\n" in err
     assert "heldout 1.2 (1 diverged, QP not solved at 1,234 steps)" in err
     (warn,) = [ln for ln in err.splitlines() if "warning:" in ln]
-    assert "some steps of refined_0:" in warn
-    _log_stages({"start": {"train": ok}}, ["start"], "start", 1.0, "out")
+    assert "some steps of refined_0:" in warn and "float32" not in warn
+    _log_stages(summary, ["start", "refined_0"], "start", 1.0, "out", "float32")
+    assert "use precision: float64" in capsys.readouterr().err
+    _log_stages({"start": {"train": ok}}, ["start"], "start", 1.0, "out", "float64")
     assert "warning" not in capsys.readouterr().err
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import numpy as np
 import yaml
 
@@ -126,6 +127,8 @@ def test_gradient_rollouts_solve_the_qp_tighter():
     assert (tight.N, tight.profile, tight.qp_compact) == (base.N, base.profile, base.qp_compact)
     assert not fwd.safe_gradients and _forward_loop(problem).controller is fwd.controller
     assert _tightened(problem)  # so the refinement's log calls its loss the gradient loss
+    with jax.enable_x64(False):  # float32 raises both tolerances to the same floor
+        assert not _tightened(problem)
     loose = data["controllers"][data["tune"]]["qp"]
     loose["tol"] = GRADIENT_QP_TOL
     same = build_problem(validate_config(data, "tune"))
