@@ -166,19 +166,21 @@ def study_report(
     return report
 
 
-def qp_failure_tail(where: str, precision: str) -> str:
-    """The end of every QP-failure warning (run, tune, sweep): what a failed step means, where
-    its counts are (``where``), and in float32 the hint to use float64."""
-    tail = (
-        f"there the move applied is not the QP's optimum ({where}; status codes in "
-        "docs/algorithm.md §7)"
+def qp_failure_warning(subject: str, where: str, precision: str) -> str:
+    """The one wording of a QP-failure warning (run, tune, sweep): ``subject`` says which steps
+    (``"12 of the 600 simulated steps (2.0 %)"``, ``"some steps of start, refined_0"``), then
+    what a failed step means, where its counts are (``where``), and in float32 the hint to use
+    float64."""
+    line = (
+        f"the QP did not report success at {subject}: there the move applied is not the QP's "
+        f"optimum ({where}; status codes in docs/algorithm.md §7)"
     )
     if precision == "float32":
-        tail += (
+        line += (
             ". In float32 the QP's normal equations (the conditioning of M squared) lose the "
             "first move of a long horizon: use precision: float64"
         )
-    return tail
+    return line
 
 
 def solver_warnings(summaries: dict, sample_steps: int, precision: str) -> list[str]:
@@ -188,12 +190,10 @@ def solver_warnings(summaries: dict, sample_steps: int, precision: str) -> list[
     for name, s in summaries.items():
         n = int(s.get("qp_failures", 0))
         if n > 0:
+            steps = f"{n:,} of the {sample_steps:,} simulated steps"
+            steps += f" ({100 * n / max(sample_steps, 1):.1f} %)"
             where = f"metrics.json: controllers.{name}.qp_failures"
-            out.append(
-                f"{name}: the QP did not report success at {n:,} of the {sample_steps:,} "
-                f"simulated steps ({100 * n / max(sample_steps, 1):.1f} %): "
-                + qp_failure_tail(where, precision)
-            )
+            out.append(f"{name}: " + qp_failure_warning(steps, where, precision))
     return out
 
 

@@ -389,12 +389,11 @@ def run_sweep(config: SweepConfig, out_dir, resume: bool = False, progress: bool
     failed = [r for r in rows if r["qp_failures"]]
     if failed:
         names = ", ".join(sorted({r["controller"] for r in failed}))
-        from experiments.report import qp_failure_tail
+        from experiments.report import qp_failure_warning
 
+        subject = f"some steps of {len(failed)} of the {len(rows)} point runs ({names})"
         _log(
-            f"warning: the QP did not report success at some steps of {len(failed)} of the "
-            f"{len(rows)} point runs ({names}): "
-            + qp_failure_tail("results.csv: qp_failures", config.precision)
+            "warning: " + qp_failure_warning(subject, "results.csv: qp_failures", config.precision)
         )
     _log(f"wall time {wall:.1f} s; results in {out}")
     return metrics

@@ -203,7 +203,7 @@ def _write_best(out: Path, problem, final, cand, extra, label) -> dict:
 
 
 def _log_stages(summary, names, final, wall, out, precision: str) -> None:
-    from experiments.report import qp_failure_tail
+    from experiments.report import qp_failure_warning
 
     failed = []
     for n in names:
@@ -217,10 +217,8 @@ def _log_stages(summary, names, final, wall, out, precision: str) -> None:
         _log(f"{n}: " + ", ".join(parts))
     if failed:
         where = "metrics.json: qp_failures of each stage's sample sets"
-        _log(
-            f"warning: the QP did not report success at some steps of {', '.join(failed)}: "
-            + qp_failure_tail(where, precision)
-        )
+        subject = f"some steps of {', '.join(failed)}"
+        _log("warning: " + qp_failure_warning(subject, where, precision))
     _log(f"final: {final}; wall time {wall:.1f} s; results in {out}")
 
 

@@ -358,7 +358,8 @@ def _lane_solver(
     """The custom_jvp(custom_vmap(...)) solver for one set of static options; ``form(H, g)``
     forms the cost from the data inside the pass (``_symmetric_cost`` or ``_prepared``)."""
 
-    def ipm(xg, H, g, G, lo, hi, xw, yw):
+    def qp(xg, H, g, G, lo, hi, xw, yw):
+        """One lane's QP: the cost formed, then the box or the interior-point method."""
         H, g = form(H, g)
         if ident:  # the active-set method from the default's broken bounds; the IPM if it fails
             return box_solver(iters, tol, warm_x, warm_y, True)(H, g, G, lo, hi, xw, yw, xg)
@@ -367,7 +368,7 @@ def _lane_solver(
     @jax.custom_batching.custom_vmap
     def lanes(active, x_default, H, g, G, lo, hi, xw, yw):
         def solve(_):
-            return ipm(x_default, H, g, G, lo, hi, xw, yw)
+            return qp(x_default, H, g, G, lo, hi, xw, yw)
 
         def skip(_):  # stats [SOLVED = 0, 0 iterations, 0, 0]
             return x_default, jnp.zeros(lo.shape, x_default.dtype), jnp.zeros(4, x_default.dtype)
@@ -385,13 +386,13 @@ def _lane_solver(
         # controller's limits) stay unbatched, so their products are single matrix products
         data, batched = (x_default, *args[2:]), (True, *in_batched[2:])
         axes = tuple(0 if b else None for b in batched)
-        solve = jax.vmap(ipm, in_axes=axes)
+        solve = jax.vmap(qp, in_axes=axes)
         C = capacity_lanes(capacity, B)
         mc = args[5].shape[-1]
         y0 = jnp.zeros((B, mc), x_default.dtype)
         st0 = jnp.zeros((B, 4), x_default.dtype)  # SOLVED, 0 iterations, 0 residuals
         if not any(batched[1:]):  # the same problem on every lane: solve it once
-            x, y, st = ipm(x_default[0], *data[1:])
+            x, y, st = qp(x_default[0], *data[1:])
             x, y, st = (jnp.broadcast_to(v, (B,) + v.shape) for v in (x, y, st))
             a = active[:, None]
             out = (jnp.where(a, x, x_default), jnp.where(a, y, y0), jnp.where(a, st, st0))
